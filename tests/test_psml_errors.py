@@ -1,0 +1,170 @@
+"""Every error kind carries FILE:LINE:COL and a caret; hostile input never escapes as another error."""
+
+import string
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from psml_util import program
+
+from workbench.psml import Grammar, Limits, PSMLError, parse, parse_properties
+from workbench.psml.properties import ParameterSet, format_properties, make_parameter
+
+from conftest import GRAMMARS  # isort: skip
+
+ALG1 = (GRAMMARS / "building_mass.psml").read_text()
+
+
+def error_of(text: str, **kw) -> PSMLError:
+    with pytest.raises(PSMLError) as info:
+        Grammar(text, "bad.psml", base_dir=GRAMMARS, **kw).derive()
+    return info.value
+
+
+def at(rules_line: str, needle: str) -> tuple[int, int]:
+    """Line and column of ``needle`` in the program built around ``rules_line``."""
+    text = program(rules_line)
+    for n, line in enumerate(text.splitlines(), 1):
+        if needle in line:
+            return n, line.index(needle) + 1
+    raise AssertionError(needle)
+
+
+CASES = [
+    ('Axiom::i("box", {1, 1, 1}{a};', "{a}", "unexpected"),
+    ("Axiom::foo(1){a};", "foo", "unknown operation 'foo'"),
+    ('Axiom::i("box", {w, 1, 1}){a};', "w,", "unknown name 'w'"),
+    ('Axiom::split("q", {1}){a};', '"q"', "bad axis"),
+    ("Axiom::t(1, 2){a};", "t(", "takes 3 argument"),
+    ('Axiom::split("x", {0.5, 0.5}){a};', "Axiom", "2 size(s) but 1 successor"),
+    ('Axiom::i("pyramid"){a};', '"pyramid"', "unknown primitive"),
+    ('Axiom::repeat("x", 0){a};', "0)", "repeat size must be > 0"),
+    ("Axiom::s(1 / 0, 1, 1){a};", "1 / 0", "division by zero"),
+    ("Axiom::{nothere()};", "nothere", "unknown method"),
+    ("Axiom : 1 + 1 : {a};", "1 + 1", "condition must be true or false"),
+    ('Axiom::i("box", {@w, 1, 1}){a};', "@w", "no useattributes"),
+    ('Axiom::split("x", {1}){a} color(1,0,0);', "color", "unexpected"),
+    ('Axiom::split("x", {1}) color(1, 0, 0){a};', "color", "must be the last operation"),
+]
+
+
+@pytest.mark.parametrize("rules,needle,message", CASES)
+def test_error_position_and_caret(rules, needle, message):
+    err = error_of(program(rules))
+    line, col = at(rules, needle)
+    assert message in err.message
+    assert (err.file, err.line, err.column) == ("bad.psml", line, col)
+    text = str(err)
+    assert text.startswith(f"bad.psml:{line}:{col}: ")
+    caret_line = text.splitlines()[2]
+    assert caret_line.index("^") == col - 1 + 4
+
+
+def test_missing_property_names_key_file_and_closest():
+    text = ALG1.replace("@westwidth", "@westwidht")
+    err = error_of(text)
+    assert "missing property 'building.westwidht'" in err.message
+    assert "building.properties" in err.message and "building.westwidth" in err.hint
+    assert (err.line, err.column) == (6, 35)  # the @ of @westwidht
+
+
+def test_depth_and_shape_limits_stop_with_error():
+    err = error_of(program("Axiom::{Axiom};"))
+    assert "deeper than 64" in err.message
+    err = error_of(program('Axiom::i("box", {1000, 1, 1}) repeat("x", 0.001){a};'),
+                   limits=Limits(max_shapes=1000))  # fmt: skip
+    assert "tiles" in err.message
+    err = error_of(program("Axiom::{a, a}; a::{b, b}; b::{c, c}; c::{d, d};"),
+                   limits=Limits(max_shapes=10))  # fmt: skip
+    assert "more than 10 shapes" in err.message
+    extra = "method M() { double x = 0; for (int i = 0; i < 1e12; i++) { x = x + 1; } }"
+    err = error_of(f"grammar T {{ {extra} method main() {{ rules {{ Axiom::{{m()}}; }} }} }}")
+    assert "statement steps" in err.message
+
+
+def test_deep_nesting_is_an_error_not_a_crash():
+    for text in ["(" * 20000, "grammar G { double x = " + "(" * 20000 + "1" + ")" * 20000 + "; }",
+                 "grammar G { double x = " + "-" * 20000 + "1; }",
+                 "grammar G { double x = " + "1+" * 20000 + "1; }"]:  # fmt: skip
+        with pytest.raises(PSMLError) as info:
+            Grammar(text, "deep.psml").derive()
+        assert info.value.file == "deep.psml"
+
+
+def test_properties_syntax_and_round_trip():
+    p = parse_properties("# c\n! c\na = 1\nb: 2\nc 3\nd = 4\\\n   5\ne\\ f = 6\n", "x.properties")
+    assert p.values == {"a": "1", "b": "2", "c": "3", "d": "45", "e f": "6"}
+    assert p.positions["b"] == (4, 4)
+    params = ParameterSet((make_parameter("a.b", 2.5, parse_properties("a.b.min=1\na.b.fixed=true")),
+                           make_parameter("c", -0.5)))  # fmt: skip
+    back = parse_properties(format_properties(params))
+    again = ParameterSet(tuple(make_parameter(n, back.number(n), back) for n in params.names))
+    assert again == params
+    assert params.params[0].min == 1 and params.params[0].fixed
+    assert (params.params[1].min, params.params[1].max) == (-1.5, 0.5)
+
+
+def test_bad_property_value_is_positioned(tmp_path):
+    (tmp_path / "p.properties").write_text("p.w = 4\np.h = tall\n")
+    text = program('Axiom::useattributes("p.properties", "p") s(@w, @h, 1){a};')
+    with pytest.raises(PSMLError) as info:
+        Grammar(text, "t.psml", base_dir=tmp_path).derive()
+    assert (
+        info.value.line == 2 and info.value.column == 7 and "not a finite number" in str(info.value)
+    )
+
+
+def _never_escapes(text) -> None:
+    try:
+        Grammar(text, "fuzz.psml", base_dir=GRAMMARS, limits=Limits(max_shapes=2000)).derive()
+    except PSMLError as e:
+        assert e.file == "fuzz.psml"
+
+
+FUZZ = settings(max_examples=150, deadline=None, suppress_health_check=list(HealthCheck))
+
+
+@FUZZ
+@given(st.binary(max_size=300))
+def test_fuzz_random_bytes(data):
+    _never_escapes(data.decode("latin-1"))
+    try:
+        parse(data, "fuzz.psml")
+    except PSMLError:
+        pass
+
+
+TOKENS = list("{}()[];:,.@+-*/%!<>=?\"") + ["&&", "||", "==", "rules", "method", "grammar",
+          "split", "i", "repeat", "comp", "x", "1", "0", "-1", "1e9", '"x"', '"box"', "scope.sx",
+          "rel", "flt", "void()", "j3d.terminal", "\n", " "]  # fmt: skip
+
+
+@FUZZ
+@given(st.lists(st.tuples(st.integers(0, len(ALG1)), st.sampled_from(TOKENS + list(string.digits)),
+                          st.booleans()), max_size=6))  # fmt: skip
+def test_fuzz_mutated_algorithm1(edits):
+    text = ALG1
+    for pos, tok, delete in edits:
+        pos = min(pos, len(text))
+        text = text[:pos] + ("" if delete else tok) + text[pos + (3 if delete else 0) :]
+    _never_escapes(text)
+
+
+EXPRS = st.recursive(
+    st.sampled_from(["1", "0", "2.5", "scope.sx", "@width", "true", '"s"', "-3", "1e308"]),
+    lambda e: st.one_of(
+        st.tuples(e, st.sampled_from(["+", "-", "*", "/", "%", "<", "==", "&&", "||"]), e).map(
+            lambda t: f"({t[0]} {t[1]} {t[2]})"),
+        st.tuples(e, e).map(lambda t: f"Math.pow({t[0]}, {t[1]})"),
+        e.map(lambda x: f"!{x}"),
+    ), max_leaves=12)  # fmt: skip
+
+
+@FUZZ
+@given(EXPRS, EXPRS, st.sampled_from(['split("x", {A, B}){a, b}', 'i("box", {A, B, 1}){a}',
+                                      'repeat("y", A){a}', 'r("x", A) t(B, 0, 0){a}',
+                                      'comp("faces", A){a, b}']))  # fmt: skip
+def test_fuzz_generated_programs(a, b, op):
+    rules = ('Axiom::useattributes("building.properties", "building"){m}; m::'
+             + op.replace("A", a).replace("B", b) + "; a::{j3d.terminal};")  # fmt: skip
+    _never_escapes(program(rules))

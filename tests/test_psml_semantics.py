@@ -1,0 +1,156 @@
+"""Derivation semantics: Algorithm 1 by hand and each operation of PSML.md §6."""
+
+import numpy as np
+import pytest
+from conftest import GRAMMARS
+from psml_util import derive
+
+from workbench import load_grammar
+from workbench.geometry import terminal_triangles
+
+
+def by_label(model):
+    out = {}
+    for t in model.terminals:
+        out.setdefault(t.label, []).append(t)
+    return out
+
+
+def test_algorithm1_terminals_by_hand():
+    g = load_grammar(GRAMMARS / "building_mass.psml")
+    m = g.derive()
+    vis = by_label(m)
+    assert set(m.labels) == {"south", "north", "east"}
+    # width 10, height 6, depth 8; westwidth 4; west.northdepth 3; south 2.5; north 5
+    (north,), (south,), (east,) = vis["north"], vis["south"], vis["east"]
+    np.testing.assert_allclose(north.origin, [0, 0, 0])
+    np.testing.assert_allclose(north.size, [4, 5, 3])
+    np.testing.assert_allclose(south.origin, [0, 0, 3])
+    np.testing.assert_allclose(south.size, [4, 2.5, 5])
+    np.testing.assert_allclose(east.origin, [4, 0, 0])
+    np.testing.assert_allclose(east.size, [6, 6, 8])
+    spaces = [t for t in m.terminals if t.void]
+    assert len(spaces) == 2 and all(t.label == "space" for t in spaces)
+    np.testing.assert_allclose(sorted(t.size[1] for t in spaces), [1.0, 3.5])
+    assert g.parameters.names == (
+        "building.width", "building.height", "building.depth", "building.westwidth",
+        "building.west.northdepth", "building.west.northheight", "building.west.southheight",
+    )  # fmt: skip
+
+
+def test_algorithm1_parameters_move_geometry():
+    g = load_grammar(GRAMMARS / "building_mass.psml")
+    m = g.derive({"building.westwidth": 5.0, "building.width": 12.0})
+    east = by_label(m)["east"][0]
+    np.testing.assert_allclose(east.origin, [5, 0, 0])
+    np.testing.assert_allclose(east.size, [7, 6, 8])
+
+
+def test_split_absolute_rel_flt_and_clipping():
+    m = derive('Axiom::i("box", {10, 1, 1}) split("x", {2, rel(0.3), flt(1), flt(3)}){a, b, c, d};')
+    sizes = {t.label: t.size[0] for t in m.terminals}
+    assert sizes["a"] == pytest.approx(2) and sizes["b"] == pytest.approx(3)
+    assert sizes["c"] == pytest.approx(1.25) and sizes["d"] == pytest.approx(3.75)
+    m = derive('Axiom::i("box", {5, 1, 1}) split("x", {2, 2, 2, 2}){a, b, c, d};')
+    got = [(t.label, t.origin[0], t.size[0]) for t in m.terminals]
+    assert got == [("a", 0, 2), ("b", 2, 2), ("c", 4, pytest.approx(1))]  # d dropped, c clipped
+    m = derive('Axiom::i("box", {5, 1, 1}) split("x", {0, 5}){a, b};')
+    assert [t.label for t in m.terminals] == ["b"]  # a piece of size 0 yields no shape
+
+
+def test_repeat_rounds_tile_count():
+    m = derive('Axiom::i("box", {10, 1, 1}) repeat("x", 3){a};')
+    assert len(m.terminals) == 3
+    np.testing.assert_allclose([t.size[0] for t in m.terminals], [10 / 3] * 3)
+    m = derive('Axiom::i("box", {1, 1, 1}) repeat("x", 5){a};')
+    assert len(m.terminals) == 1
+
+
+def test_comp_faces_and_fewer_names():
+    m = derive('Axiom::i("box", {4, 3, 2}) comp("faces", 0.5){f, b, l, r, top, bot};')
+    t = {x.label: x for x in m.terminals}
+    np.testing.assert_allclose(t["f"].origin, [0, 0, 1.5])
+    np.testing.assert_allclose(t["f"].size, [4, 3, 0.5])
+    np.testing.assert_allclose(t["r"].origin, [3.5, 0, 0])
+    np.testing.assert_allclose(t["top"].origin, [0, 2.5, 0])
+    m = derive('Axiom::i("box", {4, 3, 2}) comp("faces", 0.5){f, b};')
+    assert [x.label for x in m.terminals] == ["f", "b"]
+
+
+def test_rotation_right_hand_rule_and_translation_along_rotated_axes():
+    # r("y", 90): x axis turns to -z (counter-clockwise seen from +y)
+    m = derive('Axiom::i("box", {2, 1, 2}) r("y", 90) t(1, 0, 0){a};')
+    (a,) = m.terminals
+    np.testing.assert_allclose(a.axes[0], [0, 0, -1], atol=1e-12)
+    np.testing.assert_allclose(a.axes[2], [1, 0, 0], atol=1e-12)
+    # rotation about the centre (1, 0.5, 1) keeps it; t(1,0,0) then moves along -z
+    centre = a.origin + (a.size / 2) @ a.axes
+    np.testing.assert_allclose(centre, [1, 0.5, 0], atol=1e-12)
+    m = derive('Axiom::i("box", {1, 1, 1}) r("z", 90){a};')
+    np.testing.assert_allclose(m.terminals[0].axes[0], [0, 1, 0], atol=1e-12)
+
+
+def test_scale_void_label_color():
+    m = derive('Axiom::s(2, 3, 4) color(1, 0, 0){a, b}; a::label("wall"){j3d.terminal}; '
+               'b::void(){j3d.terminal};')  # fmt: skip
+    a, b = m.terminals
+    assert a.label == "wall" and a.color == (1.0, 0.0, 0.0)
+    np.testing.assert_allclose(a.size, [2, 3, 4])
+    assert b.void and m.labels == ("wall",)
+
+
+def test_clipped_cylinder_is_a_piece_of_a_cylinder():
+    m = derive('Axiom::i("cylinder", {2, 2, 2}) split("x", {1, 1}){a, b};')
+    a, b = m.terminals
+    ta, tb = terminal_triangles(a).reshape(-1, 3), terminal_triangles(b).reshape(-1, 3)
+    assert ta[:, 0].max() == pytest.approx(1) and tb[:, 0].min() == pytest.approx(1)
+    assert ta[:, 2].min() == pytest.approx(0, abs=1e-6) and ta[:, 2].max() == pytest.approx(2)
+
+
+def test_methods_arguments_locals_fields_if_for_conditions():
+    extra = """double base = 2;
+    method Part(double k) {
+        double w = base * k;
+        double acc = 0;
+        for (int i = 0; i < 3; i++) { acc = acc + 1; }
+        if (acc == 3) { rules { parent : w > 3 : s(w, acc, 1){big}; parent::{small}; } }
+        else { rules { parent::{wrong}; } }
+    }"""
+    m = derive("Axiom::{part(1), part(2)};", extra=extra)
+    assert [t.label for t in m.terminals] == ["small", "big"]
+    np.testing.assert_allclose(m.terminals[1].size, [4, 3, 1])
+
+
+def test_at_parameters_bind_lexically_and_math(tmp_path):
+    props = "p.w = 4\np.h: 9\np.d 2\n"
+    extra = """method Box() {
+        rules {
+            parent::i("box", {@w, Math.sqrt(@h), Math.max(d, 1)}){x};
+            x::s(w, scope.sy, @d){j3d.terminal};
+        }
+    }"""
+    m = derive('Axiom::useattributes("p.properties", "p"){box()};', tmp_path, props, extra=extra)
+    np.testing.assert_allclose(m.terminals[0].size, [4, 3, 2])
+    m = derive('Axiom::useattributes("p.properties", "p"){box()};', tmp_path, props,
+               values={"p.w": 6}, extra=extra)  # fmt: skip
+    np.testing.assert_allclose(m.terminals[0].size, [6, 3, 2])
+
+
+@pytest.mark.parametrize("name", ["building_mass", "facade", "house", "silo", "mug"])
+def test_every_shipped_grammar_derives(name):
+    g = load_grammar(GRAMMARS / f"{name}.psml")
+    m = g.derive()
+    assert m.visible and len(g.parameters) >= 4
+    tris, ids = m.triangles()
+    assert tris.shape[1:] == (3, 3) and len(ids) == len(tris) and np.isfinite(tris).all()
+
+
+def test_facade_counts_follow_parameters():
+    g = load_grammar(GRAMMARS / "facade.psml")
+    m = g.derive()
+    windows = [t for t in m.terminals if t.label == "window"]
+    # floor(16 / 3.2) = 5 floors; floor((14 - 1.4) / 2.6) = 4 columns
+    assert len(windows) == 20
+    np.testing.assert_allclose(windows[0].size[:2], [1.2, 1.8])
+    m = g.derive({"floor.height": 4.0})
+    assert len([t for t in m.terminals if t.label == "window"]) == 16

@@ -1,0 +1,3 @@
+"""Registers the pipeline's sub-commands on the CLI (kept apart so cli.py stays small)."""
+
+from __future__ import annotations

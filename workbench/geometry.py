@@ -1,0 +1,176 @@
+"""Terminal geometry as triangles: unit primitives in [0, 1]³, clipped by capped plane slices.
+
+Boxes (the common case) are built for all terminals at once with numpy; curved pieces come from
+a cached, clipped unit mesh per primitive kind.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import trimesh
+
+from .model import Model, Terminal
+
+SECTIONS = 32  # segments around curved primitives
+
+
+def _centred(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    mesh.apply_translation([0.5, 0.5, 0.5])
+    return mesh
+
+
+@functools.cache
+def unit_mesh(kind: str) -> trimesh.Trimesh:
+    """The primitive ``kind`` filling the unit cube [0, 1]³ (y up), watertight."""
+    rot_z_to_y = trimesh.transformations.rotation_matrix(-np.pi / 2, [1, 0, 0])
+    if kind == "box":
+        return _centred(trimesh.creation.box(extents=(1, 1, 1)))
+    if kind == "cylinder":
+        m = trimesh.creation.cylinder(radius=0.5, height=1.0, sections=SECTIONS)
+        m.apply_transform(rot_z_to_y)
+        return _centred(m)
+    if kind == "cone":
+        m = trimesh.creation.cone(radius=0.5, height=1.0, sections=SECTIONS)
+        m.apply_transform(rot_z_to_y)  # base at y=0, apex at y=1
+        m.apply_translation([0.5, 0.0, 0.5])
+        return m
+    if kind == "sphere":
+        m = trimesh.creation.uv_sphere(radius=0.5, count=[SECTIONS // 2, SECTIONS])
+        m.apply_transform(rot_z_to_y)
+        return _centred(m)
+    if kind == "hemisphere":
+        m = trimesh.creation.uv_sphere(radius=0.5, count=[SECTIONS // 2, SECTIONS])
+        m.apply_transform(rot_z_to_y)
+        m = m.slice_plane([0, 0, 0], [0, 1, 0], cap=True)
+        m.apply_scale([1, 2, 1])
+        m.apply_translation([0.5, 0.0, 0.5])
+        return m
+    if kind == "halfcylinder":
+        m = trimesh.creation.cylinder(radius=0.5, height=1.0, sections=SECTIONS)
+        m.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+        m = m.slice_plane([0, 0, 0], [0, 1, 0], cap=True)  # axis x, keep the upper half
+        m.apply_scale([1, 2, 1])
+        m.apply_translation([0.5, 0.0, 0.5])
+        return m
+    if kind == "wedge":
+        v = np.array([[0, 0, 0], [0, 0, 1], [0, 1, 0.5], [1, 0, 0], [1, 0, 1], [1, 1, 0.5]], float)
+        f = np.array([[0, 2, 1], [3, 4, 5], [0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4],
+                      [0, 3, 5], [0, 5, 2]])  # fmt: skip
+        m = trimesh.Trimesh(v, f, process=True)
+        m.fix_normals()
+        return m
+    raise ValueError(f"unknown primitive {kind!r}")
+
+
+def _box_tris() -> np.ndarray:
+    m = unit_mesh("box")
+    return m.vertices[m.faces]  # (12, 3, 3) in [0, 1]
+
+
+_BOX = _box_tris()
+
+
+@functools.lru_cache(maxsize=4096)
+def _clipped_unit(kind: str, lo: tuple, hi: tuple) -> np.ndarray:
+    """Triangles (n, 3, 3) of the unit primitive clipped to the box [lo, hi] (primitive coords)."""
+    mesh = unit_mesh(kind)
+    for axis in range(3):
+        for bound, sign in ((lo[axis], 1.0), (hi[axis], -1.0)):
+            if (sign > 0 and bound <= 1e-9) or (sign < 0 and bound >= 1 - 1e-9):
+                continue
+            normal = np.zeros(3)
+            normal[axis] = sign
+            origin = np.zeros(3)
+            origin[axis] = bound
+            mesh = mesh.slice_plane(origin, normal, cap=True)
+            if len(mesh.faces) == 0:
+                return np.zeros((0, 3, 3))
+    return mesh.vertices[mesh.faces]
+
+
+def terminal_triangles(t: Terminal) -> np.ndarray:
+    """World-space triangles (n, 3, 3) of one terminal (empty if it has no volume)."""
+    if t.is_empty:
+        return np.zeros((0, 3, 3))
+    span = t.prim_hi - t.prim_lo
+    if t.is_box:
+        lo = np.maximum(t.prim_lo, t.clip_lo)
+        hi = np.minimum(t.prim_hi, t.clip_hi)
+        u = lo + _BOX * (hi - lo)
+    else:
+        lo = np.clip((t.clip_lo - t.prim_lo) / span, 0, 1)
+        hi = np.clip((t.clip_hi - t.prim_lo) / span, 0, 1)
+        key = (tuple(np.round(lo, 6)), tuple(np.round(hi, 6)))
+        u = t.prim_lo + _clipped_unit(t.primitive, *key) * span
+    return t.to_world(u)
+
+
+def model_triangles(model: Model, label_ids: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Every visible terminal's triangles with a label id each (see :meth:`Model.triangles`)."""
+    vis = [t for t in model.terminals if not t.void and not t.is_empty]
+    boxes = [t for t in vis if t.is_box]
+    others = [t for t in vis if not t.is_box]
+    parts, ids = [], []
+    if boxes:
+        O = np.stack([t.origin for t in boxes])  # (b, 3)
+        A = np.stack([t.axes for t in boxes])  # (b, 3, 3)
+        S = np.stack([t.size for t in boxes])
+        lo = np.maximum(np.stack([t.prim_lo for t in boxes]), np.stack([t.clip_lo for t in boxes]))
+        hi = np.minimum(np.stack([t.prim_hi for t in boxes]), np.stack([t.clip_hi for t in boxes]))
+        u = lo[:, None, None] + _BOX[None] * (hi - lo)[:, None, None]  # (b, 12, 3, 3)
+        w = O[:, None, None] + np.einsum("btvk,bkj->btvj", u * S[:, None, None], A)
+        parts.append(w.reshape(-1, 3, 3))
+        ids.append(np.repeat([label_ids.get(t.label, 0) for t in boxes], 12))
+    for t in others:
+        tri = terminal_triangles(t)
+        parts.append(tri)
+        ids.append(np.full(len(tri), label_ids.get(t.label, 0)))
+    if not parts:
+        return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32)
+    return np.concatenate(parts).astype(np.float32), np.concatenate(ids).astype(np.int32)
+
+
+def terminal_mesh(t: Terminal, color=None) -> trimesh.Trimesh:
+    """A merged, watertight-where-possible trimesh of one terminal."""
+    tri = terminal_triangles(t)
+    mesh = trimesh.Trimesh(tri.reshape(-1, 3), np.arange(len(tri) * 3).reshape(-1, 3),
+                           process=True)  # fmt: skip
+    if color is not None:
+        mesh.visual.face_colors = np.array([*(np.asarray(color) * 255), 255], np.uint8)
+    return mesh
+
+
+def to_scene(model: Model, colors: dict[str, tuple[float, float, float]] | None = None,
+             *, include_void: bool = False) -> trimesh.Scene:  # fmt: skip
+    """A trimesh Scene, one node per terminal named ``LABEL_i``, for GLB/OBJ export."""
+    from .palette import label_colors
+
+    colors = colors or label_colors(model.labels)
+    scene = trimesh.Scene()
+    for i, t in enumerate(model.terminals):
+        if (t.void and not include_void) or t.is_empty:
+            continue
+        col = t.color or colors.get(t.label, (0.7, 0.7, 0.7))
+        scene.add_geometry(terminal_mesh(t, col), node_name=f"{t.label}_{i}",
+                           geom_name=f"{t.label}_{i}")  # fmt: skip
+    return scene
+
+
+def export(model: Model, path, *, include_void: bool = False) -> None:
+    """Write the model as ``.glb``, ``.gltf``, ``.obj``, ``.ply`` or ``.stl`` (atomically)."""
+    from pathlib import Path
+
+    from .io import write_bytes_atomic
+
+    path = Path(path)
+    fmt = path.suffix.lower().lstrip(".")
+    if fmt not in {"glb", "gltf", "obj", "ply", "stl"}:
+        raise ValueError(f"unsupported model format {path.suffix!r}: use .glb, .obj, .ply or .stl")
+    scene = to_scene(model, include_void=include_void)
+    if fmt in ("ply", "stl"):
+        data = scene.to_mesh().export(file_type=fmt) if len(scene.geometry) else b""
+    else:
+        data = scene.export(file_type=fmt)
+    write_bytes_atomic(path, data if isinstance(data, bytes) else data.encode())

@@ -1,0 +1,135 @@
+"""The Model: labelled terminal volumes, as data (no meshes until somebody asks).
+
+A terminal's geometry lives in its scope's normalised coordinates u ∈ [0, 1]³: a primitive of
+kind ``primitive`` filling the box [prim_lo, prim_hi], clipped to [clip_lo, clip_hi] by the
+splits that cut it. World position of u: ``origin + (u * size) @ axes`` (axes are rows).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+PRIMITIVES = ("box", "cylinder", "sphere", "hemisphere", "halfcylinder", "wedge", "cone")
+BACKGROUND = "background"
+
+
+@dataclass(frozen=True, eq=False)
+class Terminal:
+    """One terminal shape of a derivation.
+
+    Attributes
+    ----------
+    label : str
+        Segmentation label, lower case.
+    origin : (3,) float
+        World position of the scope's origin corner.
+    axes : (3, 3) float
+        Rows are the scope's unit x, y, z axes in world space.
+    size : (3,) float
+        Scope size along its own axes.
+    prim_lo, prim_hi, clip_lo, clip_hi : (3,) float
+        Primitive box and clip box in normalised scope coordinates.
+    """
+
+    label: str
+    symbol: str
+    primitive: str
+    origin: np.ndarray
+    axes: np.ndarray
+    size: np.ndarray
+    prim_lo: np.ndarray
+    prim_hi: np.ndarray
+    clip_lo: np.ndarray
+    clip_hi: np.ndarray
+    color: tuple[float, float, float] | None = None
+    void: bool = False
+    pos: tuple[int, int] = (0, 0)  # the rule (line, column) that made it
+
+    @property
+    def is_box(self) -> bool:
+        return self.primitive == "box"
+
+    @property
+    def is_empty(self) -> bool:
+        lo = np.maximum(self.prim_lo, self.clip_lo)
+        hi = np.minimum(self.prim_hi, self.clip_hi)
+        return bool(np.any(hi - lo <= 1e-12) or np.any(self.size <= 0))
+
+    @property
+    def clipped(self) -> bool:
+        return bool(
+            np.any(self.clip_lo > self.prim_lo + 1e-9) or np.any(self.clip_hi < self.prim_hi - 1e-9)
+        )
+
+    def to_world(self, u: np.ndarray) -> np.ndarray:
+        """Normalised scope coordinates (..., 3) → world (..., 3)."""
+        return self.origin + (np.asarray(u) * self.size) @ self.axes
+
+    def as_dict(self) -> dict:
+        return {
+            "label": self.label,
+            "symbol": self.symbol,
+            "primitive": self.primitive,
+            "origin": [float(v) for v in self.origin],
+            "axes": [[float(v) for v in row] for row in self.axes],
+            "size": [float(v) for v in self.size],
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Model:
+    """Every terminal of one derivation, void ones included (the viewer can show them)."""
+
+    terminals: tuple[Terminal, ...]
+    parameters: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def visible(self) -> tuple[Terminal, ...]:
+        return tuple(t for t in self.terminals if not t.void)
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """Labels of the visible terminals in order of first appearance."""
+        return tuple(dict.fromkeys(t.label for t in self.terminals if not t.void))
+
+    def bounds(self) -> np.ndarray:
+        """(2, 3) world-space box around every visible terminal's scope (zeros if none)."""
+        vis = self.visible
+        if not vis:
+            return np.zeros((2, 3))
+        corners = np.concatenate([t.to_world(_UNIT_CORNERS) for t in vis])
+        return np.stack([corners.min(0), corners.max(0)])
+
+    def triangles(self, label_ids: dict[str, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """All visible terminals' triangles, the renderer's fast path.
+
+        Returns
+        -------
+        tris : (n, 3, 3) float32
+            World-space triangle corners.
+        ids : (n,) int32
+            ``label_ids[label]`` per triangle (default: index in :attr:`labels` plus one).
+        """
+        from .geometry import model_triangles
+
+        if label_ids is None:
+            label_ids = {lab: i + 1 for i, lab in enumerate(self.labels)}
+        return model_triangles(self, label_ids)
+
+    @functools.cached_property
+    def fingerprint(self) -> bytes:
+        """Bytes that change whenever the visible geometry or labels change."""
+        parts = [
+            np.concatenate([t.origin, t.axes.ravel(), t.size, t.prim_lo, t.prim_hi,
+                            t.clip_lo, t.clip_hi]).tobytes() + t.label.encode() + t.primitive.encode()
+            for t in self.visible
+        ]  # fmt: skip
+        return b"|".join(parts)
+
+
+_UNIT_CORNERS = np.array(
+    [[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=np.float64
+)

@@ -1,0 +1,696 @@
+"""PSML derivation: an AST walker over shapes. No ``eval``/``exec`` of grammar text, ever.
+
+Derivation is iterative (an explicit stack of shapes), so neither deep grammars nor runaway
+recursion can overflow Python's stack; depth, shape count and statement steps are bounded.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..model import PRIMITIVES, Model, Terminal
+from . import ast
+from .errors import PSMLError, PSMLWarning
+from .properties import Properties, read_properties
+
+BIG = 1e9  # "unclipped" in normalised scope coordinates
+_AXES = {"x": 0, "y": 1, "z": 2}
+_COMP_FACES = ("front", "back", "left", "right", "top", "bottom")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds that keep any program finite: derivation depth, shape count, statement steps."""
+
+    max_depth: int = 64
+    max_shapes: int = 100_000
+    max_steps: int = 1_000_000
+
+
+@dataclass(frozen=True)
+class Size:
+    """A split size: ``kind`` is "abs", "rel" (fraction of the scope) or "flt" (share of rest)."""
+
+    kind: str
+    value: float
+
+
+@dataclass
+class ParamUse:
+    """Where a parameter's value came from: its base value and the properties layers to read."""
+
+    value: float
+    layers: tuple[Properties, ...]
+    anchor: float  # the grammar's own value (defaults for bounds are computed from it)
+
+
+@dataclass
+class Derivation:
+    """The result of one derivation: the model, the parameters it read, warnings and a trace."""
+
+    model: Model
+    params: dict[str, ParamUse]
+    warnings: list[PSMLWarning] = field(default_factory=list)
+    # one entry per rule application: (parent entry index or -1, symbol, rule line or 0)
+    trace: list[tuple[int, str, int]] = field(default_factory=list)
+    rules_applied: dict[tuple[int, int], int] = field(default_factory=dict)
+
+
+class _Shape:
+    __slots__ = ("attrs", "axes", "chi", "clo", "color", "kind", "label", "origin",
+                 "phi", "plo", "size", "symbol", "void")  # fmt: skip
+
+    def copy(self) -> _Shape:
+        s = _Shape.__new__(_Shape)
+        s.symbol, s.kind, s.color, s.attrs, s.label, s.void = (
+            self.symbol, self.kind, self.color, self.attrs, self.label, self.void,
+        )  # fmt: skip
+        s.origin, s.axes, s.size = self.origin.copy(), self.axes.copy(), self.size.copy()
+        s.plo, s.phi, s.clo, s.chi = (
+            self.plo.copy(),
+            self.phi.copy(),
+            self.clo.copy(),
+            self.chi.copy(),
+        )
+        return s
+
+
+def _axis_rotation(axis: np.ndarray, deg: float) -> np.ndarray:
+    """Right-hand rotation matrix about unit ``axis`` (acts on column vectors)."""
+    a = math.radians(deg)
+    x, y, z = axis
+    c, s, C = math.cos(a), math.sin(a), 1 - math.cos(a)
+    return np.array([
+        [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+        [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+        [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+    ])  # fmt: skip
+
+
+class _Frame:
+    """A method activation: its variables and its rules by symbol."""
+
+    __slots__ = ("method", "rules", "vars")
+
+    def __init__(self, method: ast.Method, variables: dict) -> None:
+        self.method, self.vars, self.rules = method, variables, {}
+
+
+_MATH: dict[str, Callable[..., float]] = {
+    "math.min": min, "math.max": max, "math.abs": abs, "math.floor": math.floor,
+    "math.ceil": math.ceil, "math.round": lambda v: math.floor(v + 0.5), "math.sqrt": math.sqrt,
+    "math.pow": math.pow, "math.sin": math.sin, "math.cos": math.cos, "math.tan": math.tan,
+    "math.atan2": math.atan2, "math.exp": math.exp, "math.log": math.log,
+    "math.asin": math.asin, "math.acos": math.acos, "math.atan": math.atan,
+}  # fmt: skip
+_MATH_ARITY = {"math.min": (2, 99), "math.max": (2, 99), "math.pow": (2, 2), "math.atan2": (2, 2)}
+_CONSTANTS = {"math.pi": math.pi, "math.e": math.e}
+
+
+class Interpreter:
+    """Derives a parsed program. One instance caches the attribute files it loads."""
+
+    def __init__(self, program: ast.Program, *, limits: Limits | None = None,
+                 base_dir: str | os.PathLike | None = None) -> None:  # fmt: skip
+        self.program = program
+        self.limits = limits or Limits()
+        self.base_dir = Path(base_dir) if base_dir else Path(program.file).resolve().parent
+        self._files: dict[str, Properties] = {}
+        self.methods: dict[str, ast.Method] = {}
+        self.fields: list[ast.Field] = []
+        for g in program.grammars:
+            self.fields.extend(g.fields)
+            for m in g.methods:
+                key = m.name.lower()
+                if key in self.methods:
+                    first = self.methods[key].pos
+                    self._raise(
+                        f"method {m.name!r} defined twice (first at line {first[0]})", m.pos
+                    )
+                self.methods[key] = m
+        if "main" not in self.methods:
+            self._raise("no main() method: derivation starts from main()", program.grammars[0].pos)
+
+    # -- errors ---------------------------------------------------------------------------------
+    def _raise(self, msg: str, pos: ast.Pos, hint: str | None = None):
+        raise PSMLError(msg, file=self.program.file, line=pos[0], column=pos[1],
+                        source=self.program.source, hint=hint)  # fmt: skip
+
+    # -- entry ----------------------------------------------------------------------------------
+    def derive(self, values: Mapping[str, float] | None = None,
+               overlay: Properties | None = None) -> Derivation:  # fmt: skip
+        """Run ``main()`` from the ``Axiom`` unit scope.
+
+        ``values`` overrides parameters by full name (θg); ``overlay`` is a properties layer read
+        before every ``useattributes`` file (a scene's starting guess, say).
+        """
+        self._values = dict(values or {})
+        self._overlay = overlay
+        self._params: dict[str, ParamUse] = {}
+        self._steps = 0
+        self._warn: list[PSMLWarning] = []
+        self._globals: dict = {}
+        main = self.methods["main"]
+        for f in self.fields:
+            self._globals[f.name] = self._eval(f.expr, None, None)
+        axiom = _Shape()
+        axiom.symbol, axiom.kind, axiom.color, axiom.attrs, axiom.label, axiom.void = (
+            "Axiom", "box", None, None, None, False,
+        )  # fmt: skip
+        axiom.origin, axiom.axes, axiom.size = np.zeros(3), np.eye(3), np.ones(3)
+        axiom.plo, axiom.phi = np.zeros(3), np.ones(3)
+        axiom.clo, axiom.chi = np.full(3, -BIG), np.full(3, BIG)
+        frame = self._enter(main, (), axiom, main.pos)
+        terminals: list[Terminal] = []
+        trace: list[tuple[int, str, int]] = []
+        applied: dict[tuple[int, int], int] = {}
+        stack = [(axiom, frame, 0, -1)]
+        shapes = 1
+        unruled: set[str] = set()
+        while stack:
+            shape, frame, depth, parent = stack.pop()
+            rule = self._select(frame, shape)
+            if rule is None:
+                if shape.symbol not in unruled and shape.symbol != "parent":
+                    unruled.add(shape.symbol)
+                    self._warn.append(PSMLWarning(
+                        f"symbol {shape.symbol!r} has no applicable rule: it becomes a terminal",
+                        self.program.file, None, None))  # fmt: skip
+                terminals.append(self._terminal(shape, shape.symbol, frame.method.pos))
+                continue
+            if depth >= self.limits.max_depth:
+                self._raise(f"derivation deeper than {self.limits.max_depth} rules "
+                            f"(at symbol {shape.symbol!r})", rule.pos,
+                            hint="a rule probably rewrites its own symbol forever; "
+                                 "raise Limits.max_depth if the depth is intended")  # fmt: skip
+            node = len(trace)
+            trace.append((parent, shape.symbol, rule.pos[0]))
+            applied[rule.pos] = applied.get(rule.pos, 0) + 1
+            children = self._apply(rule, shape, frame, terminals)
+            shapes += len(children)
+            if shapes > self.limits.max_shapes:
+                self._raise(f"derivation made more than {self.limits.max_shapes} shapes",
+                            rule.pos, hint="check repeat() sizes and recursive rules")  # fmt: skip
+            for child, child_frame in reversed(children):
+                stack.append((child, child_frame, depth + 1, node))
+        model = Model(tuple(terminals), {k: v.value for k, v in self._params.items()})
+        for k in model.parameters:
+            if k in self._values:
+                model.parameters[k] = float(self._values[k])
+        return Derivation(model, self._params, self._warn, trace, applied)
+
+    # -- methods and rules ----------------------------------------------------------------------
+    def _enter(self, method: ast.Method, args: tuple, shape: _Shape, pos: ast.Pos) -> _Frame:
+        if len(args) != len(method.params):
+            self._raise(f"{method.name}() takes {len(method.params)} argument(s), "
+                        f"got {len(args)}", pos)  # fmt: skip
+        frame = _Frame(method, dict(zip(method.params, args)))
+        self._exec(method.body, frame, shape)
+        return frame
+
+    def _exec(self, body: tuple, frame: _Frame, shape: _Shape) -> None:
+        for stmt in body:
+            self._steps += 1
+            if self._steps > self.limits.max_steps:
+                self._raise(f"more than {self.limits.max_steps} statement steps", stmt.pos,
+                            hint="a for loop probably never ends")  # fmt: skip
+            if isinstance(stmt, ast.RulesBlock):
+                for r in stmt.rules:
+                    frame.rules.setdefault(r.symbol, []).append(r)
+            elif isinstance(stmt, ast.Assign):
+                self._assign(stmt, frame, shape)
+            elif isinstance(stmt, ast.If):
+                test = self._truth(stmt.test, frame, shape)
+                self._exec(stmt.then if test else stmt.other, frame, shape)
+            elif isinstance(stmt, ast.For):
+                self._assign(stmt.init, frame, shape)
+                while self._truth(stmt.test, frame, shape):
+                    self._exec(stmt.body, frame, shape)
+                    self._assign(stmt.update, frame, shape)
+                    self._steps += 1
+                    if self._steps > self.limits.max_steps:
+                        self._raise(f"more than {self.limits.max_steps} statement steps",
+                                    stmt.pos, hint="a for loop probably never ends")  # fmt: skip
+
+    def _assign(self, stmt: ast.Assign, frame: _Frame, shape: _Shape) -> None:
+        value = self._eval(stmt.expr, frame, shape)
+        if stmt.op != "=":
+            old = frame.vars.get(stmt.name)
+            if old is None:
+                self._raise(f"{stmt.name!r} is not defined before {stmt.op}", stmt.pos)
+            value = self._arith("+" if stmt.op == "+=" else "-", old, value, stmt.pos)
+        frame.vars[stmt.name] = value
+
+    def _select(self, frame: _Frame, shape: _Shape) -> ast.Rule | None:
+        for rule in frame.rules.get(shape.symbol, ()):
+            if rule.condition is None or self._truth(rule.condition, frame, shape):
+                return rule
+        return None
+
+    def _terminal(self, shape: _Shape, symbol: str, pos: ast.Pos) -> Terminal:
+        return Terminal(
+            label=(shape.label or symbol).lower(), symbol=symbol, primitive=shape.kind,
+            origin=shape.origin, axes=shape.axes, size=shape.size, prim_lo=shape.plo,
+            prim_hi=shape.phi, clip_lo=shape.clo, clip_hi=shape.chi, color=shape.color,
+            void=shape.void, pos=pos,
+        )  # fmt: skip
+
+    def _apply(self, rule: ast.Rule, shape: _Shape, frame: _Frame,
+               terminals: list[Terminal]) -> list[tuple[_Shape, _Frame]]:  # fmt: skip
+        s = shape.copy()
+        s.label = None
+        pieces: list[_Shape | None] | None = None
+        split_kind = ""
+        for call in rule.modifiers:
+            if pieces is not None:
+                self._raise(f"{split_kind}() must be the last operation of a rule", call.pos)
+            op = call.name.lower()
+            if op in ("split", "repeat", "comp"):
+                split_kind = op
+                pieces = getattr(self, "_op_" + op)(call, s, frame)
+            elif op in _OPS:
+                _OPS[op](self, call, s, frame)
+            else:
+                close = difflib.get_close_matches(op, [*_OPS, "split", "repeat", "comp"], 3)
+                self._raise(f"unknown operation {call.name!r}", call.pos,
+                            hint=f"did you mean {', '.join(close)}?" if close else
+                            "operations: " + ", ".join([*_OPS, "split", "repeat", "comp"]))  # fmt: skip
+        succs = rule.successors
+        if succs is None:
+            terminals.append(self._terminal(s, rule.symbol, rule.pos))
+            return []
+        if pieces is None:
+            targets = [s.copy() if i else s for i in range(len(succs))]
+        elif split_kind == "split":
+            if len(pieces) != len(succs):
+                self._raise(f"split has {len(pieces)} size(s) but {len(succs)} successor(s)",
+                            rule.pos)  # fmt: skip
+            targets = pieces
+        elif split_kind == "repeat":
+            if len(succs) != 1:
+                self._raise(f"repeat() takes exactly one successor, got {len(succs)}", rule.pos)
+            targets, succs = pieces, succs * len(pieces)
+        else:  # comp
+            if len(succs) > len(_COMP_FACES):
+                self._raise(f'comp("faces") has 6 faces, got {len(succs)} successors', rule.pos)
+            targets = pieces[: len(succs)]
+        out: list[tuple[_Shape, _Frame]] = []
+        for target, succ in zip(targets, succs):
+            if target is None:
+                continue
+            if succ.kind == "terminal":
+                terminals.append(self._terminal(target, rule.symbol, rule.pos))
+            elif succ.kind == "symbol":
+                target.label = None
+                target.symbol = succ.name
+                out.append((target, frame))
+            else:
+                method = self.methods.get(succ.name.lower())
+                if method is None:
+                    close = difflib.get_close_matches(succ.name.lower(), list(self.methods), 3)
+                    self._raise(
+                        f"unknown method {succ.name!r}",
+                        succ.pos,
+                        hint=f"did you mean {', '.join(close)}?" if close else None,
+                    )
+                args = tuple(self._eval(a, frame, target) for a in succ.args)
+                target.label = None
+                target.symbol = "parent"
+                out.append((target, self._enter(method, args, target, succ.pos)))
+        return out
+
+    # -- operations -----------------------------------------------------------------------------
+    def _args(self, call: ast.Call, frame: _Frame, shape: _Shape, lo: int, hi: int) -> list:
+        if not lo <= len(call.args) <= hi:
+            want = str(lo) if lo == hi else f"{lo} to {hi}"
+            self._raise(f"{call.name}() takes {want} argument(s), got {len(call.args)}", call.pos)
+        return [self._eval(a, frame, shape) for a in call.args]
+
+    def _num(self, v, what: str, pos: ast.Pos) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            self._raise(f"{what} must be a number, got {_kind(v)}", pos)
+        if not math.isfinite(v):
+            self._raise(f"{what} is not finite ({v})", pos)
+        return float(v)
+
+    def _vec3(self, v, what: str, pos: ast.Pos) -> np.ndarray:
+        if not isinstance(v, list) or len(v) != 3:
+            self._raise(f"{what} must be a list of 3 numbers like {{1, 2, 3}}", pos)
+        return np.array([self._num(x, what, pos) for x in v])
+
+    def _axis(self, v, pos: ast.Pos) -> int:
+        if not isinstance(v, str) or v.lower() not in _AXES:
+            self._raise(f'bad axis {v!r}: use "x", "y" or "z"', pos)
+        return _AXES[v.lower()]
+
+    def _op_i(self, call, s, frame):
+        args = self._args(call, frame, s, 1, 2)
+        kind = args[0]
+        if not isinstance(kind, str) or kind.lower() not in PRIMITIVES:
+            self._raise(f"unknown primitive {kind!r}", call.args[0].pos,
+                        hint="primitives: " + ", ".join(PRIMITIVES))  # fmt: skip
+        if len(args) == 2:
+            size = self._vec3(args[1], "i() size", call.args[1].pos)
+            if np.any(size < 0):
+                self._raise(f"i() size must not be negative, got {size.tolist()}", call.args[1].pos)
+            s.size = size
+        s.kind = kind.lower()
+        s.plo, s.phi = np.zeros(3), np.ones(3)
+        s.clo, s.chi = np.full(3, -BIG), np.full(3, BIG)
+
+    def _op_t(self, call, s, frame):
+        d = np.array(
+            [self._num(v, "t() offset", call.pos) for v in self._args(call, frame, s, 3, 3)]
+        )
+        s.origin = s.origin + d @ s.axes
+
+    def _op_s(self, call, s, frame):
+        size = np.array(
+            [self._num(v, "s() size", call.pos) for v in self._args(call, frame, s, 3, 3)]
+        )
+        if np.any(size < 0):
+            self._raise(f"s() size must not be negative, got {size.tolist()}", call.pos)
+        s.size = size
+
+    def _op_r(self, call, s, frame):
+        axis_name, deg = self._args(call, frame, s, 2, 2)
+        k = self._axis(axis_name, call.args[0].pos)
+        deg = self._num(deg, "r() angle", call.args[1].pos)
+        centre = s.origin + (s.size / 2) @ s.axes
+        rot = _axis_rotation(s.axes[k], deg)
+        s.axes = s.axes @ rot.T
+        s.origin = centre - (s.size / 2) @ s.axes
+
+    def _op_void(self, call, s, frame):
+        self._args(call, frame, s, 0, 0)
+        s.void = True
+
+    def _op_label(self, call, s, frame):
+        (name,) = self._args(call, frame, s, 1, 1)
+        if not isinstance(name, str) or not name.strip():
+            self._raise('label() takes a non-empty string, like label("window")', call.pos)
+        s.label = name.strip()
+
+    def _op_color(self, call, s, frame):
+        args = self._args(call, frame, s, 1, 3)
+        if len(args) == 1 and isinstance(args[0], str):
+            h = args[0].lstrip("#")
+            try:
+                rgb = tuple(int(h[i : i + 2], 16) / 255 for i in (0, 2, 4)) if len(h) == 6 else None
+            except ValueError:
+                rgb = None
+            if rgb is None:
+                self._raise(f'bad colour {args[0]!r}: use "#rrggbb" or color(r, g, b)', call.pos)
+        elif len(args) == 3:
+            rgb = tuple(min(1.0, max(0.0, self._num(v, "color()", call.pos))) for v in args)
+        else:
+            self._raise('color() takes (r, g, b) in 0..1 or a "#rrggbb" string', call.pos)
+        s.color = rgb
+
+    def _op_useattributes(self, call, s, frame):
+        args = self._args(call, frame, s, 1, 2)
+        name, prefix = args[0], args[1] if len(args) == 2 else ""
+        if not isinstance(name, str) or not isinstance(prefix, str):
+            self._raise("useattributes() takes (file, prefix) strings", call.pos)
+        s.attrs = (self._load(name, call.args[0].pos), prefix)
+
+    def _load(self, name: str, pos: ast.Pos) -> Properties:
+        path = (self.base_dir / name).resolve()
+        key = str(path)
+        if key not in self._files:
+            if not path.is_file():
+                self._raise(f"properties file {name!r} not found (looked in {self.base_dir})", pos)
+            self._files[key] = read_properties(path)
+        return self._files[key]
+
+    def _split_sizes(self, v, L: float, pos: ast.Pos) -> list[float]:
+        items = v if isinstance(v, list) else [v]
+        fixed, weights = 0.0, 0.0
+        for it in items:
+            if isinstance(it, Size):
+                if it.kind == "flt":
+                    weights += max(0.0, it.value)
+                else:
+                    fixed += it.value * L
+            else:
+                fixed += self._num(it, "split size", pos)
+        rest = max(0.0, L - fixed)
+        out = []
+        for it in items:
+            if isinstance(it, Size):
+                out.append(rest * max(0.0, it.value) / weights if it.kind == "flt" and weights > 0
+                           else 0.0 if it.kind == "flt" else it.value * L)  # fmt: skip
+            else:
+                out.append(float(it))
+        return out
+
+    def _piece(self, s: _Shape, lo: np.ndarray, hi: np.ndarray) -> _Shape:
+        """The sub-box [lo, hi] (scope units) of ``s``, its geometry carried and clipped."""
+        p = s.copy()
+        length = hi - lo
+        safe = np.where(s.size > 0, s.size, 1.0)
+        scale = np.where(length > 0, safe / np.where(length > 0, length, 1.0), 1.0)
+        shift = lo / safe
+        p.origin = s.origin + lo @ s.axes
+        p.size = length
+        p.plo, p.phi = (s.plo - shift) * scale, (s.phi - shift) * scale
+        p.clo = np.maximum((s.clo - shift) * scale, 0.0)
+        p.chi = np.minimum((s.chi - shift) * scale, 1.0)
+        return p
+
+    def _op_split(self, call, s, frame):
+        axis_v, sizes_v = self._args(call, frame, s, 2, 2)
+        k = self._axis(axis_v, call.args[0].pos)
+        L = float(s.size[k])
+        sizes = self._split_sizes(sizes_v, L, call.args[1].pos)
+        pieces: list[_Shape | None] = []
+        start = 0.0
+        for size in sizes:
+            end = min(start + size, L)
+            if size <= 0 or start >= L - 1e-12 or end - start <= 1e-12:
+                pieces.append(None)
+                start += max(size, 0.0)
+                continue
+            lo, hi = np.zeros(3), s.size.copy()
+            lo[k], hi[k] = start, end
+            pieces.append(self._piece(s, lo, hi))
+            start = end
+        return pieces
+
+    def _op_repeat(self, call, s, frame):
+        axis_v, size_v = self._args(call, frame, s, 2, 2)
+        k = self._axis(axis_v, call.args[0].pos)
+        size = self._num(size_v, "repeat size", call.args[1].pos)
+        if size <= 0:
+            self._raise(f"repeat size must be > 0, got {size}", call.args[1].pos)
+        L = float(s.size[k])
+        n_f = L / size
+        if n_f > self.limits.max_shapes:
+            self._raise(f"repeat would make {n_f:.0f} tiles (limit {self.limits.max_shapes})",
+                        call.pos)  # fmt: skip
+        n = max(1, int(math.floor(n_f + 0.5)))
+        if L <= 0:
+            return []
+        out = []
+        for i in range(n):
+            lo, hi = np.zeros(3), s.size.copy()
+            lo[k], hi[k] = L * i / n, L * (i + 1) / n
+            out.append(self._piece(s, lo, hi))
+        return out
+
+    def _op_comp(self, call, s, frame):
+        mode, t = self._args(call, frame, s, 2, 2)
+        if not isinstance(mode, str) or mode.lower() not in ("faces", "f"):
+            self._raise(f'comp() supports "faces", got {mode!r}', call.pos)
+        t = self._num(t, "comp thickness", call.args[1].pos)
+        if t <= 0:
+            self._raise(f"comp thickness must be > 0, got {t}", call.args[1].pos)
+        S = s.size
+        th = np.minimum(t, S)
+        faces = []
+        for axis, side in ((2, 1), (2, 0), (0, 0), (0, 1), (1, 1), (1, 0)):
+            lo, hi = np.zeros(3), S.copy()
+            if side:
+                lo[axis] = S[axis] - th[axis]
+            else:
+                hi[axis] = th[axis]
+            faces.append(self._piece(s, lo, hi) if th[axis] > 0 else None)
+        return faces
+
+    # -- expressions ----------------------------------------------------------------------------
+    def _truth(self, expr: ast.Expr, frame, shape) -> bool:
+        v = self._eval(expr, frame, shape)
+        if not isinstance(v, bool):
+            self._raise(f"condition must be true or false, got {_kind(v)}", expr.pos,
+                        hint="compare explicitly, e.g. scope.sx > 2")  # fmt: skip
+        return v
+
+    def _eval(self, e: ast.Expr, frame: _Frame | None, shape: _Shape | None):
+        t = type(e)
+        if t is ast.Num or t is ast.Str or t is ast.Bool:
+            return e.value
+        if t is ast.Name:
+            return self._lookup(e, frame, shape)
+        if t is ast.Param:
+            return self._param(e.name, e.pos, shape)
+        if t is ast.Binary:
+            if e.op in ("&&", "||"):
+                left = self._truth(e.left, frame, shape)
+                if (e.op == "&&") != left:
+                    return left
+                return self._truth(e.right, frame, shape)
+            return self._arith(e.op, self._eval(e.left, frame, shape),
+                               self._eval(e.right, frame, shape), e.pos)  # fmt: skip
+        if t is ast.Unary:
+            if e.op == "!":
+                return not self._truth(e.operand, frame, shape)
+            v = self._num(self._eval(e.operand, frame, shape), f"operand of unary {e.op}", e.pos)
+            return -v if e.op == "-" else v
+        if t is ast.Cond:
+            branch = e.then if self._truth(e.test, frame, shape) else e.other
+            return self._eval(branch, frame, shape)
+        if t is ast.ListExpr:
+            return [self._eval(x, frame, shape) for x in e.items]
+        return self._call(e, frame, shape)
+
+    def _lookup(self, e: ast.Name, frame: _Frame | None, shape: _Shape | None):
+        name = e.name
+        if frame is not None:
+            if name in frame.method.at_names:
+                return self._param(name, e.pos, shape)
+            if name in frame.vars:
+                return frame.vars[name]
+        if name in self._globals:
+            return self._globals[name]
+        low = name.lower()
+        if low.startswith("scope.") and shape is not None:
+            attr = low[6:]
+            if attr in ("sx", "sy", "sz"):
+                return float(shape.size["xyz".index(attr[1])])
+            if attr in ("tx", "ty", "tz"):
+                return float(shape.origin["xyz".index(attr[1])])
+        if low in _CONSTANTS:
+            return _CONSTANTS[low]
+        known = [*(frame.vars if frame else ()), *self._globals,
+                 *(frame.method.at_names if frame else ()),
+                 "scope.sx", "scope.sy", "scope.sz", "scope.tx", "scope.ty", "scope.tz"]  # fmt: skip
+        close = difflib.get_close_matches(name, known, 3)
+        self._raise(f"unknown name {name!r}", e.pos,
+                    hint=f"did you mean {', '.join(close)}?" if close else
+                    "names are @parameters, locals, method arguments, fields or scope.*")  # fmt: skip
+
+    def _param(self, name: str, pos: ast.Pos, shape: _Shape | None) -> float:
+        attrs = shape.attrs if shape is not None else None
+        if attrs is None:
+            self._raise(
+                f"@{name} used but no useattributes() is active for this shape",
+                pos,
+                hint='call useattributes("file.properties", "prefix") in an earlier rule',
+            )
+        props, prefix = attrs
+        full = f"{prefix}.{name}" if prefix else name
+        use = self._params.get(full)
+        if use is None:
+            layers = tuple(p for p in (self._overlay, props) if p is not None)
+            src = next((p for p in layers if full in p), None)
+            if src is None:
+                close = difflib.get_close_matches(full, list(props.keys()), 3)
+                self._raise(f"missing property {full!r} in {Path(props.file).name}", pos,
+                            hint=f"closest keys: {', '.join(close)}" if close else
+                            f"add a line '{full} = VALUE' to {props.file}")  # fmt: skip
+            anchor = props.number(full) if full in props else src.number(full)
+            use = ParamUse(src.number(full), layers, anchor)
+            self._params[full] = use
+        v = self._values.get(full)
+        return use.value if v is None else float(v)
+
+    def _call(self, e: ast.Call, frame, shape):
+        low = e.name.lower()
+        args = [self._eval(a, frame, shape) for a in e.args]
+        if low in ("rel", "flt"):
+            if len(args) != 1:
+                self._raise(f"{e.name}() takes 1 argument, got {len(args)}", e.pos)
+            return Size(low, self._num(args[0], f"{e.name}() argument", e.pos))
+        fn = _MATH.get(low)
+        if fn is None:
+            close = difflib.get_close_matches(low, [*_MATH, "rel", "flt"], 3)
+            self._raise(
+                f"unknown function {e.name!r}",
+                e.pos,
+                hint=f"did you mean {', '.join(close)}?" if close else None,
+            )
+        lo, hi = _MATH_ARITY.get(low, (1, 1))
+        if not lo <= len(args) <= hi:
+            self._raise(f"{e.name}() takes {lo if lo == hi else f'{lo}+'} argument(s), "
+                        f"got {len(args)}", e.pos)  # fmt: skip
+        nums = [self._num(a, f"{e.name}() argument", e.pos) for a in args]
+        try:
+            out = float(fn(*nums))
+        except (ValueError, OverflowError, ZeroDivisionError) as err:
+            self._raise(f"{e.name}{tuple(nums)}: {err}", e.pos)
+        if not math.isfinite(out):
+            self._raise(f"{e.name}{tuple(nums)} is not finite", e.pos)
+        return out
+
+    def _arith(self, op: str, a, b, pos: ast.Pos):
+        if op == "+" and (isinstance(a, str) or isinstance(b, str)):
+            return _fmt(a) + _fmt(b)
+        if op in ("==", "!="):
+            if type(a) is not type(b) and not (_isnum(a) and _isnum(b)):
+                self._raise(f"cannot compare {_kind(a)} with {_kind(b)}", pos)
+            return (a == b) if op == "==" else (a != b)
+        a = self._num(a, f"left operand of {op}", pos)
+        b = self._num(b, f"right operand of {op}", pos)
+        if op in ("/", "%") and b == 0:
+            self._raise(f"division by zero in {op}", pos)
+        try:
+            r = _BIN[op](a, b)
+        except OverflowError:
+            self._raise(f"number too large in {op}", pos)
+        if isinstance(r, float) and not math.isfinite(r):
+            self._raise(f"result of {op} is not finite", pos)
+        return r
+
+
+_BIN = {
+    "+": lambda a, b: a + b, "-": lambda a, b: a - b, "*": lambda a, b: a * b,
+    "/": lambda a, b: a / b, "%": math.fmod, "<": lambda a, b: a < b, "<=": lambda a, b: a <= b,
+    ">": lambda a, b: a > b, ">=": lambda a, b: a >= b,
+}  # fmt: skip
+
+_OPS = {
+    "i": Interpreter._op_i, "t": Interpreter._op_t, "s": Interpreter._op_s,
+    "r": Interpreter._op_r, "void": Interpreter._op_void, "label": Interpreter._op_label,
+    "color": Interpreter._op_color, "useattributes": Interpreter._op_useattributes,
+}  # fmt: skip
+
+
+def _isnum(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _kind(v) -> str:
+    if isinstance(v, bool):
+        return "a boolean"
+    if isinstance(v, str):
+        return f"the string {v!r}"
+    if isinstance(v, list):
+        return "a list"
+    if isinstance(v, Size):
+        return f"{v.kind}() size"
+    return "a number"
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float) and v.is_integer():
+        return str(int(v))
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return str(v)
