@@ -109,9 +109,7 @@ def test_bad_property_value_is_positioned(tmp_path):
     text = program('Axiom::useattributes("p.properties", "p") s(@w, @h, 1){a};')
     with pytest.raises(PSMLError) as info:
         Grammar(text, "t.psml", base_dir=tmp_path).derive()
-    assert (
-        info.value.line == 2 and info.value.column == 7 and "not a finite number" in str(info.value)
-    )
+    assert info.value.line == 2 and info.value.column == 7 and "not a finite number" in str(info.value)
 
 
 def _never_escapes(text) -> None:

@@ -1,3 +1,158 @@
-"""Registers the pipeline's sub-commands on the CLI (kept apart so cli.py stays small)."""
+"""The pipeline's sub-commands (render, fit, synth, serve, bench), registered on the CLI."""
 
 from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from .cli import _EXTRA, DEFAULT_SCENE, _check_names, _sets
+from .psml import PSMLError
+
+
+def _scene_and_theta(args):
+    from .scene import load_scene
+
+    scene = load_scene(args.scene)
+    values = _sets(args.set)
+    _check_names(values, scene.parameters.names, str(scene.path))
+    theta = scene.parameters.with_values(values).values
+    return scene, theta
+
+
+def cmd_render(args) -> int:
+    from .fit import objective_for, write_render
+    from .io import write_json_atomic
+
+    scene, theta = _scene_and_theta(args)
+    obj = objective_for(scene)
+    lm, rep = write_render(scene, obj, theta, Path(args.out))
+    doc = {**rep.as_dict(), "params": scene.parameters.as_dict(theta)}
+    write_json_atomic(Path(args.out) / "energy.json", doc)
+    print(f"Energy {rep.total:.1f} (" + ", ".join(f"{k} {v:.1f}" for k, v in rep.per_label.items())
+          + f") → {args.out}")  # fmt: skip
+    return 0
+
+
+def cmd_fit(args) -> int:
+    from .fit import fit, objective_for, write_fit
+
+    scene, theta = _scene_and_theta(args)
+    obj = objective_for(scene)
+    settings = {"seed": args.seed} if args.method != "gd" else {}
+    for key in ("gamma", "eps", "max_iter"):
+        if getattr(args, key) is not None:
+            if args.method != "gd":
+                raise PSMLError(f"--{key.replace('_', '-')} applies to --method gd only",
+                                file="<command line>")  # fmt: skip
+            settings[key] = getattr(args, key)
+    bar = None
+    if not args.quiet and sys.stderr.isatty():
+        from tqdm import tqdm
+
+        bar = tqdm(desc=f"fit {args.method}", unit="it", file=sys.stderr)
+
+    def on_iteration(step):
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(E=f"{step.energy * obj.npix:.4g}", renders=step.renders)
+
+    try:
+        result = fit(scene, args.method, theta0=theta, objective=obj, on_iteration=on_iteration,
+                     **settings)  # fmt: skip
+    finally:
+        if bar is not None:
+            bar.close()
+    doc = write_fit(scene, obj, result, args.out)
+    if not args.quiet:
+        print(
+            f"{args.method}: Energy {doc['initial_energy']:.1f} → {doc['energy']:.1f} in "
+            f"{doc['iterations']} iterations, {doc['renders']} renders, {doc['seconds']:.1f} s"
+        )
+        truth = doc.get("truth") or {}
+        if "error_pct" in truth:
+            worst = max(truth["error_pct"], key=truth["error_pct"].get)
+            print(
+                f"worst parameter error {truth['error_pct'][worst]:.2f} % ({worst}); "
+                f"pixel accuracy {truth.get('pixel_accuracy', float('nan')):.4f}"
+            )
+        print(f"results → {args.out}")
+    return 0
+
+
+def cmd_synth(args) -> int:
+    import sys as _sys
+
+    from .psml import read_properties
+    from .synth import Noise, synthesize
+
+    if _sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+    try:
+        cam_doc = tomllib.loads(Path(args.camera).read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise PSMLError("camera file not found", file=args.camera) from None
+    except tomllib.TOMLDecodeError as e:
+        raise PSMLError(f"bad TOML: {e}", file=args.camera) from None
+    table = cam_doc.get("camera", cam_doc)
+    truth_p = read_properties(args.truth)
+    from .psml import load_grammar
+
+    names = load_grammar(args.grammar).parameters.names
+    truth = {n: truth_p.number(n) for n in names if n in truth_p}
+    init = None
+    if args.init:
+        ip = read_properties(args.init)
+        init = {n: ip.number(n) for n in names if n in ip}
+    noise = Noise(shift=args.shift, morph=args.morph, blobs=args.blobs, blob_radius=args.blob_radius)
+    path = synthesize(args.grammar, truth, table, args.out, init=init, blur_sigma=args.blur,
+                      noise=noise, seed=args.seed)  # fmt: skip
+    print(f"scene → {path}")
+    return 0
+
+
+def register(sub) -> None:
+    from .optimize import METHODS
+
+    c = sub.add_parser("render", help="label masks, overlay and energy of a scene at θ")
+    c.add_argument("scene")
+    c.add_argument("--set", action="append", metavar="K=V")
+    c.add_argument("--out", required=True, metavar="DIR")
+    c.set_defaults(func=cmd_render)
+
+    c = sub.add_parser("fit", help="estimate θg for a scene")
+    c.add_argument("scene")
+    c.add_argument(
+        "--method",
+        default="robust",
+        choices=METHODS,
+        help="robust (default): coarse-to-fine CMA-ES with restarts and a local pattern "
+        "search; cmaes: the same without restarts; gd: the paper's gradient descent",
+    )
+    c.add_argument("--set", action="append", metavar="K=V", help="override θ0")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--gamma", type=float, help="gd step factor γ")
+    c.add_argument("--eps", type=float, help="gd stop when |ΔE| per pixel < ε")
+    c.add_argument("--max-iter", dest="max_iter", type=int, help="gd iteration limit")
+    c.add_argument("--quiet", action="store_true", help="no progress bar or summary")
+    c.add_argument("--out", required=True, metavar="DIR")
+    c.set_defaults(func=cmd_fit)
+
+    c = sub.add_parser("synth", help="make a synthetic scene from a truth θg and a camera")
+    c.add_argument("grammar")
+    c.add_argument("--truth", required=True, metavar="P", help="properties file with the truth θg")
+    c.add_argument("--camera", required=True, metavar="CAM.toml", help="a [camera] table")
+    c.add_argument("--init", metavar="P", help="θ0 (default: the truth moved randomly)")
+    c.add_argument("--blur", type=float, default=3.0, help="blur_sigma written to the scene")
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--shift", type=float, default=3.0, help="labelling noise: max shift (px)")
+    c.add_argument("--morph", type=int, default=3, help="labelling noise: erode/dilate radius")
+    c.add_argument("--blobs", type=int, default=4, help="labelling noise: wrong blobs per label")
+    c.add_argument("--blob-radius", dest="blob_radius", type=float, default=10.0)
+    c.add_argument("--out", required=True, metavar="DIR")
+    c.set_defaults(func=cmd_synth)
+
+
+_EXTRA.append(register)
+__all__ = ["DEFAULT_SCENE", "register"]

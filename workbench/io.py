@@ -42,7 +42,8 @@ def image_bytes(array: np.ndarray, fmt: str = "PNG") -> bytes:
     import io as _io
 
     buf = _io.BytesIO()
-    Image.fromarray(np.ascontiguousarray(array)).save(buf, format=fmt)
+    im = array if isinstance(array, Image.Image) else Image.fromarray(np.ascontiguousarray(array))
+    im.save(buf, format=fmt)
     return buf.getvalue()
 
 

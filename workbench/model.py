@@ -60,9 +60,7 @@ class Terminal:
 
     @property
     def clipped(self) -> bool:
-        return bool(
-            np.any(self.clip_lo > self.prim_lo + 1e-9) or np.any(self.clip_hi < self.prim_hi - 1e-9)
-        )
+        return bool(np.any(self.clip_lo > self.prim_lo + 1e-9) or np.any(self.clip_hi < self.prim_hi - 1e-9))
 
     def to_world(self, u: np.ndarray) -> np.ndarray:
         """Normalised scope coordinates (..., 3) → world (..., 3)."""
@@ -130,6 +128,4 @@ class Model:
         return b"|".join(parts)
 
 
-_UNIT_CORNERS = np.array(
-    [[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=np.float64
-)
+_UNIT_CORNERS = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=np.float64)

@@ -131,9 +131,7 @@ class Interpreter:
                 key = m.name.lower()
                 if key in self.methods:
                     first = self.methods[key].pos
-                    self._raise(
-                        f"method {m.name!r} defined twice (first at line {first[0]})", m.pos
-                    )
+                    self._raise(f"method {m.name!r} defined twice (first at line {first[0]})", m.pos)
                 self.methods[key] = m
         if "main" not in self.methods:
             self._raise("no main() method: derivation starts from main()", program.grammars[0].pos)
@@ -366,15 +364,11 @@ class Interpreter:
         s.clo, s.chi = np.full(3, -BIG), np.full(3, BIG)
 
     def _op_t(self, call, s, frame):
-        d = np.array(
-            [self._num(v, "t() offset", call.pos) for v in self._args(call, frame, s, 3, 3)]
-        )
+        d = np.array([self._num(v, "t() offset", call.pos) for v in self._args(call, frame, s, 3, 3)])
         s.origin = s.origin + d @ s.axes
 
     def _op_s(self, call, s, frame):
-        size = np.array(
-            [self._num(v, "s() size", call.pos) for v in self._args(call, frame, s, 3, 3)]
-        )
+        size = np.array([self._num(v, "s() size", call.pos) for v in self._args(call, frame, s, 3, 3)])
         if np.any(size < 0):
             self._raise(f"s() size must not be negative, got {size.tolist()}", call.pos)
         s.size = size

@@ -193,9 +193,7 @@ def _display(term: str, parser: Lark) -> str:
         if t.name == term:
             if t.pattern.type == "str":
                 return f"'{t.pattern.value}'"
-            return {"NAME": "a name", "NUMBER": "a number", "STRING": "a string"}.get(
-                term, term.lower()
-            )
+            return {"NAME": "a name", "NUMBER": "a number", "STRING": "a string"}.get(term, term.lower())
     return "end of input" if term == "$END" else term
 
 

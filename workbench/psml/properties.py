@@ -149,9 +149,7 @@ def _escape_key(key: str) -> str:
 
 
 def format_number(v: float) -> str:
-    return (
-        repr(float(v)) if not float(v).is_integer() else str(int(v)) if abs(v) < 1e15 else repr(v)
-    )
+    return repr(float(v)) if not float(v).is_integer() else str(int(v)) if abs(v) < 1e15 else repr(v)
 
 
 @dataclass(frozen=True)
@@ -172,9 +170,7 @@ class Parameter:
         }  # fmt: skip
 
 
-def make_parameter(
-    name: str, value: float, *layers: Properties, anchor: float | None = None
-) -> Parameter:
+def make_parameter(name: str, value: float, *layers: Properties, anchor: float | None = None) -> Parameter:
     """Build a :class:`Parameter` from metadata keys found in ``layers`` (first wins).
 
     Default bounds are computed from ``anchor`` (the grammar's own value) when given, so a
@@ -268,8 +264,7 @@ class ParameterSet:
                 raise ValueError(f"values must have shape ({len(self)},), got {vals.shape}")
         return ParameterSet(
             tuple(
-                Parameter(p.name, float(v), p.min, p.max, p.step, p.fixed)
-                for p, v in zip(self.params, vals)
+                Parameter(p.name, float(v), p.min, p.max, p.step, p.fixed) for p, v in zip(self.params, vals)
             )
         )
 

@@ -1,0 +1,175 @@
+"""Camera, OSMesa label renders, likelihoods, energy, descent and the scene loader, for real."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from conftest import DATASETS, GRAMMARS
+from psml_util import derive
+
+from workbench.camera import Camera, camera_from_dict
+from workbench.cli import main
+from workbench.energy import EnergyFunction
+from workbench.fit import fit, objective_for
+from workbench.likelihood import from_probabilities
+from workbench.psml import PSMLError
+from workbench.render.pyrender_backend import PyrenderLabelRenderer
+from workbench.scene import load_scene
+
+CAM = Camera.look_at([6.0, 5.0, 9.0], [1.0, 0.5, 1.0], width=160, height=120, yfov_deg=50)
+
+
+@pytest.fixture(scope="module")
+def renderer():
+    r = PyrenderLabelRenderer()
+    yield r
+    r.close()
+
+
+def test_mask_matches_hand_projection_of_box_corners(renderer):
+    m = derive('Axiom::i("box", {2, 1, 2}){a};')
+    lm = renderer.render(m, CAM, {"a": 1})
+    corners = np.array([[x, y, z] for x in (0, 2) for y in (0, 1) for z in (0, 2)], float)
+    px, depth = CAM.project(corners)
+    assert (depth > 0).all()
+    ys, xs = np.nonzero(lm == 1)
+    # the silhouette's extent is the projected corners' extent, to within a pixel
+    assert abs(xs.min() - px[:, 0].min()) <= 1 and abs(xs.max() + 1 - px[:, 0].max()) <= 1
+    assert abs(ys.min() - px[:, 1].min()) <= 1 and abs(ys.max() + 1 - px[:, 1].max()) <= 1
+    # a projected point well inside the top face is covered, one far outside is not
+    ((u, v),), _ = CAM.project(np.array([[1.0, 1.0, 1.0]]))
+    assert lm[int(v), int(u)] == 1 and lm[0, 0] == 0
+
+
+def test_one_pass_gives_every_label_with_occlusion(renderer):
+    # b sits in front of a (nearer the camera): a's mask loses what b hides; void never drawn
+    m = derive('Axiom::i("box", {2, 2, 3}) split("z", {1, 1, 1}){a, b, c}; c::void(){j3d.terminal};')
+    lm = renderer.render(m, CAM, {"a": 1, "b": 2})
+    alone = renderer.render(derive('Axiom::i("box", {2, 2, 1}){a};'), CAM, {"a": 1})
+    assert set(np.unique(lm)) == {0, 1, 2}
+    assert (lm == 1).sum() < (alone == 1).sum()
+    assert ((lm == 1) <= (alone == 1)).all()
+
+
+def test_vertex_update_in_place_gives_same_map_as_fresh_renderer(renderer):
+    a = derive('Axiom::i("box", {2, 1, 2}){a};')
+    b = derive('Axiom::i("box", {2.5, 1.5, 1}){a};')
+    renderer.render(a, CAM, {"a": 1})
+    uploads = renderer.uploads
+    in_place = renderer.render(b, CAM, {"a": 1})
+    assert renderer.uploads == uploads  # same triangle count: vertex data re-sent only
+    fresh = PyrenderLabelRenderer()
+    np.testing.assert_array_equal(in_place, fresh.render(b, CAM, {"a": 1}))
+    fresh.close()
+
+
+def test_camera_errors_and_intrinsics():
+    with pytest.raises(PSMLError, match="same point"):
+        camera_from_dict({"width": 10, "height": 10, "eye": [1, 1, 1], "target": [1, 1, 1]})
+    with pytest.raises(PSMLError, match="parallel"):
+        camera_from_dict({"width": 10, "height": 10, "eye": [0, 5, 0], "target": [0, 0, 0]})
+    with pytest.raises(PSMLError, match="yfov"):
+        camera_from_dict({"width": 10, "height": 10, "eye": [0, 0, 5], "target": [0, 0, 0],
+                          "yfov_deg": 0})  # fmt: skip
+    cam = camera_from_dict({"width": 100, "height": 50, "fx": 80, "fy": 80, "cx": 40, "cy": 20,
+                            "eye": [0, 0, 5], "target": [0, 0, 0]})  # fmt: skip
+    ((u, v),), _ = cam.project(np.array([[0.0, 0.0, 0.0]]))
+    assert (u, v) == (40, 20)
+
+
+def test_energy_matches_a_direct_loop():
+    rng = np.random.default_rng(0)
+    prob = rng.uniform(0, 1, (3, 5, 4)).astype(np.float32)
+    lik = from_probabilities(prob, ("background", "a", "b"), eps=1e-3)
+    lm = rng.integers(0, 3, (5, 4)).astype(np.uint8)
+    direct = sum(-np.log(max(prob[lm[y, x], y, x], 1e-3)) for y in range(5) for x in range(4))
+    rep = EnergyFunction(lik).report(lm)
+    assert rep.total == pytest.approx(direct, rel=1e-5)
+    assert sum(rep.per_label.values()) == pytest.approx(direct, rel=1e-5)
+    assert sum(rep.pixels.values()) == 20
+
+
+@pytest.fixture(scope="module")
+def three_blocks():
+    return load_scene(DATASETS / "three_blocks")
+
+
+def test_descent_lowers_energy(three_blocks):
+    obj = objective_for(three_blocks)
+    res = fit(three_blocks, "gd", objective=obj, max_iter=5)
+    es = [h.energy for h in res.history]
+    assert es[-1] < es[0] * 0.9
+    assert res.renders > 0 and res.evaluations >= len(es)
+
+
+def test_fit_command_recovers_three_blocks(tmp_path):
+    out = tmp_path / "fit"
+    assert main(["fit", str(DATASETS / "three_blocks"), "--method", "gd", "--quiet",
+                 "--out", str(out)]) == 0  # fmt: skip
+    for name in (
+        "result.json",
+        "params.properties",
+        "labels.png",
+        "masks/background.png",
+        "masks/south.png",
+        "overlay.png",
+        "energy.csv",
+        "energy.png",
+        "model.glb",
+    ):
+        assert (out / name).is_file(), name
+    doc = json.loads((out / "result.json").read_text())
+    assert max(doc["truth"]["error_pct"].values()) < 2.0
+    assert doc["energy"] < doc["initial_energy"] and doc["truth"]["pixel_accuracy"] > 0.98
+    for key in ("method", "params", "initial_params", "iterations", "evaluations", "renders",
+                "seconds", "history"):  # fmt: skip
+        assert key in doc
+
+
+def test_render_command_writes_masks_and_energy(tmp_path):
+    assert main(["render", str(DATASETS / "three_blocks"), "--set", "building.width=11",
+                 "--out", str(tmp_path)]) == 0  # fmt: skip
+    doc = json.loads((tmp_path / "energy.json").read_text())
+    assert doc["params"]["building.width"] == 11 and doc["energy"] > 0
+    assert {"background", "south", "north", "east"} <= set(doc["per_label"])
+
+
+def _scene_copy(tmp_path):
+    dst = tmp_path / "s"
+    shutil.copytree(DATASETS / "three_blocks", dst)
+    toml = (dst / "scene.toml").read_text()
+    (dst / "scene.toml").write_text(toml.replace('"../../grammars', f'"{GRAMMARS.parent}/grammars'))
+    return dst
+
+
+def test_scene_load_errors(tmp_path):
+    with pytest.raises(PSMLError, match="scene file not found"):
+        load_scene(tmp_path / "nope.toml")
+    d = _scene_copy(tmp_path)
+    toml = (d / "scene.toml").read_text()
+    (d / "scene.toml").write_text(toml.replace("likelihood/east.png", "likelihood/missing.png"))
+    with pytest.raises(PSMLError, match="missing file"):
+        load_scene(d)
+    (d / "scene.toml").write_text(toml.replace('east = "likelihood/east.png"\n', ""))
+    with pytest.raises(PSMLError, match="east are rendered by the grammar but have no likelihood"):
+        load_scene(d)
+    from PIL import Image
+
+    Image.new("L", (10, 10)).save(d / "likelihood" / "east.png")
+    (d / "scene.toml").write_text(toml)
+    with pytest.raises(PSMLError) as info:
+        load_scene(d)
+    assert "east.png" in info.value.file and "10×10" in info.value.message
+    assert main(["render", str(d), "--out", str(tmp_path / "o")]) == 1
+
+
+def test_synth_writes_a_loadable_scene(tmp_path):
+    cam = tmp_path / "cam.toml"
+    cam.write_text('[camera]\nwidth = 96\nheight = 72\nyfov_deg = 50\neye = [20.0, 8.0, 22.0]\n'
+                   'target = [5.0, 2.0, 4.0]\n')  # fmt: skip
+    assert main(["synth", str(GRAMMARS / "house.psml"), "--truth", str(GRAMMARS / "house.properties"),
+                 "--camera", str(cam), "--out", str(tmp_path / "house")]) == 0  # fmt: skip
+    scene = load_scene(tmp_path / "house")
+    assert scene.labels[0] == "background" and set(scene.labels) >= {"wall", "roof"}
+    assert scene.image.shape == (72, 96, 3) and scene.truth_labels.max() < len(scene.labels)

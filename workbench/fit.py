@@ -1,0 +1,142 @@
+"""Fitting a scene and writing what ``render``/``fit`` promise (DESIGN.md), atomically."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .energy import EnergyReport
+from .geometry import export
+from .io import write_image_atomic, write_json_atomic, write_text_atomic
+from .metrics import segmentation_scores
+from .objective import Objective
+from .optimize import Iteration, make_optimizer
+from .overlay import label_image, overlay
+from .psml import write_properties
+from .scene import Scene
+
+
+@dataclass
+class FitResult:
+    method: str
+    theta0: np.ndarray
+    theta: np.ndarray
+    energy: float  # total E at θ
+    initial_energy: float
+    history: list[Iteration] = field(default_factory=list)
+    evaluations: int = 0
+    renders: int = 0
+    seconds: float = 0.0
+    stopped: bool = False
+
+
+def objective_for(scene: Scene, renderer=None) -> Objective:
+    return Objective(scene.grammar, scene.camera, scene.likelihood, scene.parameters, renderer)
+
+
+def fit(scene: Scene, method: str = "robust", *, theta0: np.ndarray | None = None,
+        objective: Objective | None = None, on_iteration: Callable[[Iteration], None] | None = None,
+        should_stop: Callable[[], bool] | None = None, **settings) -> FitResult:  # fmt: skip
+    """Search θg for ``scene`` from θ0 (default: the scene's starting guess)."""
+    obj = objective or objective_for(scene)
+    ps = obj.params
+    theta0 = ps.values if theta0 is None else np.asarray(theta0, float)
+    ev0, r0 = obj.evaluations, obj.renders
+    t0 = time.perf_counter()
+    opt = make_optimizer(method, **settings)
+    history: list[Iteration] = []
+    best: Iteration | None = None
+    stopped = False
+    for step in opt.iterate(obj, theta0):
+        history.append(step)
+        if best is None or step.energy <= best.energy:
+            best = step
+        if on_iteration:
+            on_iteration(step)
+        if should_stop and should_stop():
+            stopped = True
+            break
+    assert best is not None
+    theta = best.theta if method != "gd" else history[-1].theta  # gd reports where it stopped
+    return FitResult(method, theta0, theta, obj.report(theta).total, obj.report(theta0).total,
+                     history, obj.evaluations - ev0, obj.renders - r0,
+                     time.perf_counter() - t0, stopped)  # fmt: skip
+
+
+def truth_summary(scene: Scene, values: dict[str, float], label_map: np.ndarray) -> dict | None:
+    if scene.truth_params is None and scene.truth_labels is None:
+        return None
+    out: dict = {}
+    if scene.truth_params:
+        out["params"] = scene.truth_params
+        out["error_pct"] = {k: abs(values[k] - v) / abs(v) * 100 if v else abs(values[k]) * 100
+                            for k, v in scene.truth_params.items() if k in values}  # fmt: skip
+        out["max_error_pct"] = max(out["error_pct"].values(), default=0.0)
+    if scene.truth_labels is not None:
+        out.update(segmentation_scores(label_map, scene.truth_labels, scene.labels))
+    return out
+
+
+def write_render(
+    scene: Scene, obj: Objective, theta: np.ndarray, out: Path
+) -> tuple[np.ndarray, EnergyReport]:
+    """``labels.png``, ``masks/LABEL.png``, ``overlay.png`` for θ; returns the map and energy."""
+    out = Path(out)
+    lm = obj.label_map(theta)
+    rep = obj.report(theta)
+    write_image_atomic(out / "labels.png", label_image(lm, scene.labels))
+    for k, lab in enumerate(scene.labels):
+        write_image_atomic(out / "masks" / f"{lab}.png", ((lm == k) * 255).astype(np.uint8))
+    write_image_atomic(out / "overlay.png", overlay(scene.image, lm, scene.labels))
+    return lm, rep
+
+
+def write_fit(scene: Scene, obj: Objective, result: FitResult, out: str | Path) -> dict:
+    """Every file ``workbench fit`` writes; returns the ``result.json`` document."""
+    from .plots import energy_plot
+
+    out = Path(out)
+    ps = obj.params
+    values = ps.as_dict(result.theta)
+    lm, rep = write_render(scene, obj, result.theta, out)
+    write_properties(
+        out / "params.properties",
+        ps.with_values(result.theta),
+        header=f"fitted by workbench fit --method {result.method}\nscene: {scene.path}",
+    )
+    names = ps.names
+    rows = ["iteration,energy,evaluations,renders," + ",".join(names)]
+    npix = obj.npix
+    for h in result.history:
+        rows.append(f"{h.index},{h.energy * npix:.6f},{h.evaluations},{h.renders},"
+                    + ",".join(f"{v:.9g}" for v in h.theta))  # fmt: skip
+    write_text_atomic(out / "energy.csv", "\n".join(rows) + "\n")
+    energy_plot(scene, obj, result.history, out / "energy.png")
+    export(obj.model(result.theta), out / "model.glb")
+    doc = {
+        "method": result.method,
+        "scene": str(scene.path),
+        "params": values,
+        "initial_params": ps.as_dict(result.theta0),
+        "energy": result.energy,
+        "initial_energy": result.initial_energy,
+        "per_label": rep.per_label,
+        "iterations": len(result.history) - 1,
+        "evaluations": result.evaluations,
+        "renders": result.renders,
+        "seconds": result.seconds,
+        "stopped": result.stopped,
+        "history": [
+            {"iteration": h.index, "energy": h.energy * npix, "params": ps.as_dict(h.theta)}
+            for h in result.history
+        ],  # fmt: skip
+    }
+    truth = truth_summary(scene, values, lm)
+    if truth is not None:
+        doc["truth"] = truth
+    write_json_atomic(out / "result.json", doc)
+    return doc

@@ -1,0 +1,83 @@
+"""The likelihood box: per-label images P(D(x,y) | L) → a −log p cost volume (paper III-D1)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from skimage.filters import gaussian
+from skimage.transform import resize
+
+from .io import read_image
+from .psml.errors import PSMLError
+
+EPS = 1e-3  # p is clipped below at EPS, so one wrong pixel costs at most −log(EPS) ≈ 6.9
+
+
+@dataclass(frozen=True, eq=False)
+class Likelihood:
+    """Cost volume for a label order (``background`` first).
+
+    Attributes
+    ----------
+    labels : tuple of str
+        Label k ↔ ``cost[k]``.
+    prob : (L, H, W) float32
+        Blurred likelihoods in [EPS, 1].
+    cost : (L, H, W) float32
+        ``−log(prob)``, what the energy sums.
+    """
+
+    labels: tuple[str, ...]
+    prob: np.ndarray
+    cost: np.ndarray
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.cost.shape[1:]
+
+    def argmax(self) -> np.ndarray:
+        """Label map (H, W) uint8 of the most likely label per pixel (the classifier alone)."""
+        return np.argmax(self.prob, axis=0).astype(np.uint8)
+
+    def resized(self, height: int, width: int) -> Likelihood:
+        """The same likelihoods at another resolution (area-averaged p, then −log)."""
+        if (height, width) == self.shape:
+            return self
+        p = resize(self.prob, (len(self.labels), height, width), order=1, anti_aliasing=True,
+                   preserve_range=True).astype(np.float32)  # fmt: skip
+        return from_probabilities(p, self.labels, blur_sigma=0.0)
+
+
+def from_probabilities(prob: np.ndarray, labels, *, blur_sigma: float = 0.0,
+                       eps: float = EPS) -> Likelihood:  # fmt: skip
+    """Build a :class:`Likelihood` from probabilities (L, H, W) in [0, 1]."""
+    prob = np.asarray(prob, dtype=np.float32)
+    labels = tuple(labels)
+    if prob.ndim != 3 or prob.shape[0] != len(labels):
+        raise ValueError(f"prob must have shape ({len(labels)}, H, W), got {prob.shape}")
+    if blur_sigma > 0:
+        prob = np.stack([gaussian(p, sigma=blur_sigma, mode="nearest", preserve_range=True)
+                         for p in prob]).astype(np.float32)  # fmt: skip
+    prob = np.clip(prob, eps, 1.0)
+    return Likelihood(labels, prob, -np.log(prob))
+
+
+def load_likelihoods(paths: Mapping[str, str | os.PathLike], *, width: int, height: int,
+                     blur_sigma: float = 0.0, eps: float = EPS) -> Likelihood:  # fmt: skip
+    """Read one gray-scale image per label (white = likely), check sizes, blur, clip, −log."""
+    layers = []
+    for label, path in paths.items():
+        img = read_image(path)
+        if img.ndim == 3:
+            img = img[..., :3].mean(axis=2) if img.shape[2] >= 3 else img[..., 0]
+        if img.shape != (height, width):
+            raise PSMLError(
+                f"likelihood image for {label!r} is {img.shape[1]}×{img.shape[0]}, "
+                f"the camera is {width}×{height}", file=str(Path(path)),
+                hint="likelihood images must match the camera's width and height")  # fmt: skip
+        layers.append(img.astype(np.float32) / (65535.0 if img.dtype == np.uint16 else 255.0))
+    return from_probabilities(np.stack(layers), tuple(paths), blur_sigma=blur_sigma, eps=eps)

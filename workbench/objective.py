@@ -1,0 +1,82 @@
+"""θ → E: grammar, renderer and energy chained for the optimizer, with counters and a cache.
+
+This is the only place the boxes meet; each stays unaware of the others.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+
+from .camera import Camera
+from .energy import EnergyFunction, EnergyReport
+from .likelihood import Likelihood
+from .model import Model
+from .psml import Grammar, ParameterSet
+from .render import LabelRenderer, default_renderer
+
+
+class Objective:
+    """E(θ) for a vector θ in ``params`` order. Thread-safe; counts evaluations and renders.
+
+    ``energy`` returns the mean cost per pixel (E / pixels) so that step sizes and tolerances
+    do not depend on the image size; :meth:`report` gives the paper's total E.
+    """
+
+    def __init__(self, grammar: Grammar, camera: Camera, likelihood: Likelihood,
+                 params: ParameterSet | None = None, renderer: LabelRenderer | None = None,
+                 _counts: list[int] | None = None) -> None:  # fmt: skip
+        if likelihood.shape != (camera.height, camera.width):
+            raise ValueError(f"likelihood {likelihood.shape} does not match camera "
+                             f"{camera.height}×{camera.width}")  # fmt: skip
+        self.grammar, self.camera, self.likelihood = grammar, camera, likelihood
+        self.params = params or grammar.parameters
+        self.renderer = renderer or default_renderer()
+        self.energy_fn = EnergyFunction(likelihood)
+        self.label_ids = {lab: k for k, lab in enumerate(likelihood.labels)}
+        self._counts = _counts if _counts is not None else [0, 0]  # evaluations, renders (shared)
+        self._lock = threading.Lock()
+        self._last: tuple[bytes, np.ndarray] | None = None
+        self.npix = camera.width * camera.height
+
+    @property
+    def evaluations(self) -> int:
+        """Energy evaluations so far, at every resolution of this problem."""
+        return self._counts[0]
+
+    @property
+    def renders(self) -> int:
+        """GL label passes so far (an unchanged model is not rendered again)."""
+        return self._counts[1]
+
+    def values(self, theta: np.ndarray) -> dict[str, float]:
+        return self.params.as_dict(theta)
+
+    def model(self, theta: np.ndarray) -> Model:
+        return self.grammar.derive(self.values(theta))
+
+    def label_map(self, theta: np.ndarray, model: Model | None = None) -> np.ndarray:
+        model = model or self.model(theta)
+        key = model.fingerprint
+        with self._lock:
+            if self._last is not None and self._last[0] == key:
+                return self._last[1]
+            lm = self.renderer.render(model, self.camera, self.label_ids)
+            self._counts[1] += 1
+            self._last = (key, lm)
+        return lm
+
+    def energy(self, theta: np.ndarray) -> float:
+        """Mean −log p per pixel at θ."""
+        self._counts[0] += 1
+        return self.energy_fn.total(self.label_map(theta)) / self.npix
+
+    def report(self, theta: np.ndarray) -> EnergyReport:
+        return self.energy_fn.report(self.label_map(theta))
+
+    def scaled(self, factor: float) -> Objective:
+        """The same problem at ``factor`` × resolution (shares the renderer)."""
+        cam = self.camera.scaled(factor)
+        return Objective(self.grammar, cam, self.likelihood.resized(cam.height, cam.width),
+                         self.params, self.renderer, self._counts)  # fmt: skip

@@ -1,0 +1,52 @@
+"""The optimizer box: search θg to lower E. Every searcher yields one :class:`Iteration` at a
+time, so a caller can step it, run it in a worker, draw it live, or stop it between iterations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from ..objective import Objective
+
+
+@dataclass(frozen=True)
+class Iteration:
+    """State after one iteration: θ (parameter vector), E (mean cost per pixel), counters."""
+
+    index: int
+    theta: np.ndarray
+    energy: float
+    evaluations: int
+    renders: int
+
+
+class Optimizer(Protocol):
+    name: str
+
+    def iterate(self, objective: Objective, theta0: np.ndarray) -> Iterator[Iteration]:
+        """Yield iterations until converged; the first is θ0 itself (index 0)."""
+        ...
+
+
+def make_optimizer(method: str, **settings) -> Optimizer:
+    """An optimizer by name: ``gd`` (the paper's gradient descent), ``cmaes`` (global CMA-ES,
+    coarse to fine, then a local pattern search) or ``robust`` (the default: ``cmaes`` with
+    restarts)."""
+    from .cmaes import CoarseToFineCMA
+    from .gd import GradientDescent
+
+    methods = {"gd": GradientDescent, "cmaes": CoarseToFineCMA,
+               "robust": lambda **kw: CoarseToFineCMA(**{"restarts": 1, **kw})}  # fmt: skip
+    if method not in methods:
+        raise ValueError(f"unknown method {method!r}: choose from {', '.join(methods)}")
+    opt = methods[method](**settings)
+    opt.name = method
+    return opt
+
+
+METHODS = ("robust", "cmaes", "gd")
+__all__ = ["METHODS", "Iteration", "Optimizer", "make_optimizer"]

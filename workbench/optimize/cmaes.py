@@ -1,0 +1,128 @@
+"""A global-then-local searcher for the paper's fragile descent.
+
+1. CMA-ES (the ``cma`` package) over the unit box at a quarter of the resolution, where each
+   energy costs a fraction of a full render and the pixel-quantised landscape is smoother;
+2. CMA-ES again at half resolution from the best point with a smaller step;
+3. a compass (pattern) search at full resolution: derivative-free, so the discrete jumps of
+   repeat counts cannot send it astray, and it only ever accepts lower energies.
+``restarts`` repeats stage 1 from fresh random starts and keeps the best.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..objective import Objective
+from . import Iteration
+
+
+@dataclass
+class CoarseToFineCMA:
+    coarse_scale: float = 0.25
+    coarse_evals: int = 800
+    mid_scale: float = 0.5
+    mid_evals: int = 400
+    sigma0: float = 0.3
+    restarts: int = 0
+    pattern_step: float = 0.02  # first compass step, fraction of each range
+    pattern_min: float = 5e-4
+    max_iter: int = 10_000
+    seed: int = 0
+    name: str = "cmaes"
+
+    def _cma(self, f, u0, sigma, evals, seed, free) -> Iterator[tuple[np.ndarray, float]]:
+        import cma
+
+        n = len(free)
+        x0 = np.clip(u0[free], 0.0, 1.0)
+        opts = {"bounds": [0.0, 1.0], "maxfevals": evals, "seed": seed + 1, "verbose": -9,
+                "tolx": 1e-4, "tolfun": 1e-7, "CMA_stds": None}  # fmt: skip
+        if n == 1:  # cma needs ≥ 2 dimensions: add a dummy coordinate
+            x0 = np.array([x0[0], 0.5])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            es = cma.CMAEvolutionStrategy(x0, sigma, opts)
+            while not es.stop():
+                xs = es.ask()
+                full = [self._embed(u0, free, x[:n]) for x in xs]
+                es.tell(xs, [f(u) for u in full])
+                best = es.result.xbest
+                if best is not None:
+                    yield self._embed(u0, free, np.asarray(best)[:n]), float(es.result.fbest)
+
+    @staticmethod
+    def _embed(u0, free, x) -> np.ndarray:
+        u = u0.copy()
+        u[free] = np.clip(x, 0.0, 1.0)
+        return u
+
+    def iterate(self, objective: Objective, theta0: np.ndarray) -> Iterator[Iteration]:
+        ps = objective.params
+        free = np.flatnonzero(ps.free)
+        rng = np.random.default_rng(self.seed)
+        it = 0
+
+        def emit(u):
+            nonlocal it
+            e = objective.energy(ps.from_unit(u))
+            it += 1
+            return Iteration(it, ps.from_unit(u), e, objective.evaluations, objective.renders), e
+
+        u_best = np.clip(ps.to_unit(np.asarray(theta0, float)), 0, 1)
+        e_best = objective.energy(ps.from_unit(u_best))
+        yield Iteration(0, ps.from_unit(u_best), e_best, objective.evaluations, objective.renders)
+        if len(free) == 0:
+            return
+        stages = [(self.coarse_scale, self.coarse_evals, self.sigma0)]
+        coarse = objective.scaled(self.coarse_scale)
+        mid = objective.scaled(self.mid_scale)
+        for restart in range(self.restarts + 1):
+            start = u_best if restart == 0 else self._embed(u_best, free, rng.random(len(free)))
+            scale, evals, sigma = stages[0]
+            u_stage = start
+            for k, (u, _) in enumerate(self._cma(lambda v: coarse.energy(ps.from_unit(v)), start,
+                                                 sigma, evals, self.seed + restart, free)):  # fmt: skip
+                u_stage = u
+                if k % 10 == 0:
+                    rec, e = emit(u)
+                    if e < e_best:
+                        u_best, e_best = u, e
+                    yield rec
+            rec, e = emit(u_stage)
+            if e < e_best:
+                u_best, e_best = u_stage, e
+            yield rec
+        u_mid = u_best
+        for u_mid, _ in self._cma(lambda v: mid.energy(ps.from_unit(v)), u_best, 0.05,
+                                  self.mid_evals, self.seed + 99, free):  # fmt: skip
+            pass
+        rec, e = emit(u_mid)
+        if e < e_best:
+            u_best, e_best = u_mid, e
+        yield rec
+        yield from self._pattern(objective, u_best, e_best, free, emit)
+
+    def _pattern(self, objective, u, e, free, emit) -> Iterator[Iteration]:
+        """Compass search: try ±step on each free coordinate, halve the step when none helps."""
+        ps = objective.params
+        step = self.pattern_step
+        while step >= self.pattern_min:
+            improved = False
+            for i in free:
+                for sign in (1.0, -1.0):
+                    v = u.copy()
+                    v[i] = np.clip(v[i] + sign * step, 0.0, 1.0)
+                    if v[i] == u[i]:
+                        continue
+                    ev = objective.energy(ps.from_unit(v))
+                    if ev < e - 1e-12:
+                        u, e, improved = v, ev, True
+                        break
+            if not improved:
+                step /= 2
+            rec, _ = emit(u)
+            yield rec

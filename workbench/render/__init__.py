@@ -1,0 +1,35 @@
+"""The rendering box: (Model, Camera) → label map, one pass for all labels with occlusion.
+
+Any object with :class:`LabelRenderer`'s ``render`` signature can replace the pyrender backend
+(an EGL context on a GPU, a CPU rasteriser, …).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from ..camera import Camera
+from ..model import Model
+
+
+class LabelRenderer(Protocol):
+    def render(self, model: Model, camera: Camera, label_ids: dict[str, int]) -> np.ndarray:
+        """Label map (H, W) uint8: ``label_ids[label]`` where a visible terminal is nearest,
+        0 (background) where none is. Void terminals are never drawn."""
+        ...
+
+
+def masks(label_map: np.ndarray, labels: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Per-label boolean masks (H, W) from a label map (index k ↔ ``labels[k]``)."""
+    return {lab: label_map == k for k, lab in enumerate(labels)}
+
+
+def default_renderer() -> LabelRenderer:
+    from .pyrender_backend import PyrenderLabelRenderer
+
+    return PyrenderLabelRenderer()
+
+
+__all__ = ["LabelRenderer", "default_renderer", "masks"]

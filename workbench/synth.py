@@ -1,0 +1,150 @@
+"""Synthetic scenes (paper IV): a shaded rendering of a truth model and simulated user labelling.
+
+The painted likelihoods are deliberately inaccurate, as the paper's were: each label's region is
+shifted, eroded or dilated, and splashed with blobs of wrong paint. They are written unblurred;
+the scene's ``blur_sigma`` blurs them when the scene loads.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from .camera import Camera
+from .io import write_image_atomic, write_text_atomic
+from .model import BACKGROUND, Model
+from .overlay import label_image
+from .palette import label_colors
+from .psml import Grammar, ParameterSet, format_properties
+from .render.pyrender_backend import _GL_LOCK, _import_pyrender
+
+
+@dataclass(frozen=True)
+class Noise:
+    """Simulated painting errors (pixels are at the camera's resolution)."""
+
+    shift: float = 3.0  # max |dx|, |dy| of each label's painted region
+    morph: int = 3  # max erosion/dilation radius
+    blobs: int = 4  # wrong-paint blobs per label
+    blob_radius: float = 10.0
+
+
+def shaded_image(model: Model, camera: Camera, rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) uint8 rendering: label colours, a sun and a fill light, texture noise."""
+    pyrender = _import_pyrender()
+    import trimesh
+
+    from .geometry import terminal_mesh
+
+    colors = label_colors(model.labels)
+    scene = pyrender.Scene(bg_color=[0.62, 0.74, 0.86, 1.0], ambient_light=[0.25, 0.25, 0.25])
+    for t in model.visible:
+        if t.is_empty:
+            continue
+        mesh = terminal_mesh(t)
+        c = np.clip(np.asarray(t.color or colors[t.label]) * 0.8 + 0.1, 0, 1)
+        mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[*c, 1.0], metallicFactor=0.0,
+                                                 roughnessFactor=0.9)  # fmt: skip
+        scene.add(pyrender.Mesh.from_trimesh(mesh, material=mat, smooth=False))
+    cam = pyrender.IntrinsicsCamera(camera.fx, camera.fy, camera.cx, camera.cy,
+                                    znear=camera.znear, zfar=camera.zfar)  # fmt: skip
+    scene.add(cam, pose=camera.pose)
+    sun = trimesh.transformations.rotation_matrix(np.radians(-50), [1, 0.3, 0])
+    scene.add(pyrender.DirectionalLight(intensity=3.5), pose=sun)
+    scene.add(pyrender.DirectionalLight(intensity=1.2), pose=camera.pose)
+    with _GL_LOCK:
+        r = pyrender.OffscreenRenderer(camera.width, camera.height)
+        try:
+            color, _ = r.render(scene)
+        finally:
+            r.delete()
+    img = color.astype(np.float32)
+    grain = ndimage.gaussian_filter(rng.normal(0, 1, img.shape[:2]), 1.2)[..., None] * 18
+    img = img + grain + rng.normal(0, 4, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def paint(truth: np.ndarray, n_labels: int, noise: Noise, rng: np.random.Generator) -> np.ndarray:
+    """Simulated user painting: (L, H, W) uint8 images, 255 where the user painted label k."""
+    H, W = truth.shape
+    yy, xx = np.mgrid[0:H, 0:W]
+    out = np.zeros((n_labels, H, W), np.uint8)
+    for k in range(n_labels):
+        m = truth == k
+        dx, dy = rng.uniform(-noise.shift, noise.shift, 2)
+        m = ndimage.shift(m.astype(np.uint8), (dy, dx), order=0, mode="nearest").astype(bool)
+        r = int(rng.integers(-noise.morph, noise.morph + 1))
+        if r:
+            st = ndimage.generate_binary_structure(2, 1)
+            op = ndimage.binary_dilation if r > 0 else ndimage.binary_erosion
+            m = op(m, st, iterations=abs(r))
+        for _ in range(noise.blobs):
+            cy, cx = rng.uniform(0, H), rng.uniform(0, W)
+            rad = rng.uniform(0.4, 1.0) * noise.blob_radius
+            blob = (yy - cy) ** 2 + (xx - cx) ** 2 < rad**2
+            m = (m | blob) if rng.random() < 0.5 else (m & ~blob)
+        out[k] = m * 255
+    return out
+
+
+def camera_toml(camera_table: dict) -> str:
+    lines = ["[camera]"]
+    for k, v in camera_table.items():
+        lines.append(f"{k} = {list(map(float, v)) if isinstance(v, (list, tuple)) else v}")
+    return "\n".join(lines) + "\n"
+
+
+def synthesize(grammar_path: str | os.PathLike, truth: dict[str, float], camera_table: dict,
+               out: str | os.PathLike, *, init: dict[str, float] | None = None,
+               blur_sigma: float = 3.0, noise: Noise = Noise(), seed: int = 0,
+               grammar_properties=None) -> Path:  # fmt: skip
+    """Write a scene folder (scene.toml, input.png, likelihood/, truth.*, init.properties)."""
+    from .camera import camera_from_dict
+    from .render.pyrender_backend import PyrenderLabelRenderer
+
+    out = Path(out)
+    rng = np.random.default_rng(seed)
+    g = Grammar.from_file(grammar_path, grammar_properties)
+    ps: ParameterSet = g.parameters
+    camera = camera_from_dict(camera_table, str(out / "scene.toml"))
+    model = g.derive(truth)
+    labels = (BACKGROUND, *model.labels)
+    ids = {lab: k for k, lab in enumerate(labels)}
+    renderer = PyrenderLabelRenderer()
+    truth_map = renderer.render(model, camera, ids)
+    renderer.close()
+    write_image_atomic(out / "input.png", shaded_image(model, camera, rng))
+    write_image_atomic(out / "truth_labels.png", label_image(truth_map, labels))
+    for k, img in enumerate(paint(truth_map, len(labels), noise, rng)):
+        write_image_atomic(out / "likelihood" / f"{labels[k]}.png", img)
+    write_text_atomic(out / "truth.properties",
+                      format_properties(ps.with_values(truth), "truth θg"))  # fmt: skip
+    if init is None:
+        u = ps.to_unit(ps.with_values(truth).values)
+        init_v = ps.from_unit(np.clip(u + rng.uniform(-0.2, 0.2, len(u)), 0.02, 0.98))
+        init = ps.as_dict(np.where(ps.free, init_v, ps.values))
+    write_text_atomic(out / "init.properties", format_properties(ps.with_values(init), "θ0"))
+    rel = os.path.relpath(Path(grammar_path).resolve(), out.resolve())
+    lik = "\n".join(f'{lab} = "likelihood/{lab}.png"' for lab in labels)
+    write_text_atomic(
+        out / "scene.toml",
+        f'''# synthetic scene made by `workbench synth` (seed {seed})
+grammar = "{rel}"
+properties = "init.properties"
+image = "input.png"
+blur_sigma = {blur_sigma}
+
+{camera_toml(camera_table)}
+[likelihoods]
+{lik}
+
+[truth]
+properties = "truth.properties"
+labels = "truth_labels.png"
+''',
+    )
+    return out / "scene.toml"
