@@ -25,7 +25,7 @@ def cmd_render(args) -> int:
 
     scene, theta = _scene_and_theta(args)
     obj = objective_for(scene)
-    lm, rep = write_render(scene, obj, theta, Path(args.out))
+    _, rep = write_render(scene, obj, theta, Path(args.out))
     doc = {**rep.as_dict(), "params": scene.parameters.as_dict(theta)}
     write_json_atomic(Path(args.out) / "energy.json", doc)
     print(f"Energy {rep.total:.1f} (" + ", ".join(f"{k} {v:.1f}" for k, v in rep.per_label.items())

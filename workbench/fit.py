@@ -133,7 +133,7 @@ def write_fit(scene: Scene, obj: Objective, result: FitResult, out: str | Path) 
         "history": [
             {"iteration": h.index, "energy": h.energy * npix, "params": ps.as_dict(h.theta)}
             for h in result.history
-        ],  # fmt: skip
+        ],
     }
     truth = truth_summary(scene, values, lm)
     if truth is not None:

@@ -82,7 +82,7 @@ class CoarseToFineCMA:
         mid = objective.scaled(self.mid_scale)
         for restart in range(self.restarts + 1):
             start = u_best if restart == 0 else self._embed(u_best, free, rng.random(len(free)))
-            scale, evals, sigma = stages[0]
+            _, evals, sigma = stages[0]
             u_stage = start
             for k, (u, _) in enumerate(self._cma(lambda v: coarse.energy(ps.from_unit(v)), start,
                                                  sigma, evals, self.seed + restart, free)):  # fmt: skip
@@ -97,9 +97,9 @@ class CoarseToFineCMA:
                 u_best, e_best = u_stage, e
             yield rec
         u_mid = u_best
-        for u_mid, _ in self._cma(lambda v: mid.energy(ps.from_unit(v)), u_best, 0.05,
-                                  self.mid_evals, self.seed + 99, free):  # fmt: skip
-            pass
+        for u, _ in self._cma(lambda v: mid.energy(ps.from_unit(v)), u_best, 0.05,
+                              self.mid_evals, self.seed + 99, free):  # fmt: skip
+            u_mid = u
         rec, e = emit(u_mid)
         if e < e_best:
             u_best, e_best = u_mid, e
