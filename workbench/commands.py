@@ -156,3 +156,21 @@ def register(sub) -> None:
 
 _EXTRA.append(register)
 __all__ = ["DEFAULT_SCENE", "register"]
+
+
+def cmd_serve(args) -> int:
+    from .viewer import serve
+
+    serve(args.scene or DEFAULT_SCENE, host=args.host, port=args.port)
+    return 0
+
+
+def register_serve(sub) -> None:
+    c = sub.add_parser("serve", help="the browser workbench (default scene: datasets/three_blocks)")
+    c.add_argument("scene", nargs="?")
+    c.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
+    c.add_argument("--port", type=int, default=8080)
+    c.set_defaults(func=cmd_serve)
+
+
+_EXTRA.append(register_serve)

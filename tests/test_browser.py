@@ -1,0 +1,130 @@
+"""The browser workbench on a real viser server, driven by a real headless Chromium."""
+
+import re
+import shutil
+import socket
+import time
+
+import pytest
+from conftest import DATASETS
+
+pytestmark = pytest.mark.browser
+playwright = pytest.importorskip("playwright.sync_api")
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+        "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
+ENERGY = re.compile(r"Energy ([\d.]+)")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def workbench():
+    from workbench.viewer import serve
+
+    wb = serve(DATASETS / "three_blocks", port=_free_port(), block=False)
+    yield wb
+    wb.close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with playwright.sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+def open_page(browser, wb):
+    page = browser.new_page(viewport={"width": 1400, "height": 900})
+    page.goto(f"http://127.0.0.1:{wb.server.get_port()}")
+    page.get_by_text(ENERGY).first.wait_for(timeout=60_000)
+    return page
+
+
+def energy_of(page) -> float:
+    return float(ENERGY.search(page.get_by_text(ENERGY).first.inner_text()).group(1))
+
+
+def wait_change(fn, old, timeout=20.0):
+    end = time.time() + timeout
+    while time.time() < end:
+        new = fn()
+        if new != old:
+            return new
+        time.sleep(0.2)
+    return fn()
+
+
+def test_page_has_a_slider_per_parameter_and_energy(browser, workbench):
+    page = open_page(browser, workbench)
+    assert page.locator("[role=slider]").count() == len(workbench.objective.params)
+    assert energy_of(page) == pytest.approx(workbench.last_energy, rel=1e-3)
+    assert workbench.server.get_host() == "127.0.0.1"
+    page.close()
+
+
+def test_moving_a_slider_changes_energy_and_overlay(browser, workbench):
+    page = open_page(browser, workbench)
+    before = energy_of(page)
+    img = page.locator("img:not([src^='data:image/svg'])").first  # the overlay panel
+    src_before = img.get_attribute("src")
+    slider = page.locator("[role=slider]").first
+    slider.focus()
+    slider.press("End")
+    after = wait_change(lambda: energy_of(page), before)
+    assert after != before
+    assert wait_change(lambda: img.get_attribute("src"), src_before) != src_before
+    assert workbench.theta[0] == pytest.approx(workbench.objective.params.upper[0])
+    slider.press("Home")
+    wait_change(lambda: energy_of(page), after)
+    page.close()
+
+
+def test_two_tabs_see_the_same_slider_values(browser, workbench):
+    a, b = open_page(browser, workbench), open_page(browser, workbench)
+    slider = a.locator("[role=slider]").nth(1)
+    slider.focus()
+    slider.press("End")
+    target = a.locator("[role=slider]").nth(1).get_attribute("aria-valuenow")
+    got = wait_change(lambda: b.locator("[role=slider]").nth(1).get_attribute("aria-valuenow"), None)
+    end = time.time() + 10
+    while got != target and time.time() < end:
+        time.sleep(0.2)
+        got = b.locator("[role=slider]").nth(1).get_attribute("aria-valuenow")
+    assert got == target
+    a.close()
+    b.close()
+
+
+def test_step_lowers_the_energy(browser, workbench):
+    workbench.reset()
+    page = open_page(browser, workbench)
+    time.sleep(1.0)
+    before = energy_of(page)
+    page.get_by_role("tab", name="Fit").click()
+    page.get_by_role("button", name="Step").click()
+    after = wait_change(lambda: energy_of(page), before, timeout=30)
+    assert after < before
+    page.close()
+
+
+def test_broken_grammar_shows_error_and_keeps_model(browser, workbench):
+    page = open_page(browser, workbench)
+    n_terminals = len(workbench.model.terminals)
+    page.get_by_role("tab", name="Grammar").click()
+    box = page.locator("textarea").first
+    box.fill("grammar Broken {\n  method main() { rules { Axiom::i(\"box\" {a}; } }\n}\n")
+    box.blur()
+    time.sleep(0.5)
+    page.get_by_role("button", name="Apply").click()
+    err = page.get_by_text(re.compile(r"building_mass\.psml:2:\d+:")).first
+    err.wait_for(timeout=20_000)
+    assert "last good model is kept" in page.content()
+    assert len(workbench.model.terminals) == n_terminals
+    page.close()
