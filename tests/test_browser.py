@@ -119,7 +119,7 @@ def test_broken_grammar_shows_error_and_keeps_model(browser, workbench):
     n_terminals = len(workbench.model.terminals)
     page.get_by_role("tab", name="Grammar").click()
     box = page.locator("textarea").first
-    box.fill("grammar Broken {\n  method main() { rules { Axiom::i(\"box\" {a}; } }\n}\n")
+    box.fill('grammar Broken {\n  method main() { rules { Axiom::i("box" {a}; } }\n}\n')
     box.blur()
     time.sleep(0.5)
     page.get_by_role("button", name="Apply").click()

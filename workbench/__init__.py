@@ -6,6 +6,11 @@ The Python API mirrors the command line::
     model = load_grammar("grammars/building_mass.psml").derive({"building.width": 12})
 """
 
+import os
+
+# pyrender picks its GL platform at import: OSMesa renders without a display (DESIGN.md).
+os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
+
 from .model import Model, Terminal
 from .psml import Grammar, Limits, ParameterSet, PSMLError, load_grammar
 

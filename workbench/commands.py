@@ -174,3 +174,26 @@ def register_serve(sub) -> None:
 
 
 _EXTRA.append(register_serve)
+
+
+def cmd_bench(args) -> int:
+    from . import bench
+    from .io import write_json_atomic
+
+    scenes = [Path(s) for s in args.scenes] or sorted(DEFAULT_SCENE.parents[1].glob("*/scene.toml"))
+    doc = bench.run([s / "scene.toml" if s.is_dir() else s for s in scenes], n=args.repeat)
+    print(bench.table(doc))
+    if args.json:
+        write_json_atomic(args.json, doc)
+    return 0
+
+
+def register_bench(sub) -> None:
+    c = sub.add_parser("bench", help="speed of derive / render / energy per scene (a table)")
+    c.add_argument("scenes", nargs="*", help="scene files or folders (default: datasets/*)")
+    c.add_argument("--repeat", type=int, default=30)
+    c.add_argument("--json", metavar="F")
+    c.set_defaults(func=cmd_bench)
+
+
+_EXTRA.append(register_bench)

@@ -20,7 +20,7 @@ from ..optimize import METHODS, make_optimizer
 from ..overlay import colorize, heat, mask_overlay, overlay
 from ..palette import label_colors
 from ..psml import Grammar, PSMLError, write_properties
-from ..scene import Scene, load_scene
+from ..scene import load_scene
 from .panels import build_panels
 
 DATASETS = Path(__file__).resolve().parents[2] / "datasets"
@@ -265,7 +265,9 @@ class Workbench:
     def save(self) -> Path:
         path = self.out_dir / "params.properties"
         ps = self.objective.params
-        write_properties(path, ps.with_values(self.theta), header=f"saved from the workbench: {self.scene.path}")
+        write_properties(
+            path, ps.with_values(self.theta), header=f"saved from the workbench: {self.scene.path}"
+        )
         return path
 
     def export(self) -> Path:

@@ -151,7 +151,9 @@ class Panels:
         rules = Counter((sym, line) for _, sym, line in d.trace)
         labels = Counter(t.label for t in d.model.visible)
         lines = ["**Derivation**", "", "| rule (line) | applied |", "|---|---|"]
-        lines += [f"| `{sym}` ({line}) | {n} |" for (sym, line), n in sorted(rules.items(), key=lambda x: x[0][1])]
+        lines += [
+            f"| `{sym}` ({line}) | {n} |" for (sym, line), n in sorted(rules.items(), key=lambda x: x[0][1])
+        ]
         lines += ["", "| label | terminals |", "|---|---|"]
         lines += [f"| {lab} | {n} |" for lab, n in labels.items()]
         self._tree.content = "\n".join(lines)
@@ -207,8 +209,10 @@ class Panels:
         s = self.app.scene
         label = Path(f.name).stem.lower()
         if label not in s.labels:
-            self._scene_msg.content = (f"**Error**: `{f.name}`: no label {label!r} in this scene "
-                                       f"(labels: {', '.join(s.labels)}); name the file LABEL.png")
+            self._scene_msg.content = (
+                f"**Error**: `{f.name}`: no label {label!r} in this scene "
+                f"(labels: {', '.join(s.labels)}); name the file LABEL.png"
+            )
             return
         img, err = read_upload(f.name, f.content, (s.camera.height, s.camera.width), "L")
         if err:

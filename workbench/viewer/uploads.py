@@ -8,7 +8,9 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 
 
-def read_upload(name: str, content: bytes, shape: tuple[int, int], mode: str) -> tuple[np.ndarray | None, str | None]:
+def read_upload(
+    name: str, content: bytes, shape: tuple[int, int], mode: str
+) -> tuple[np.ndarray | None, str | None]:
     """Decode an uploaded image; returns (array, None) or (None, message)."""
     try:
         with Image.open(io.BytesIO(content)) as im:
