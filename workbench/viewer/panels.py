@@ -22,6 +22,15 @@ class Panels:
         gui.reset()
         gui.configure_theme(control_width="large")
         self._energy = gui.add_markdown("**Energy** …")
+        from ..palette import label_colors
+
+        swatches = "".join(
+            f'<span style="display:inline-block;margin-right:10px"><span style="display:inline-block;'
+            f"width:11px;height:11px;background:rgb({int(r * 255)},{int(g * 255)},{int(b_ * 255)});"
+            f'border:1px solid #888;margin-right:4px"></span>{lab}</span>'
+            for lab, (r, g, b_) in label_colors(app.scene.labels).items()
+        )
+        gui.add_html(f'<div style="font-size:0.85em;padding:2px 0">{swatches}</div>')
         self._image = gui.add_image(app.scene.image, label="overlay", format="jpeg")
         self._view = gui.add_dropdown("view", ("labels", "label map", "cost",
                                                *(f"mask: {lab}" for lab in app.scene.labels)))  # fmt: skip
