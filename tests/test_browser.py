@@ -6,7 +6,7 @@ import socket
 import time
 
 import pytest
-from conftest import DATASETS
+from conftest import DATASETS, scribbles_from
 
 pytestmark = pytest.mark.browser
 playwright = pytest.importorskip("playwright.sync_api")
@@ -127,4 +127,24 @@ def test_broken_grammar_shows_error_and_keeps_model(browser, workbench):
     err.wait_for(timeout=20_000)
     assert "last good model is kept" in page.content()
     assert len(workbench.model.terminals) == n_terminals
+    page.close()
+
+
+def test_uploaded_scribbles_retrain_the_likelihoods(browser, workbench, tmp_path):
+    from PIL import Image
+
+    scene = workbench.scene
+    path = tmp_path / "scribbles.png"
+    Image.fromarray(scribbles_from(scene.truth_labels, scene.labels), "RGBA").save(path)
+    old = scene.likelihood
+    page = open_page(browser, workbench)
+    page.get_by_role("tab", name="Scene").click()
+    with page.expect_file_chooser() as chooser:
+        page.get_by_role("button", name=re.compile("Upload scribbles")).click()
+    chooser.value.set_files(str(path))
+    page.get_by_text(re.compile(r"Likelihoods from forest")).first.wait_for(timeout=90_000)
+    new = workbench.scene.likelihood
+    assert new is not old and new.labels == old.labels
+    # the forest's likelihoods agree with the truth on most pixels
+    assert (new.prob.argmax(0) == scene.truth_labels).mean() > 0.9
     page.close()

@@ -13,16 +13,17 @@ from workbench.cli import main
 from workbench.energy import EnergyFunction
 from workbench.fit import fit, objective_for
 from workbench.likelihood import from_probabilities
-from workbench.psml import PSMLError
-from workbench.render.pyrender_backend import PyrenderLabelRenderer
+from workbench.psml import Grammar, PSMLError
+from workbench.render import default_renderer
 from workbench.scene import load_scene
 
 CAM = Camera.look_at([6.0, 5.0, 9.0], [1.0, 0.5, 1.0], width=160, height=120, yfov_deg=50)
 
 
-@pytest.fixture(scope="module")
-def renderer():
-    r = PyrenderLabelRenderer()
+@pytest.fixture(scope="module", params=["gl", "pyrender"])
+def renderer(request):
+    r = default_renderer(request.param)
+    r.backend = request.param
     yield r
     r.close()
 
@@ -59,9 +60,28 @@ def test_vertex_update_in_place_gives_same_map_as_fresh_renderer(renderer):
     uploads = renderer.uploads
     in_place = renderer.render(b, CAM, {"a": 1})
     assert renderer.uploads == uploads  # same triangle count: vertex data re-sent only
-    fresh = PyrenderLabelRenderer()
+    fresh = default_renderer(renderer.backend)
     np.testing.assert_array_equal(in_place, fresh.render(b, CAM, {"a": 1}))
     fresh.close()
+
+
+@pytest.mark.parametrize("grammar", ["facade", "silo"])
+def test_gl_backend_matches_pyrender_scene_render(grammar):
+    # the fast backend must give pyrender's label map (up to z-fighting of coplanar faces)
+    model = Grammar.from_file(GRAMMARS / f"{grammar}.psml").derive()
+    lo, hi = model.bounds()
+    cam = Camera.look_at(hi + (hi - lo) * [0.6, 0.3, 1.2], (lo + hi) / 2, width=320, height=240)
+    ids = {lab: k + 1 for k, lab in enumerate(model.labels)}
+    gl, pr = default_renderer("gl"), default_renderer("pyrender")
+    for c in (cam, cam.scaled(0.5), cam):  # a viewport change and back
+        a, b = gl.render(model, c, ids), pr.render(model, c, ids)
+        assert len(np.unique(a)) == len(model.labels) + 1
+        assert (a != b).mean() < 1e-3
+    empty = gl.render(derive('Axiom::i("box", {1, 1, 1}){a}; a::void(){j3d.terminal};'), cam, {"a": 1})
+    assert not empty.any()
+    gl.close(), pr.close()
+    with pytest.raises(ValueError, match="unknown renderer"):
+        default_renderer("vulkan")
 
 
 def test_camera_errors_and_intrinsics():

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import platform
 import time
 
 import numpy as np
 
+from .camera import Camera
 from .fit import objective_for
+from .objective import Objective
 from .scene import load_scene
 
 
@@ -51,46 +52,96 @@ def paper_way_energy(scene, theta, renderer_factory) -> float:
     return total
 
 
+def _box_costs(obj: Objective, theta: np.ndarray, n: int) -> dict:
+    """ms per derive / triangles / render / energy / whole evaluation around θ (jittered, so
+    every call derives and renders anew)."""
+    ps, g = obj.params, obj.grammar
+    jitter = lambda i: theta * (1 + 0.002 * np.sin(i))  # noqa: E731  (unclipped: scaling leaves the bounds)
+    derive_ms = _per_call(lambda i: g.derive(ps.as_dict(jitter(i))), n)
+    model = obj.model(theta)
+    tris_ms = _per_call(lambda i: model.triangles(obj.label_ids), n)
+    tris, ids = model.triangles(obj.label_ids)
+    render_ms = _per_call(lambda i: obj.renderer.render_triangles(tris, ids, obj.camera), n)
+    lm = obj.label_map(theta)
+    energy_ms = _per_call(lambda i: obj.energy_fn.total(lm), n)
+    eval_ms = _per_call(lambda i: obj.energy(jitter(i)), n)
+    return {"terminals": len(model.visible), "triangles": len(tris), "ms_per_derive": derive_ms,
+            "ms_per_triangles": tris_ms, "ms_per_render": render_ms, "ms_per_energy": energy_ms,
+            "ms_per_eval": eval_ms, "evals_per_s": 1e3 / eval_ms}  # fmt: skip
+
+
 def speed(scene_path, n: int = 30) -> dict:
+    """Box costs on a scene at its θ0, beside the paper's way of evaluating the same energy."""
     import pyrender
 
     scene = load_scene(scene_path)
     obj = objective_for(scene)
-    ps = scene.parameters
-    theta = ps.values
-    jitter = lambda i: ps.clip(theta * (1 + 0.002 * np.sin(i)))  # noqa: E731
-    derive_ms = _per_call(lambda i: scene.grammar.derive(ps.as_dict(jitter(i))), n)
-    model = obj.model(theta)
-    tris_ms = _per_call(lambda i: model.triangles(obj.label_ids), n)
-    lm = obj.label_map(theta)
-    render_ms = (
-        _per_call(lambda i: obj.renderer.render(obj.model(jitter(i)), scene.camera, obj.label_ids), n)
-        - derive_ms
-    )
-    energy_ms = _per_call(lambda i: obj.energy_fn.total(lm), n)
-    eval_ms = _per_call(lambda i: obj.energy(jitter(i)), n)
+    theta = scene.parameters.values
+    out = _box_costs(obj, theta, n)
+    jitter = lambda i: theta * (1 + 0.002 * np.sin(i))  # noqa: E731
     r = pyrender.OffscreenRenderer(scene.camera.width, scene.camera.height)
     paper_ms = _per_call(lambda i: paper_way_energy(scene, jitter(i), lambda: r), max(3, n // 5))
     r.delete()
-    return {"terminals": len(model.visible), "ms_per_derive": derive_ms, "ms_per_triangles": tris_ms,
-            "ms_per_render": render_ms, "ms_per_energy": energy_ms, "ms_per_eval": eval_ms,
-            "evals_per_s": 1e3 / eval_ms, "paper_way_ms_per_eval": paper_ms,
-            "speedup_vs_paper_way": paper_ms / eval_ms}  # fmt: skip
-
-
-def run(scenes, n: int = 30) -> dict:
-    out = {"speed": {}, "machine": {"python": platform.python_version(), "cpu": platform.processor()
-                                    or platform.machine(), "cores": __import__("os").cpu_count()}}  # fmt: skip
-    for s in scenes:
-        out["speed"][s.parent.name if s.name == "scene.toml" else s.name] = speed(s, n)
+    out["paper_way_ms_per_eval"] = paper_ms
+    out["speedup_vs_paper_way"] = paper_ms / out["ms_per_eval"]
     return out
 
 
-def table(doc: dict) -> str:
-    cols = ["terminals", "ms_per_derive", "ms_per_render", "ms_per_energy", "ms_per_eval",
-            "evals_per_s", "paper_way_ms_per_eval", "speedup_vs_paper_way"]  # fmt: skip
-    lines = ["| scene | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
-    for name, row in doc["speed"].items():
+def scaling(scene_path, n: int = 10, sizes=(0.25, 0.5, 1.0, 2.0),
+            grids=((1, 2), (3, 4), (6, 8), (9, 12), (13, 16))) -> dict:  # fmt: skip
+    """How the box costs grow with image size (the scene's camera scaled) and with terminal count
+    (a facade grammar's floors × bays, framed by a camera at the scene's resolution)."""
+    scene = load_scene(scene_path)
+    obj = objective_for(scene)
+    theta = scene.parameters.values
+    by_size = {}
+    for f in sizes:
+        o = obj.scaled(f)
+        by_size[f"{o.camera.width}x{o.camera.height}"] = _box_costs(o, theta, n)
+    by_terminals = {}
+    ps = scene.parameters
+    for floors, bays in grids:
+        v = ps.as_dict(theta)
+        bay = v["window.width"] + v["window.wallpane"]
+        v.update({"facade.width": bays * bay, "facade.height": floors * v["floor.height"]})
+        th = ps.with_values(v).values  # outside the fitting bounds on purpose: only timed
+        lo, hi = obj.grammar.derive(v).bounds()
+        centre, extent = (lo + hi) / 2, float(np.max(hi - lo))
+        cam = Camera.look_at(centre + np.array([0.6, 0.2, 1.6]) * extent, centre, width=obj.camera.width,
+                             height=obj.camera.height, yfov_deg=40.0, zfar=100 * extent)  # fmt: skip
+        o = Objective(obj.grammar, cam, obj.likelihood, ps, obj.renderer)
+        row = _box_costs(o, th, n)
+        by_terminals[str(row["terminals"])] = row
+    return {"image_size": by_size, "terminals": by_terminals}
+
+
+def run(scenes, n: int = 30) -> dict:
+    from .suite import machine
+
+    return {"speed": {_name(s): speed(s, n) for s in scenes}, "machine": machine()}
+
+
+def _name(path) -> str:
+    from pathlib import Path
+
+    p = Path(path)
+    return p.parent.name if p.name == "scene.toml" else p.stem
+
+
+def _table(rows: dict[str, dict], cols: list[str], first: str) -> str:
+    lines = [f"| {first} | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
+    for name, row in rows.items():
         lines.append(f"| {name} | " + " | ".join(f"{row[c]:.2f}" if isinstance(row[c], float) else str(row[c])
                                                  for c in cols) + " |")  # fmt: skip
     return "\n".join(lines)
+
+
+def scaling_tables(doc: dict) -> str:
+    cols = ["terminals", "ms_per_derive", "ms_per_triangles", "ms_per_render", "ms_per_energy", "ms_per_eval"]
+    return (_table(doc["image_size"], cols, "image") + "\n\n" + _table(doc["terminals"], cols[1:], "terminals"))
+
+
+def table(doc: dict) -> str:
+    cols = ["terminals", "ms_per_derive", "ms_per_triangles", "ms_per_render", "ms_per_energy", "ms_per_eval",
+            "evals_per_s", "paper_way_ms_per_eval", "speedup_vs_paper_way"]  # fmt: skip
+    return _table(doc["speed"], cols, "scene")

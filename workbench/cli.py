@@ -105,7 +105,7 @@ _EXTRA: list = []  # later modules add their sub-commands here (render, fit, syn
 
 
 def main(argv: list[str] | None = None) -> int:
-    from . import commands  # noqa: F401  (registers the pipeline commands)
+    from . import bench_cli, commands  # noqa: F401  (register the pipeline and benchmark commands)
 
     parser = build_parser()
     args = parser.parse_args(argv)

@@ -1,4 +1,4 @@
-"""The pipeline's sub-commands (render, fit, synth, serve, bench), registered on the CLI."""
+"""The pipeline's sub-commands (render, fit, synth, serve), registered on the CLI."""
 
 from __future__ import annotations
 
@@ -57,7 +57,7 @@ def cmd_fit(args) -> int:
             bar.set_postfix(E=f"{step.energy * obj.npix:.4g}", renders=step.renders)
 
     try:
-        result = fit(scene, args.method, theta0=theta, objective=obj, on_iteration=on_iteration,
+        result = fit(scene, args.method, theta0=theta, objective=obj, on_iteration=on_iteration, workers=args.workers,
                      **settings)  # fmt: skip
     finally:
         if bar is not None:
@@ -135,6 +135,8 @@ def register(sub) -> None:
     c.add_argument("--gamma", type=float, help="gd step factor γ")
     c.add_argument("--eps", type=float, help="gd stop when |ΔE| per pixel < ε")
     c.add_argument("--max-iter", dest="max_iter", type=int, help="gd iteration limit")
+    c.add_argument("--workers", type=int, default=1,
+                   help="processes evaluating gradient perturbations / CMA-ES generations side by side")
     c.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     c.add_argument("--out", required=True, metavar="DIR")
     c.set_defaults(func=cmd_fit)
@@ -158,6 +160,50 @@ _EXTRA.append(register)
 __all__ = ["DEFAULT_SCENE", "register"]
 
 
+def cmd_classify(args) -> int:
+    from .classify import classify_scribbles, write_probabilities
+    from .io import read_image, write_image_atomic, write_json_atomic
+    from .model import BACKGROUND
+    from .overlay import label_image
+
+    if args.scene:
+        from .scene import load_scene
+
+        labels = load_scene(args.scene).labels
+    elif args.labels:
+        labels = tuple(dict.fromkeys([BACKGROUND, *(x.strip().lower() for x in args.labels.split(",") if x.strip())]))
+    else:
+        raise ValueError("give the labels: --labels wall,window,... or --scene scene.toml")
+    image = read_image(args.image, mode="RGB")
+    scribbles = read_image(args.scribbles, mode="RGBA")
+    prob, clf = classify_scribbles(image, scribbles, labels, args.classifier)
+    out = Path(args.out)
+    write_probabilities(prob, labels, out)
+    write_image_atomic(out / "argmax.png", label_image(prob.argmax(0), labels))
+    write_json_atomic(out / "classifier.json", {"classifier": args.classifier, "labels": list(labels),
+                                                "scribbled_pixels": clf.trained_on, "temperature": clf.temperature,
+                                                "image": str(args.image), "scribbles": str(args.scribbles)})  # fmt: skip
+    print(f"{len(labels)} likelihood images ({', '.join(labels)}) → {out}")
+    return 0
+
+
+def register_classify(sub) -> None:
+    from .classify import CLASSIFIERS
+
+    c = sub.add_parser("classify", help="per-label likelihood images from a photo and user scribbles")
+    c.add_argument("image")
+    c.add_argument("--scribbles", required=True, metavar="S.png",
+                   help="strokes in each label's legend colour, the rest transparent or black")
+    c.add_argument("--labels", help="comma-separated labels (background is added first)")
+    c.add_argument("--scene", help="take the labels from this scene")
+    c.add_argument("--classifier", choices=tuple(CLASSIFIERS), default="forest")
+    c.add_argument("--out", required=True, metavar="DIR", help="LABEL.png per label (a scene's likelihood/)")
+    c.set_defaults(func=cmd_classify)
+
+
+_EXTRA.append(register_classify)
+
+
 def cmd_serve(args) -> int:
     from .viewer import serve
 
@@ -174,26 +220,3 @@ def register_serve(sub) -> None:
 
 
 _EXTRA.append(register_serve)
-
-
-def cmd_bench(args) -> int:
-    from . import bench
-    from .io import write_json_atomic
-
-    scenes = [Path(s) for s in args.scenes] or sorted(DEFAULT_SCENE.parents[1].glob("*/scene.toml"))
-    doc = bench.run([s / "scene.toml" if s.is_dir() else s for s in scenes], n=args.repeat)
-    print(bench.table(doc))
-    if args.json:
-        write_json_atomic(args.json, doc)
-    return 0
-
-
-def register_bench(sub) -> None:
-    c = sub.add_parser("bench", help="speed of derive / render / energy per scene (a table)")
-    c.add_argument("scenes", nargs="*", help="scene files or folders (default: datasets/*)")
-    c.add_argument("--repeat", type=int, default=30)
-    c.add_argument("--json", metavar="F")
-    c.set_defaults(func=cmd_bench)
-
-
-_EXTRA.append(register_bench)

@@ -40,9 +40,23 @@ def objective_for(scene: Scene, renderer=None) -> Objective:
 
 def fit(scene: Scene, method: str = "robust", *, theta0: np.ndarray | None = None,
         objective: Objective | None = None, on_iteration: Callable[[Iteration], None] | None = None,
-        should_stop: Callable[[], bool] | None = None, **settings) -> FitResult:  # fmt: skip
-    """Search θg for ``scene`` from θ0 (default: the scene's starting guess)."""
+        should_stop: Callable[[], bool] | None = None, workers: int = 1, **settings) -> FitResult:  # fmt: skip
+    """Search θg for ``scene`` from θ0 (default: the scene's starting guess).
+
+    ``workers`` > 1 evaluates each gradient's perturbations (``gd``) or each CMA-ES generation
+    in that many processes.
+    """
     obj = objective or objective_for(scene)
+    if workers > 1 and obj.pool is None:
+        from .parallel import EvaluatorPool
+
+        obj.pool = EvaluatorPool(obj, workers)
+        try:
+            return fit(scene, method, theta0=theta0, objective=obj, on_iteration=on_iteration,
+                       should_stop=should_stop, **settings)  # fmt: skip
+        finally:
+            obj.pool.close()
+            obj.pool = None
     ps = obj.params
     theta0 = ps.values if theta0 is None else np.asarray(theta0, float)
     ev0, r0 = obj.evaluations, obj.renders

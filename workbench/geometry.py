@@ -108,25 +108,29 @@ def terminal_triangles(t: Terminal) -> np.ndarray:
 
 
 def model_triangles(model: Model, label_ids: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Every visible terminal's triangles with a label id each (see :meth:`Model.triangles`)."""
-    vis = [t for t in model.terminals if not t.void and not t.is_empty]
-    boxes = [t for t in vis if t.is_box]
-    others = [t for t in vis if not t.is_box]
+    """Every visible terminal's triangles with a label id each (see :meth:`Model.triangles`).
+
+    Boxes (most terminals) go through one batched transform; other primitives are meshed one by one.
+    """
+    vis = [t for t in model.terminals if not t.void]
+    if not vis:
+        return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32)
+    O, A, S = (np.stack([getattr(t, k) for t in vis]) for k in ("origin", "axes", "size"))
+    lo = np.maximum(np.stack([t.prim_lo for t in vis]), np.stack([t.clip_lo for t in vis]))
+    hi = np.minimum(np.stack([t.prim_hi for t in vis]), np.stack([t.clip_hi for t in vis]))
+    keep = (hi - lo > 1e-12).all(1) & (S > 0).all(1)  # Terminal.is_empty, for all at once
+    box = keep & np.array([t.is_box for t in vis])
+    lab = np.array([label_ids.get(t.label, 0) for t in vis])
     parts, ids = [], []
-    if boxes:
-        O = np.stack([t.origin for t in boxes])  # (b, 3)
-        A = np.stack([t.axes for t in boxes])  # (b, 3, 3)
-        S = np.stack([t.size for t in boxes])
-        lo = np.maximum(np.stack([t.prim_lo for t in boxes]), np.stack([t.clip_lo for t in boxes]))
-        hi = np.minimum(np.stack([t.prim_hi for t in boxes]), np.stack([t.clip_hi for t in boxes]))
-        u = lo[:, None, None] + _BOX[None] * (hi - lo)[:, None, None]  # (b, 12, 3, 3)
-        w = O[:, None, None] + np.einsum("btvk,bkj->btvj", u * S[:, None, None], A)
+    if box.any():
+        u = lo[box, None, None] + _BOX[None] * (hi - lo)[box, None, None]  # (b, 12, 3, 3)
+        w = O[box, None, None] + np.einsum("btvk,bkj->btvj", u * S[box, None, None], A[box])
         parts.append(w.reshape(-1, 3, 3))
-        ids.append(np.repeat([label_ids.get(t.label, 0) for t in boxes], 12))
-    for t in others:
-        tri = terminal_triangles(t)
+        ids.append(np.repeat(lab[box], 12))
+    for i in np.flatnonzero(keep & ~box):
+        tri = terminal_triangles(vis[i])
         parts.append(tri)
-        ids.append(np.full(len(tri), label_ids.get(t.label, 0)))
+        ids.append(np.full(len(tri), lab[i]))
     if not parts:
         return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32)
     return np.concatenate(parts).astype(np.float32), np.concatenate(ids).astype(np.int32)

@@ -39,6 +39,8 @@ class Objective:
         self._lock = threading.Lock()
         self._last: tuple[bytes, np.ndarray] | None = None
         self.npix = camera.width * camera.height
+        self.factor = 1.0  # resolution relative to the problem as given
+        self.pool = None  # an EvaluatorPool for energies(); set by fit(..., workers=N)
 
     @property
     def evaluations(self) -> int:
@@ -72,11 +74,22 @@ class Objective:
         self._counts[0] += 1
         return self.energy_fn.total(self.label_map(theta)) / self.npix
 
+    def energies(self, thetas: list[np.ndarray]) -> np.ndarray:
+        """E at many θ: in the worker pool when there is one, else one after another."""
+        if self.pool is None or len(thetas) < 2:
+            return np.array([self.energy(t) for t in thetas])
+        out = self.pool.energies(self.factor, thetas)
+        self._counts[0] += len(out)
+        self._counts[1] += sum(r for _, r in out)
+        return np.array([e for e, _ in out])
+
     def report(self, theta: np.ndarray) -> EnergyReport:
         return self.energy_fn.report(self.label_map(theta))
 
     def scaled(self, factor: float) -> Objective:
         """The same problem at ``factor`` × resolution (shares the renderer)."""
         cam = self.camera.scaled(factor)
-        return Objective(self.grammar, cam, self.likelihood.resized(cam.height, cam.width),
-                         self.params, self.renderer, self._counts)  # fmt: skip
+        out = Objective(self.grammar, cam, self.likelihood.resized(cam.height, cam.width),
+                        self.params, self.renderer, self._counts)  # fmt: skip
+        out.factor, out.pool = self.factor * factor, self.pool
+        return out

@@ -3,8 +3,9 @@
 1. CMA-ES (the ``cma`` package) over the unit box at a quarter of the resolution, where each
    energy costs a fraction of a full render and the pixel-quantised landscape is smoother;
 2. CMA-ES again at half resolution from the best point with a smaller step;
-3. a compass (pattern) search at full resolution: derivative-free, so the discrete jumps of
-   repeat counts cannot send it astray, and it only ever accepts lower energies.
+3. a compass (pattern) search at full resolution, with random diagonal moves when no axis move
+   helps: derivative-free, so the discrete jumps of repeat counts cannot send it astray, and it
+   only ever accepts lower energies.
 ``restarts`` repeats stage 1 from fresh random starts and keeps the best.
 """
 
@@ -28,15 +29,19 @@ class CoarseToFineCMA:
     mid_evals: int = 400
     sigma0: float = 0.3
     restarts: int = 0
+    sweeps: int = 0  # coordinate sweeps before CMA-ES: each parameter scanned over its whole range
+    sweep_points: int = 17
+    sweep_starts: int = 1  # the sweeps run from θ0 and from sweep_starts − 1 random points
     pattern_step: float = 0.02  # first compass step, fraction of each range
     pattern_min: float = 5e-4
     max_iter: int = 10_000
     seed: int = 0
     name: str = "cmaes"
 
-    def _cma(self, f, u0, sigma, evals, seed, free) -> Iterator[tuple[np.ndarray, float]]:
+    def _cma(self, obj, u0, sigma, evals, seed, free) -> Iterator[tuple[np.ndarray, float]]:
         import cma
 
+        ps = obj.params
         n = len(free)
         x0 = np.clip(u0[free], 0.0, 1.0)
         opts = {"bounds": [0.0, 1.0], "maxfevals": evals, "seed": seed + 1, "verbose": -9,
@@ -49,7 +54,7 @@ class CoarseToFineCMA:
             while not es.stop():
                 xs = es.ask()
                 full = [self._embed(u0, free, x[:n]) for x in xs]
-                es.tell(xs, [f(u) for u in full])
+                es.tell(xs, list(obj.energies([ps.from_unit(u) for u in full])))  # a generation at once
                 best = es.result.xbest
                 if best is not None:
                     yield self._embed(u0, free, np.asarray(best)[:n]), float(es.result.fbest)
@@ -80,11 +85,20 @@ class CoarseToFineCMA:
         stages = [(self.coarse_scale, self.coarse_evals, self.sigma0)]
         coarse = objective.scaled(self.coarse_scale)
         mid = objective.scaled(self.mid_scale)
+        if self.sweeps:
+            ends = []
+            for k in range(self.sweep_starts):
+                start = u_best if k == 0 else self._embed(u_best, free, rng.random(len(free)))
+                u = self._sweep(coarse, start, free)
+                ends.append((coarse.energy(ps.from_unit(u)), k, u))
+            u_best = min(ends, key=lambda t: t[:2])[2]
+            rec, e_best = emit(u_best)
+            yield rec
         for restart in range(self.restarts + 1):
             start = u_best if restart == 0 else self._embed(u_best, free, rng.random(len(free)))
             _, evals, sigma = stages[0]
             u_stage = start
-            for k, (u, _) in enumerate(self._cma(lambda v: coarse.energy(ps.from_unit(v)), start,
+            for k, (u, _) in enumerate(self._cma(coarse, start,
                                                  sigma, evals, self.seed + restart, free)):  # fmt: skip
                 u_stage = u
                 if k % 10 == 0:
@@ -97,7 +111,7 @@ class CoarseToFineCMA:
                 u_best, e_best = u_stage, e
             yield rec
         u_mid = u_best
-        for u, _ in self._cma(lambda v: mid.energy(ps.from_unit(v)), u_best, 0.05,
+        for u, _ in self._cma(mid, u_best, 0.05,
                               self.mid_evals, self.seed + 99, free):  # fmt: skip
             u_mid = u
         rec, e = emit(u_mid)
@@ -106,23 +120,51 @@ class CoarseToFineCMA:
         yield rec
         yield from self._pattern(objective, u_best, e_best, free, emit)
 
+    def _sweep(self, obj: Objective, u: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """Scan each free coordinate over a grid of its whole range, keep the best, repeat: global
+        along every axis, so repeat counts and band positions jump straight to their basin."""
+        ps = obj.params
+        grid = np.linspace(0.0, 1.0, self.sweep_points)
+        u = u.copy()
+        for _ in range(self.sweeps):
+            for i in free:
+                cands = np.repeat(u[None], len(grid) + 1, axis=0)
+                cands[1:, i] = grid
+                es = obj.energies([ps.from_unit(c) for c in cands])
+                u = cands[int(np.argmin(es))]
+        return u
+
     def _pattern(self, objective, u, e, free, emit) -> Iterator[Iteration]:
-        """Compass search: try ±step on each free coordinate, halve the step when none helps."""
+        """Compass search: try ±step on each free coordinate; when none helps, try as many random
+        diagonal directions (coupled parameters, e.g. a part's size and offset, often only
+        improve together on a pixel-quantised energy); double the step after a success, halve it
+        after a failure."""
         ps = objective.params
+        rng = np.random.default_rng(self.seed + 7)
         step = self.pattern_step
         while step >= self.pattern_min:
             improved = False
-            for i in free:
-                for sign in (1.0, -1.0):
+            moves = [(i, sign) for i in free for sign in (1.0, -1.0)]
+            for i, sign in moves:
+                v = u.copy()
+                v[i] = np.clip(v[i] + sign * step, 0.0, 1.0)
+                if v[i] == u[i]:
+                    continue
+                ev = objective.energy(ps.from_unit(v))
+                if ev < e - 1e-12:
+                    u, e, improved = v, ev, True
+                    break
+            if not improved and len(free) > 1:
+                for _ in range(len(moves)):
+                    d = rng.choice([-1.0, 0.0, 1.0], len(free))
                     v = u.copy()
-                    v[i] = np.clip(v[i] + sign * step, 0.0, 1.0)
-                    if v[i] == u[i]:
-                        continue
+                    v[free] = np.clip(v[free] + step * d, 0.0, 1.0)
                     ev = objective.energy(ps.from_unit(v))
                     if ev < e - 1e-12:
                         u, e, improved = v, ev, True
                         break
-            if not improved:
-                step /= 2
+            # expand after a success (a crawl at a step too small to move a pixel edge ends early
+            # on a quantised energy), contract after a failure
+            step = min(2 * step, self.pattern_step) if improved else step / 2
             rec, _ = emit(u)
             yield rec

@@ -31,11 +31,16 @@ class GradientDescent:
         e = objective.energy(ps.from_unit(u))
         yield Iteration(0, ps.from_unit(u), e, objective.evaluations, objective.renders)
         for it in range(1, self.max_iter + 1):
-            grad = np.zeros_like(u)
-            for i in free:
+            # one-sided differences, stepping inwards at the upper bound; evaluated together so a
+            # worker pool can run them side by side
+            du = np.where(u[free] + self.h <= 1, self.h, -self.h)
+            probes = []
+            for i, d in zip(free, du):
                 v = u.copy()
-                v[i] = v[i] + self.h if v[i] + self.h <= 1 else v[i] - self.h
-                grad[i] = (objective.energy(ps.from_unit(v)) - e) / (v[i] - u[i])
+                v[i] += d
+                probes.append(ps.from_unit(v))
+            grad = np.zeros_like(u)
+            grad[free] = (objective.energies(probes) - e) / du
             u = np.clip(u - self.gamma * grad, 0.0, 1.0)
             e_new = objective.energy(ps.from_unit(u))
             yield Iteration(it, ps.from_unit(u), e_new, objective.evaluations, objective.renders)

@@ -7,6 +7,7 @@ recursion can overflow Python's stack; depth, shape count and statement steps ar
 from __future__ import annotations
 
 import difflib
+import itertools
 import math
 import os
 from collections.abc import Callable, Mapping
@@ -68,17 +69,11 @@ class _Shape:
                  "phi", "plo", "size", "symbol", "void")  # fmt: skip
 
     def copy(self) -> _Shape:
+        """Shallow: operations replace a shape's arrays and never write into them."""
         s = _Shape.__new__(_Shape)
-        s.symbol, s.kind, s.color, s.attrs, s.label, s.void = (
-            self.symbol, self.kind, self.color, self.attrs, self.label, self.void,
-        )  # fmt: skip
-        s.origin, s.axes, s.size = self.origin.copy(), self.axes.copy(), self.size.copy()
-        s.plo, s.phi, s.clo, s.chi = (
-            self.plo.copy(),
-            self.phi.copy(),
-            self.clo.copy(),
-            self.chi.copy(),
-        )
+        (s.attrs, s.axes, s.chi, s.clo, s.color, s.kind, s.label, s.origin, s.phi, s.plo, s.size, s.symbol,
+         s.void) = (self.attrs, self.axes, self.chi, self.clo, self.color, self.kind, self.label, self.origin,
+                    self.phi, self.plo, self.size, self.symbol, self.void)  # fmt: skip
         return s
 
 
@@ -445,37 +440,53 @@ class Interpreter:
                 out.append(float(it))
         return out
 
-    def _piece(self, s: _Shape, lo: np.ndarray, hi: np.ndarray) -> _Shape:
-        """The sub-box [lo, hi] (scope units) of ``s``, its geometry carried and clipped."""
-        p = s.copy()
+    def _pieces(self, s: _Shape, lo: np.ndarray, hi: np.ndarray) -> list[_Shape]:
+        """The sub-boxes [lo_i, hi_i] (scope units, (n, 3)) of ``s``, geometry carried and clipped.
+
+        Batched: one set of numpy operations for all pieces, since splits make most shapes.
+        """
         length = hi - lo
         safe = np.where(s.size > 0, s.size, 1.0)
         scale = np.where(length > 0, safe / np.where(length > 0, length, 1.0), 1.0)
         shift = lo / safe
-        p.origin = s.origin + lo @ s.axes
-        p.size = length
-        p.plo, p.phi = (s.plo - shift) * scale, (s.phi - shift) * scale
-        p.clo = np.maximum((s.clo - shift) * scale, 0.0)
-        p.chi = np.minimum((s.chi - shift) * scale, 1.0)
-        return p
+        origin = s.origin + lo @ s.axes
+        plo, phi = (s.plo - shift) * scale, (s.phi - shift) * scale
+        clo, chi = np.maximum((s.clo - shift) * scale, 0.0), np.minimum((s.chi - shift) * scale, 1.0)
+        out = []
+        for i in range(len(lo)):
+            p = s.copy()
+            p.origin, p.size, p.plo, p.phi, p.clo, p.chi = origin[i], length[i], plo[i], phi[i], clo[i], chi[i]
+            out.append(p)
+        return out
+
+    def _slabs(self, s: _Shape, k: int, bounds: list[tuple[float, float]]) -> list[_Shape]:
+        """Pieces of ``s`` between ``bounds`` along axis ``k``, full size on the other axes."""
+        if not bounds:
+            return []
+        lo = np.zeros((len(bounds), 3))
+        hi = np.repeat(s.size[None], len(bounds), axis=0)
+        lo[:, k], hi[:, k] = np.array(bounds).T
+        return self._pieces(s, lo, hi)
 
     def _op_split(self, call, s, frame):
         axis_v, sizes_v = self._args(call, frame, s, 2, 2)
         k = self._axis(axis_v, call.args[0].pos)
         L = float(s.size[k])
         sizes = self._split_sizes(sizes_v, L, call.args[1].pos)
-        pieces: list[_Shape | None] = []
+        keep: list[int] = []
+        bounds: list[tuple[float, float]] = []
         start = 0.0
-        for size in sizes:
+        for i, size in enumerate(sizes):
             end = min(start + size, L)
             if size <= 0 or start >= L - 1e-12 or end - start <= 1e-12:
-                pieces.append(None)
                 start += max(size, 0.0)
                 continue
-            lo, hi = np.zeros(3), s.size.copy()
-            lo[k], hi[k] = start, end
-            pieces.append(self._piece(s, lo, hi))
+            keep.append(i)
+            bounds.append((start, end))
             start = end
+        pieces: list[_Shape | None] = [None] * len(sizes)
+        for i, p in zip(keep, self._slabs(s, k, bounds)):
+            pieces[i] = p
         return pieces
 
     def _op_repeat(self, call, s, frame):
@@ -492,12 +503,8 @@ class Interpreter:
         n = max(1, int(math.floor(n_f + 0.5)))
         if L <= 0:
             return []
-        out = []
-        for i in range(n):
-            lo, hi = np.zeros(3), s.size.copy()
-            lo[k], hi[k] = L * i / n, L * (i + 1) / n
-            out.append(self._piece(s, lo, hi))
-        return out
+        edges = np.linspace(0.0, L, n + 1)
+        return self._slabs(s, k, list(itertools.pairwise(edges)))
 
     def _op_comp(self, call, s, frame):
         mode, t = self._args(call, frame, s, 2, 2)
@@ -515,7 +522,7 @@ class Interpreter:
                 lo[axis] = S[axis] - th[axis]
             else:
                 hi[axis] = th[axis]
-            faces.append(self._piece(s, lo, hi) if th[axis] > 0 else None)
+            faces.append(self._pieces(s, lo[None], hi[None])[0] if th[axis] > 0 else None)
         return faces
 
     # -- expressions ----------------------------------------------------------------------------

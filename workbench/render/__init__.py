@@ -26,10 +26,21 @@ def masks(label_map: np.ndarray, labels: tuple[str, ...]) -> dict[str, np.ndarra
     return {lab: label_map == k for k, lab in enumerate(labels)}
 
 
-def default_renderer() -> LabelRenderer:
-    from .pyrender_backend import PyrenderLabelRenderer
-
-    return PyrenderLabelRenderer()
+BACKENDS = ("gl", "pyrender")
 
 
-__all__ = ["LabelRenderer", "default_renderer", "masks"]
+def default_renderer(backend: str = "gl") -> LabelRenderer:
+    """A fresh renderer: ``"gl"`` (one draw call, ids read in place; the default, ~3× faster)
+    or ``"pyrender"`` (a pyrender scene render, the reference it is tested against)."""
+    if backend == "gl":
+        from .gl_backend import GLLabelRenderer
+
+        return GLLabelRenderer()
+    if backend == "pyrender":
+        from .pyrender_backend import PyrenderLabelRenderer
+
+        return PyrenderLabelRenderer()
+    raise ValueError(f"unknown renderer {backend!r}; choose one of {', '.join(BACKENDS)}")
+
+
+__all__ = ["BACKENDS", "LabelRenderer", "default_renderer", "masks"]

@@ -55,8 +55,9 @@ class Workbench:
     def open_scene(self, path: str | Path) -> None:
         scene = load_scene(path)
         with self.lock:
+            old = getattr(self, "objective", None)
             self.scene = scene
-            self.objective = objective_for(scene)
+            self.objective = objective_for(scene, old.renderer if old else None)  # one GL context
             self.theta0 = scene.parameters.values
             self.theta = self.theta0.copy()
             self.history = []
@@ -82,7 +83,7 @@ class Workbench:
         with self.lock:
             changed = ps.names != self.objective.params.names
             s.grammar = g
-            self.objective = objective_for(s)
+            self.objective = objective_for(s, self.objective.renderer)
             self.source = text
             if changed:
                 self.theta0 = ps.values
@@ -92,6 +93,22 @@ class Workbench:
             self.panels.rebuild_sliders()
         self.request(self.theta)
         return None
+
+    def set_image(self, image: np.ndarray) -> None:
+        """Show (and classify scribbles on) another photograph of the scene's size."""
+        from dataclasses import replace
+
+        with self.lock:
+            self.scene = replace(self.scene, image=image)
+        self.request(self.theta)
+
+    def set_likelihood(self, likelihood) -> None:
+        """Score against new likelihoods (same labels and size) from now on, and redraw."""
+        with self.lock:
+            self.scene = self.scene.with_likelihood(likelihood)
+            self.objective = objective_for(self.scene, self.objective.renderer)  # one GL context
+            self._stepper = None
+        self.request(self.theta)
 
     # -- the render worker ----------------------------------------------------------------------
     def request(self, theta: np.ndarray) -> None:

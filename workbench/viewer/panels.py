@@ -68,6 +68,11 @@ class Panels:
             b_open = gui.add_button("Open scene")
             up_img = gui.add_upload_button("Upload input image", mime_type="image/*")
             up_lik = gui.add_upload_button("Upload likelihood (LABEL.png)", mime_type="image/*")
+            self._classifier = gui.add_dropdown("classifier", ("forest", "gmm"), initial_value="forest")
+            up_scr = gui.add_upload_button("Upload scribbles (PNG, legend colours)", mime_type="image/*")
+            gui.add_markdown("Scribbles: strokes in the legend's label colours (background: white) on a "
+                             "transparent or black PNG of the photo's size; a classifier trained on them "
+                             "replaces every likelihood.")  # fmt: skip
             self._scene_msg = gui.add_markdown(f"`{app.scene.path}`")
         self.rebuild_sliders()
         self._show_tree()
@@ -84,6 +89,7 @@ class Panels:
         b_open.on_click(lambda _: self._open())
         up_img.on_upload(lambda e: self._upload_image(e.target.value))
         up_lik.on_upload(lambda e: self._upload_likelihood(e.target.value))
+        up_scr.on_upload(lambda e: self._upload_scribbles(e.target.value))
 
     # -- typed properties the app reads --------------------------------------------------------
     @property
@@ -199,21 +205,25 @@ class Panels:
         self.app.out_dir = Path(self._out.value)
         self._fit_msg.content = f"Exported to `{self.app.export()}`"
 
-    def _upload_image(self, f) -> None:
+    def _read(self, f, mode: str):
+        """The uploaded image at the scene's size, or None with the reason shown."""
         from .uploads import read_upload
 
-        s = self.app.scene
-        img, err = read_upload(f.name, f.content, (s.camera.height, s.camera.width), "RGB")
+        cam = self.app.scene.camera
+        img, err = read_upload(f.name, f.content, (cam.height, cam.width), mode)
         if err:
             self._scene_msg.content = f"**Error**: {err}"
+        return img
+
+    def _upload_image(self, f) -> None:
+        img = self._read(f, "RGB")
+        if img is None:
             return
-        s.image = img
+        self.app.set_image(img)
         self._scene_msg.content = f"Input image `{f.name}` loaded."
-        self.app.request(self.app.theta)
 
     def _upload_likelihood(self, f) -> None:
         from ..likelihood import from_probabilities
-        from .uploads import read_upload
 
         s = self.app.scene
         label = Path(f.name).stem.lower()
@@ -223,9 +233,8 @@ class Panels:
                 f"(labels: {', '.join(s.labels)}); name the file LABEL.png"
             )
             return
-        img, err = read_upload(f.name, f.content, (s.camera.height, s.camera.width), "L")
-        if err:
-            self._scene_msg.content = f"**Error**: {err}"
+        img = self._read(f, "L")
+        if img is None:
             return
         from skimage.filters import gaussian
 
@@ -234,13 +243,27 @@ class Panels:
         if s.blur_sigma > 0:
             layer = gaussian(layer, sigma=s.blur_sigma, mode="nearest", preserve_range=True)
         prob[s.labels.index(label)] = layer
-        with self.app.lock:
-            self.app.scene.likelihood = from_probabilities(prob, s.labels)
-            from ..fit import objective_for
-
-            self.app.objective = objective_for(self.app.scene)
+        self.app.set_likelihood(from_probabilities(prob, s.labels))
         self._scene_msg.content = f"Likelihood for **{label}** loaded from `{f.name}`."
-        self.app.request(self.app.theta)
+
+    def _upload_scribbles(self, f) -> None:
+        from ..classify import classify_scribbles
+        from ..likelihood import from_probabilities
+
+        s = self.app.scene
+        img = self._read(f, "RGBA")
+        if img is None:
+            return
+        kind = self._classifier.value
+        self._scene_msg.content = f"Training a {kind} classifier on `{f.name}`…"
+        try:
+            prob, clf = classify_scribbles(s.image, img, s.labels, kind)
+        except ValueError as e:
+            self._scene_msg.content = f"**Error**: `{f.name}`: {e}. Paint strokes in the legend's colours."
+            return
+        self.app.set_likelihood(from_probabilities(prob, s.labels, blur_sigma=s.blur_sigma))
+        self._scene_msg.content = (f"Likelihoods from **{kind}** on `{f.name}` ({clf.trained_on} scribbled pixels, "
+                                   f"T = {clf.temperature:.2f}).")  # fmt: skip
 
 
 def build_panels(app) -> Panels:

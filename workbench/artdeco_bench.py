@@ -1,0 +1,157 @@
+"""``workbench bench artdeco``: the whole method on real photographs, scored against truth.
+
+The forest is trained on facades 1–49 only. For each facade of the split it scores four label
+maps against the ground truth (unlabelled pixels left out):
+
+- ``classifier``: the argmax of the forest's likelihoods alone;
+- ``grammar``: artdeco.psml fitted to those likelihoods (frontal camera), divided by the label
+  frequencies first (:func:`~workbench.artdeco.pixel_likelihoods`);
+- ``oracle``: the grammar fitted to likelihoods made from the truth — what the grammar can express;
+- ``perspective``: photo and truth warped to a turned camera, classified and fitted there.
+"""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from . import artdeco as A
+from .metrics import confusion, scores_from_confusion
+
+VARIANTS = ("classifier", "grammar", "oracle", "perspective")
+# the searcher for these problems: coordinate sweeps find bands and counts, CMA-ES and a compass
+# search refine; at half the photo's resolution (scored at full resolution)
+FIT = {"method": "robust", "scale": 0.5,
+       "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 600, "mid_evals": 300}}  # fmt: skip
+
+
+def train_classifier(data: Path, indices=A.TRAIN, seed: int = 0, log=print):
+    """The forest on facades ``indices`` (pixels drawn uniformly: the label frequencies are the prior)."""
+    from .classify import ForestClassifier
+
+    t = time.perf_counter()
+    indices = available(data, indices)
+    if not indices:
+        raise ValueError(f"{data}: none of the training facades {A.TRAIN[0]}–{A.TRAIN[-1]} is there")
+    imgs, targets = [], []
+    for i in indices:
+        img, lab = A.load_facade(data, i)
+        imgs.append(img)
+        targets.append(A.to_targets(lab))
+    clf = ForestClassifier(A.LABELS, balanced=False, per_class=500, seed=seed).fit(imgs, targets)
+    log(f"forest trained on {len(indices)} facades, {clf.trained_on} pixels, T = {clf.temperature:.2f}, "
+        f"{time.perf_counter() - t:.0f} s")  # fmt: skip
+    return clf
+
+
+def available(data: Path, indices) -> tuple[int, ...]:
+    """The facades of ``indices`` whose photo and labels are in ``data``."""
+    d = Path(data)
+    return tuple(i for i in indices if (d / "images" / f"facade_{i}.png").is_file()
+                 and (d / "labels" / f"facade_{i}.png").is_file())  # fmt: skip
+
+
+def fit_labels(problem: A.Problem, prob: np.ndarray) -> tuple[np.ndarray, dict]:
+    """The fitted grammar's label map (dataset ids) at the problem's full resolution."""
+    from .fit import fit, objective_for
+
+    scene = problem.scene(prob)
+    full = objective_for(scene)
+    res = fit(scene, FIT["method"], objective=full.scaled(FIT["scale"]), **FIT["settings"])
+    info = {"seconds": res.seconds, "evaluations": res.evaluations, "params": full.params.as_dict(res.theta)}
+    return A.to_classes(full.label_map(res.theta)), info
+
+
+_CLF = None
+
+
+def _init(clf) -> None:
+    global _CLF
+    _CLF = clf
+
+
+def _facade(job: tuple[str, int, float, float]) -> dict:
+    data, i, yaw, pitch = job
+    n = len(A.CLASSES)
+    out: dict = {"index": i, "cm": {}, "maps": {}, "fits": {}}
+    front = A.problem(Path(data), i)
+    prob = _CLF.predict_proba(front.image)
+    out["maps"]["classifier"] = A.to_classes(prob.argmax(0))
+    out["maps"]["grammar"], out["fits"]["grammar"] = fit_labels(front, A.pixel_likelihoods(prob, _CLF.prior))
+    out["maps"]["oracle"], out["fits"]["oracle"] = fit_labels(front, A.oracle_probabilities(front.truth))
+    turned = A.problem(Path(data), i, perspective=True, yaw=yaw, pitch=pitch)
+    tprob = _CLF.predict_proba(turned.image)
+    out["maps"]["perspective"], out["fits"]["perspective"] = fit_labels(turned, A.pixel_likelihoods(tprob, _CLF.prior))
+    out["maps"]["perspective_classifier"] = A.to_classes(np.where(turned.valid, tprob.argmax(0), 0))
+    for k, m in out["maps"].items():
+        truth = turned.truth if k.startswith("perspective") else front.truth
+        out["cm"][k] = confusion(m, truth, n)
+    out["image"], out["truth"] = front.image, front.truth
+    return out
+
+
+def scores(cms: list[np.ndarray]) -> dict:
+    pooled = scores_from_confusion(np.sum(cms, 0), A.CLASSES)
+    per_image = [np.trace(c) / c.sum() for c in cms if c.sum()]
+    return {"pixel_accuracy_pooled": pooled["pixel_accuracy"], "pixel_accuracy_mean": float(np.mean(per_image)),
+            "per_class": pooled["per_class"], "mean_iou": pooled["mean_iou"]}  # fmt: skip
+
+
+def side_by_side(r: dict) -> np.ndarray:
+    """photo | classifier | grammar fit | truth, one facade."""
+    from .overlay import label_image
+
+    def colour(classes):
+        lm = np.where(classes == 255, 0, classes.astype(np.int64) + 1).astype(np.uint8)
+        return np.asarray(label_image(lm, A.LABELS).convert("RGB"))
+
+    gap = np.full((r["image"].shape[0], 6, 3), 255, np.uint8)
+    panels = [r["image"], colour(r["maps"]["classifier"]), colour(r["maps"]["grammar"]), colour(r["truth"])]
+    return np.concatenate([x for p in panels for x in (p, gap)][:-1], axis=1)
+
+
+def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None = None, limit: int | None = None,
+        yaw: float = 30.0, pitch: float = 10.0, examples: int = 3, log=print) -> dict:  # fmt: skip
+    """The benchmark document (see the module docstring); side-by-side PNGs under ``out``."""
+    from .io import write_image_atomic
+
+    t0 = time.perf_counter()
+    indices = available(data, {"test": A.TEST, "train": A.TRAIN}[split])[:limit]
+    if not indices:
+        raise ValueError(f"{data}: no {split} facades there")
+    clf = train_classifier(data, log=log)
+    results = []
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init, initargs=(clf,)) as pool:
+        for r in pool.map(_facade, [(str(data), i, yaw, pitch) for i in indices]):
+            acc = {k: np.trace(c) / max(c.sum(), 1) for k, c in r["cm"].items()}
+            log(f"facade_{r['index']:<3} classifier {acc['classifier']:.3f}  grammar {acc['grammar']:.3f}  "
+                f"oracle {acc['oracle']:.3f}  perspective {acc['perspective']:.3f}  "
+                f"({sum(f['seconds'] for f in r['fits'].values()):.0f} s of fitting)")  # fmt: skip
+            if out is not None and len(results) < examples:
+                write_image_atomic(Path(out) / f"facade_{r['index']}.png", side_by_side(r))
+            results.append({"index": r["index"], "cm": r["cm"], "fits": r["fits"]})
+    doc: dict = {"images": len(results), "split": split, "seconds": time.perf_counter() - t0}
+    for v in VARIANTS:
+        doc[v] = scores([r["cm"][v] for r in results])
+    doc["perspective"]["classifier"] = scores([r["cm"]["perspective_classifier"] for r in results])
+    forest = {"kind": "forest", "temperature": clf.temperature, "pixels": clf.trained_on}
+    doc["settings"] = {"fit": FIT, "yaw_deg": yaw, "pitch_deg": pitch, "train": [A.TRAIN[0], A.TRAIN[-1]],
+                       "classifier": forest}  # fmt: skip
+    doc["per_image"] = {f"facade_{r['index']}": {k: float(np.trace(c) / max(c.sum(), 1)) for k, c in r["cm"].items()}
+                        for r in results}  # fmt: skip
+    return doc
+
+
+def table(doc: dict) -> str:
+    lines = ["| variant | pooled acc | mean acc | mean IoU | " + " | ".join(A.CLASSES) + " |",
+             "|---" * (4 + len(A.CLASSES)) + "|"]  # fmt: skip
+    rows = [(v, doc[v]) for v in VARIANTS] + [("perspective classifier", doc["perspective"]["classifier"])]
+    for name, s in rows:
+        lines.append(f"| {name} | {s['pixel_accuracy_pooled'] * 100:.1f} | {s['pixel_accuracy_mean'] * 100:.1f} | "
+                     f"{s['mean_iou'] * 100:.1f} | " + " | ".join(f"{s['per_class'].get(c, float('nan')) * 100:.1f}"
+                                                             for c in A.CLASSES) + " |")  # fmt: skip
+    return "\n".join(lines)

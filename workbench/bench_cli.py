@@ -1,0 +1,120 @@
+"""``workbench bench [speed|suite|scaling|artdeco]``: the benchmark commands (tables printed, JSON on request)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .cli import _EXTRA, DEFAULT_SCENE
+
+DATASETS = DEFAULT_SCENE.parents[1]
+
+
+def _scene_files(names: list[str], default: list[Path]) -> list[Path]:
+    out = []
+    for n in names:
+        p = Path(n)
+        if not p.exists() and (DATASETS / n).is_dir():
+            p = DATASETS / n  # a dataset folder's name
+        out.append(p / "scene.toml" if p.is_dir() else p)
+    for p in out:
+        if not p.is_file():
+            raise ValueError(f"{p}: no such scene (give a scene.toml, its folder, or a name in {DATASETS})")
+    return out or default
+
+
+def _write(doc: dict, path: str | None) -> None:
+    from .io import write_json_atomic
+
+    if path:
+        write_json_atomic(path, doc)
+        print(f"→ {path}")
+
+
+def cmd_speed(args) -> int:
+    from . import bench
+
+    doc = bench.run(_scene_files(args.scenes, sorted(DATASETS.glob("*/scene.toml"))), n=args.repeat)
+    print(bench.table(doc))
+    _write(doc, args.json)
+    return 0
+
+
+def cmd_suite(args) -> int:
+    from . import suite
+
+    paths = _scene_files(args.scenes, [DATASETS / n / "scene.toml" for n in suite.SUITE_SCENES])
+    doc = suite.run({p.parent.name: p for p in paths}, trials=args.trials, methods=tuple(args.methods.split(",")),
+                    seed=args.seed, workers=args.workers, speed_repeat=args.repeat)  # fmt: skip
+    print(suite.table(doc))
+    _write(doc, args.json)
+    return 0
+
+
+def cmd_scaling(args) -> int:
+    from . import bench
+
+    (path,) = _scene_files([args.scene], [])
+    doc = bench.scaling(path, n=args.repeat)
+    print(bench.scaling_tables(doc))
+    _write(doc, args.json)
+    return 0
+
+
+def cmd_artdeco(args) -> int:
+    from . import artdeco, artdeco_bench
+
+    data = Path(args.data) if args.data else artdeco.default_data()
+    if data is None or not (data / "images").is_dir():
+        raise ValueError(f"{args.data or '../shared/datasets/artdeco'}: no Art-deco dataset here (expected "
+                         "images/facade_N.png and labels/facade_N.png); pass --data DIR")  # fmt: skip
+    doc = artdeco_bench.run(data, args.split, workers=args.workers, out=Path(args.out), limit=args.limit,
+                            yaw=args.yaw, pitch=args.pitch)  # fmt: skip
+    print(artdeco_bench.table(doc))
+    _write(doc, args.json)
+    return 0
+
+
+def register(sub) -> None:
+    b = sub.add_parser("bench", help="benchmarks: speed (default), suite, scaling, artdeco")
+    b.set_defaults(func=cmd_speed, scenes=[], repeat=30, json=None)
+    bs = b.add_subparsers(dest="bench_command", metavar="{speed,suite,scaling,artdeco}")
+
+    c = bs.add_parser("speed", help="ms per derive / render / energy per scene, beside the paper's way")
+    c.add_argument("scenes", nargs="*", help="scene files, folders or dataset names (default: datasets/*)")
+    c.add_argument("--repeat", type=int, default=30)
+    c.add_argument("--json", metavar="F")
+    c.set_defaults(func=cmd_speed)
+
+    c = bs.add_parser("suite", help="success rate, error, time and renders per fit from random starts")
+    c.add_argument("scenes", nargs="*", help="scenes with truth (default: " + ", ".join(
+        __import__("workbench.suite").suite.SUITE_SCENES) + ")")  # fmt: skip
+    c.add_argument("--trials", type=int, default=20, help="starts per scene (default 20)")
+    c.add_argument("--methods", default="robust,gd", help="first is reported under 'scenes', the rest "
+                   "under 'baseline' (default robust,gd)")  # fmt: skip
+    c.add_argument("--seed", type=int, default=0)
+    c.add_argument("--workers", type=int, help="trials run side by side (default: cores, at most 4)")
+    c.add_argument("--repeat", type=int, default=20, help="calls per speed measurement")
+    c.add_argument("--json", metavar="F")
+    c.set_defaults(func=cmd_suite)
+
+    c = bs.add_parser("scaling", help="cost vs image size (160×120…1280×960) and terminal count")
+    c.add_argument("scene", nargs="?", default="facade", help="a facade-grammar scene (default: facade)")
+    c.add_argument("--repeat", type=int, default=10)
+    c.add_argument("--json", metavar="F")
+    c.set_defaults(func=cmd_scaling)
+
+
+    c = bs.add_parser("artdeco", help="classifier and grammar fits on the real Art-deco facades vs truth")
+    c.add_argument("--data", metavar="DIR", help="the dataset (default: ../shared/datasets/artdeco)")
+    c.add_argument("--split", choices=("test", "train"), default="test",
+                   help="test: facades 50–79 (default); train: 1–49 (in-sample)")
+    c.add_argument("--limit", type=int, help="only the first N facades of the split")
+    c.add_argument("--workers", type=int, default=2, help="facades fitted side by side")
+    c.add_argument("--yaw", type=float, default=30.0, help="perspective variant: camera yaw (degrees)")
+    c.add_argument("--pitch", type=float, default=10.0, help="perspective variant: camera pitch (degrees)")
+    c.add_argument("--out", default="artdeco_bench", metavar="DIR", help="side-by-side images")
+    c.add_argument("--json", metavar="F")
+    c.set_defaults(func=cmd_artdeco)
+
+
+_EXTRA.append(register)

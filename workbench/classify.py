@@ -1,0 +1,239 @@
+"""The likelihood box, learned: per-pixel label probabilities from scribbles or label maps.
+
+Two classifiers, as the paper names them:
+
+- :class:`ForestClassifier`: a random forest (scikit-learn) on scikit-image's multiscale
+  features (intensity, gradient and Hessian eigenvalues at σ = 1…16 per colour channel), the
+  recipe of ``skimage.future``'s trainable segmentation;
+- :class:`ColourGMM`: one Gaussian mixture per label over CIE-Lab colour, combined with the
+  labels' pixel frequencies by Bayes' rule.
+
+Both are calibrated on pixels held out of training: their probabilities are raised to a power
+1/T (temperature scaling, T fitted by maximum likelihood), so −log p is an honest cost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .likelihood import EPS
+from .model import BACKGROUND
+from .palette import label_colors
+
+UNLABELLED = -1
+
+
+def scribble_palette(labels: tuple[str, ...]) -> np.ndarray:
+    """(L, 3) uint8 stroke colour per label: its legend colour, white for background (whose
+    legend colour, black, means "no stroke")."""
+    pal = np.array([label_colors(labels)[lab] for lab in labels]) * 255
+    pal[[lab == BACKGROUND for lab in labels]] = 255
+    return pal.round().astype(np.uint8)
+
+
+def scribble_targets(scribbles: np.ndarray, labels: tuple[str, ...], tol: float = 40.0) -> np.ndarray:
+    """(H, W) int label index per scribbled pixel, ``UNLABELLED`` elsewhere.
+
+    A stroke's colour must be a label's :func:`scribble_palette` colour to within ``tol`` (RGB
+    distance); transparent, black and other pixels are not scribbles.
+    """
+    s = np.asarray(scribbles)
+    if s.ndim == 2:
+        raise ValueError("scribbles must be a colour image (RGB or RGBA), one colour per label")
+    rgb = s[..., :3].astype(np.float32)
+    if s.dtype == np.uint16:
+        rgb /= 257.0
+    alpha = s[..., 3] > 0 if s.shape[-1] == 4 else np.ones(s.shape[:2], bool)
+    pal = scribble_palette(labels).astype(np.float32)
+    d = np.linalg.norm(rgb[..., None, :] - pal, axis=-1)  # (H, W, L)
+    k = d.argmin(-1)
+    ok = alpha & (d.min(-1) <= tol) & (rgb.max(-1) > 8)
+    return np.where(ok, k, UNLABELLED)
+
+
+def _sample(targets: np.ndarray, per_class: int, rng: np.random.Generator, balanced: bool = True) -> np.ndarray:
+    """Flat indices of labelled pixels: at most ``per_class`` of each class (``balanced``: the
+    classes equally likely a priori, right for scribbles), else ``per_class`` × classes drawn
+    uniformly (the label frequencies kept as the prior, right for full label maps)."""
+    flat = targets.ravel()
+    if not balanced:
+        idx = np.flatnonzero(flat >= 0)
+        n = min(len(idx), per_class * len(np.unique(flat[idx])))
+        return rng.choice(idx, n, replace=False) if n else np.zeros(0, int)
+    out = []
+    for k in np.unique(flat[flat >= 0]):
+        idx = np.flatnonzero(flat == k)
+        out.append(rng.choice(idx, min(per_class, len(idx)), replace=False))
+    return np.concatenate(out) if out else np.zeros(0, int)
+
+
+@dataclass
+class PixelClassifier:
+    """Base: subclasses provide ``features(image) → (H, W, F)`` and ``_fit`` / ``_proba``."""
+
+    labels: tuple[str, ...]
+    per_class: int = 2000  # training pixels per class and image
+    balanced: bool = True  # see _sample
+    holdout: float = 0.2  # fraction of the samples kept for calibration
+    seed: int = 0
+    temperature: float = 1.0
+    prior: np.ndarray | None = field(default=None, repr=False)
+    trained_on: int = 0
+
+    def features(self, image: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def fit(self, images: list[np.ndarray], targets: list[np.ndarray]) -> PixelClassifier:
+        """Train on pixels with a target ≥ 0 (label index in ``labels``); −1 is left out."""
+        rng = np.random.default_rng(self.seed)
+        X, y = [], []
+        for img, t in zip(images, targets):
+            if img.shape[:2] != t.shape:
+                raise ValueError(f"image {img.shape[:2]} and targets {t.shape} differ in size")
+            idx = _sample(t, self.per_class, rng, self.balanced)
+            f = self.features(img)
+            X.append(f.reshape(-1, f.shape[-1])[idx])
+            y.append(t.ravel()[idx])
+        X, y = np.concatenate(X), np.concatenate(y)
+        present = np.unique(y)
+        if len(present) < 2:
+            raise ValueError("scribbles must mark at least two labels (found "
+                             f"{', '.join(self.labels[k] for k in present) or 'none'})")  # fmt: skip
+        counts = np.bincount(np.concatenate([t[t >= 0].ravel() for t in targets]), minlength=len(self.labels))
+        counts = (counts > 0).astype(float) if self.balanced else counts + 1.0
+        self.prior = counts / counts.sum()
+        perm = rng.permutation(len(y))
+        n_cal = int(len(y) * self.holdout) if len(y) > 50 else 0
+        cal, train = perm[:n_cal], perm[n_cal:]
+        self._fit(X[train], y[train])
+        self.trained_on = len(train)
+        if n_cal:
+            self.temperature = _fit_temperature(self._proba(X[cal]), y[cal])
+        return self
+
+    def predict_proba(self, image: np.ndarray) -> np.ndarray:
+        """Calibrated probabilities (L, H, W) float32, summing to 1 over labels."""
+        H, W = image.shape[:2]
+        f = self.features(image)
+        p = self._proba(f.reshape(H * W, -1))
+        return _temper(p, self.temperature).T.reshape(len(self.labels), H, W).astype(np.float32)
+
+    def _fit(self, X: np.ndarray, y: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _proba(self, X: np.ndarray) -> np.ndarray:
+        """(n, L) probabilities over all labels (zero for labels never trained)."""
+        raise NotImplementedError
+
+
+def _temper(p: np.ndarray, T: float) -> np.ndarray:
+    q = np.clip(p, EPS, 1.0) ** (1.0 / T)
+    return q / q.sum(1, keepdims=True)
+
+
+def _fit_temperature(p: np.ndarray, y: np.ndarray) -> float:
+    from scipy.optimize import minimize_scalar
+
+    def nll(logt):
+        return -np.log(_temper(p, np.exp(logt))[np.arange(len(y)), y]).mean()
+
+    return float(np.exp(minimize_scalar(nll, bounds=(-3, 3), method="bounded").x))
+
+
+def multiscale_features(image: np.ndarray, sigma_max: float = 16.0) -> np.ndarray:
+    """(H, W, F) float32: skimage's multiscale basic features per colour channel."""
+    from skimage.feature import multiscale_basic_features
+
+    img = np.asarray(image, np.float32)[..., :3] / 255.0
+    return multiscale_basic_features(img, sigma_min=1.0, sigma_max=sigma_max, channel_axis=-1,
+                                     workers=1).astype(np.float32)  # fmt: skip
+
+
+@dataclass
+class ForestClassifier(PixelClassifier):
+    """Random forest on :func:`multiscale_features`."""
+
+    n_estimators: int = 60
+    max_depth: int | None = 18
+    n_jobs: int = 2
+
+    def features(self, image: np.ndarray) -> np.ndarray:
+        return multiscale_features(image)
+
+    def _fit(self, X, y) -> None:
+        from sklearn.ensemble import RandomForestClassifier
+
+        self._rf = RandomForestClassifier(n_estimators=self.n_estimators, max_depth=self.max_depth,
+                                          min_samples_leaf=3, n_jobs=self.n_jobs,
+                                          random_state=self.seed).fit(X, y)  # fmt: skip
+
+    def _proba(self, X) -> np.ndarray:
+        p = np.zeros((len(X), len(self.labels)))
+        p[:, self._rf.classes_] = self._rf.predict_proba(X)
+        return p
+
+
+@dataclass
+class ColourGMM(PixelClassifier):
+    """A Gaussian mixture over CIE-Lab colour per label, priors from the label frequencies."""
+
+    components: int = 4
+
+    def features(self, image: np.ndarray) -> np.ndarray:
+        from skimage.color import rgb2lab
+
+        return rgb2lab(np.asarray(image)[..., :3]).astype(np.float32)
+
+    def _fit(self, X, y) -> None:
+        from sklearn.mixture import GaussianMixture
+
+        self._gmms = {}
+        for k in np.unique(y):
+            xk = X[y == k]
+            n = max(1, min(self.components, len(xk) // 10))
+            self._gmms[int(k)] = GaussianMixture(n, covariance_type="full", reg_covar=1e-2,
+                                                 random_state=self.seed).fit(xk)  # fmt: skip
+
+    def _proba(self, X) -> np.ndarray:
+        logp = np.full((len(X), len(self.labels)), -np.inf)
+        for k, g in self._gmms.items():
+            logp[:, k] = g.score_samples(X) + np.log(self.prior[k])
+        logp -= logp.max(1, keepdims=True)
+        p = np.exp(logp)
+        return p / p.sum(1, keepdims=True)
+
+
+CLASSIFIERS = {"forest": ForestClassifier, "gmm": ColourGMM}
+
+
+def make_classifier(kind: str, labels: tuple[str, ...], **settings) -> PixelClassifier:
+    if kind not in CLASSIFIERS:
+        raise ValueError(f"unknown classifier {kind!r}; choose one of {', '.join(CLASSIFIERS)}")
+    return CLASSIFIERS[kind](tuple(labels), **settings)
+
+
+def classify_scribbles(image: np.ndarray, scribbles: np.ndarray, labels: tuple[str, ...],
+                       kind: str = "forest", **settings) -> tuple[np.ndarray, PixelClassifier]:  # fmt: skip
+    """Train on one image's scribbles and return its probabilities (L, H, W) and the classifier."""
+    if scribbles.shape[:2] != image.shape[:2]:
+        raise ValueError(f"scribbles are {scribbles.shape[1]}×{scribbles.shape[0]}, the image is "
+                         f"{image.shape[1]}×{image.shape[0]}: draw them on the same image")  # fmt: skip
+    t = scribble_targets(scribbles, labels)
+    clf = make_classifier(kind, labels, **settings).fit([image], [t])
+    return clf.predict_proba(image), clf
+
+
+def write_probabilities(prob: np.ndarray, labels: tuple[str, ...], out) -> list:
+    """One 8-bit gray image per label (``OUT/LABEL.png``, white = likely): a scene's likelihood/."""
+    from pathlib import Path
+
+    from .io import write_image_atomic
+
+    out = Path(out)
+    paths = []
+    for k, lab in enumerate(labels):
+        paths.append(out / f"{lab}.png")
+        write_image_atomic(paths[-1], np.round(np.clip(prob[k], 0, 1) * 255).astype(np.uint8))
+    return paths

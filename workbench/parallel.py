@@ -1,0 +1,57 @@
+"""Energies of many θ at once in worker processes: the perturbations of a numerical gradient.
+
+Each worker holds its own copy of the problem (grammar, camera, likelihoods) and its own OSMesa
+context, so derivation (pure Python) and rendering both run side by side. Workers are spawned,
+not forked: a forked GL context is not safe to use.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+
+import numpy as np
+
+_BASE = None  # the worker's Objective
+_SCALED: dict = {}
+
+
+def _init(state: tuple) -> None:
+    global _BASE
+    from .objective import Objective
+
+    _BASE = Objective(*state)
+
+
+def _energy(job: tuple[float, np.ndarray]) -> tuple[float, int]:
+    factor, theta = job
+    if factor != 1.0 and factor not in _SCALED:
+        _SCALED[factor] = _BASE.scaled(factor)
+    obj = _BASE if factor == 1.0 else _SCALED[factor]
+    r0 = obj.renders
+    e = obj.energy(theta)
+    return e, obj.renders - r0
+
+
+class EvaluatorPool:
+    """``workers`` processes evaluating one problem's energy; see :meth:`Objective.energies`."""
+
+    def __init__(self, objective, workers: int = 2) -> None:
+        state = (objective.grammar, objective.camera, objective.likelihood, objective.params)
+        self.workers = workers
+        self._pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init,
+                                         initargs=(state,))  # fmt: skip
+        # start every worker now (imports, GL context) rather than inside the first gradient
+        list(self._pool.map(_energy, [(1.0, objective.params.values)] * workers))
+
+    def energies(self, factor: float, thetas: list[np.ndarray]) -> list[tuple[float, int]]:
+        return list(self._pool.map(_energy, [(factor, np.asarray(t, float)) for t in thetas]))
+
+    def close(self) -> None:
+        self._pool.shutdown(cancel_futures=True)
+
+    def __enter__(self) -> EvaluatorPool:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

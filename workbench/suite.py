@@ -1,0 +1,115 @@
+"""``workbench bench suite``: how often, how well and how fast each searcher recovers θg.
+
+Each scene is fitted from ``trials`` starts drawn uniformly inside the parameter bounds (fixed
+seeds, the same starts for every method). A fit succeeds when every parameter with a truth
+value lies within 2 % of it. Trials run in worker processes, one OSMesa context each.
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+SUCCESS_PCT = 2.0
+SUITE_SCENES = ("three_blocks", "facade", "house", "silo", "mug")
+
+
+def starts(params, trials: int, seed: int) -> np.ndarray:
+    """(trials, n) starting vectors: free parameters uniform in their bounds, fixed ones as given."""
+    rng = np.random.default_rng(seed)
+    u = rng.random((trials, len(params.names)))
+    th = np.array([params.from_unit(row) for row in u])
+    return np.where(params.free, th, params.values)
+
+
+def worst_error_pct(params, theta: np.ndarray, truth: dict[str, float]) -> float:
+    vals = params.as_dict(theta)
+    return max((abs(vals[k] - v) / abs(v) * 100 if v else abs(vals[k]) * 100
+                for k, v in truth.items() if k in vals), default=0.0)  # fmt: skip
+
+
+_SCENES: dict = {}  # per worker process: scene path → (scene, objective)
+
+
+def _trial(job: tuple[str, str, list[float]]) -> dict:
+    from .fit import fit, objective_for
+    from .scene import load_scene
+
+    path, method, theta0 = job
+    if path not in _SCENES:
+        scene = load_scene(path)
+        _SCENES[path] = (scene, objective_for(scene))
+    scene, obj = _SCENES[path]
+    t = time.perf_counter()
+    res = fit(scene, method, theta0=np.asarray(theta0), objective=obj)
+    err = worst_error_pct(obj.params, res.theta, scene.truth_params)
+    return {"error_pct": err, "seconds": time.perf_counter() - t, "renders": res.renders,
+            "evaluations": res.evaluations, "success": err <= SUCCESS_PCT}  # fmt: skip
+
+
+def summarize(trials: list[dict]) -> dict:
+    return {
+        "success_rate": float(np.mean([t["success"] for t in trials])),
+        "median_error_pct": float(np.median([t["error_pct"] for t in trials])),
+        "median_seconds": float(np.median([t["seconds"] for t in trials])),
+        "median_renders": float(np.median([t["renders"] for t in trials])),
+        "trials": len(trials),
+    }
+
+
+def run(scene_paths: dict[str, Path], *, trials: int = 20, methods=("robust", "gd"), seed: int = 0,
+        workers: int | None = None, speed_repeat: int = 20, log=print) -> dict:  # fmt: skip
+    """The suite document: ``scenes`` (first method), ``baseline`` (the others), ``speed``, ``machine``."""
+    from . import bench
+    from .scene import load_scene
+
+    jobs, keys = [], []
+    for name, path in scene_paths.items():
+        scene = load_scene(path)
+        if not scene.truth_params:
+            raise ValueError(f"{path}: the suite needs a scene with [truth] properties")
+        for method in methods:
+            for k, th in enumerate(starts(scene.parameters, trials, seed)):
+                jobs.append((str(path), method, th.tolist()))
+                keys.append((name, method, k))
+    workers = workers or min(os.cpu_count() or 1, 4)
+    results: dict[tuple[str, str], list[dict]] = {}
+    t0 = time.perf_counter()
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        for (name, method, k), r in zip(keys, pool.map(_trial, jobs)):
+            results.setdefault((name, method), []).append(r)
+            log(f"{name:>13} {method:>7} trial {k + 1:>2}/{trials}: worst error {r['error_pct']:7.3f} %  "
+                f"{r['seconds']:6.1f} s  {r['renders']:5d} renders")  # fmt: skip
+    doc: dict = {"scenes": {}, "baseline": {m: {} for m in methods[1:]}, "speed": {},
+                 "settings": {"trials": trials, "seed": seed, "workers": workers, "methods": list(methods),
+                              "success_pct": SUCCESS_PCT, "wall_seconds": time.perf_counter() - t0}}  # fmt: skip
+    for (name, method), rs in results.items():
+        (doc["scenes"] if method == methods[0] else doc["baseline"][method])[name] = summarize(rs)
+    for name, path in scene_paths.items():
+        doc["speed"][name] = bench.speed(path, speed_repeat)
+    doc["machine"] = machine()
+    return doc
+
+
+def machine() -> dict:
+    return {"python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(), "system": platform.platform()}  # fmt: skip
+
+
+def table(doc: dict) -> str:
+    methods = doc["settings"]["methods"]
+    lines = ["| scene | method | success | median worst error % | median s | median renders |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for name in doc["scenes"]:
+        for m in methods:
+            row = doc["scenes"][name] if m == methods[0] else doc["baseline"][m].get(name)
+            if row:
+                lines.append(f"| {name} | {m} | {row['success_rate'] * 100:.0f} % | {row['median_error_pct']:.3f} "
+                             f"| {row['median_seconds']:.1f} | {row['median_renders']:.0f} |")  # fmt: skip
+    return "\n".join(lines)
