@@ -52,11 +52,16 @@ def paper_way_energy(scene, theta, renderer_factory) -> float:
     return total
 
 
+def _jitter(theta: np.ndarray, i: int) -> np.ndarray:
+    """θ moved by ≤ 0.2 % (unclipped: the scaling grids leave the bounds on purpose)."""
+    return theta * (1 + 0.002 * np.sin(i))
+
+
 def _box_costs(obj: Objective, theta: np.ndarray, n: int) -> dict:
     """ms per derive / triangles / render / energy / whole evaluation around θ (jittered, so
     every call derives and renders anew)."""
     ps, g = obj.params, obj.grammar
-    jitter = lambda i: theta * (1 + 0.002 * np.sin(i))  # noqa: E731  (unclipped: scaling leaves the bounds)
+    jitter = lambda i: _jitter(theta, i)  # noqa: E731
     derive_ms = _per_call(lambda i: g.derive(ps.as_dict(jitter(i))), n)
     model = obj.model(theta)
     tris_ms = _per_call(lambda i: model.triangles(obj.label_ids), n)
@@ -78,7 +83,7 @@ def speed(scene_path, n: int = 30) -> dict:
     obj = objective_for(scene)
     theta = scene.parameters.values
     out = _box_costs(obj, theta, n)
-    jitter = lambda i: theta * (1 + 0.002 * np.sin(i))  # noqa: E731
+    jitter = lambda i: _jitter(theta, i)  # noqa: E731
     r = pyrender.OffscreenRenderer(scene.camera.width, scene.camera.height)
     paper_ms = _per_call(lambda i: paper_way_energy(scene, jitter(i), lambda: r), max(3, n // 5))
     r.delete()

@@ -139,7 +139,8 @@ class GLLabelRenderer:
         with _GL_LOCK:
             if self._platform is not None and self._platform._context is not None:
                 # Mesa wants a context current when it is destroyed (pyrender does the same)
-                self._current(*self._size) if self._size else None
+                if self._size:
+                    self._current(*self._size)
                 self._platform.delete_context()
             self._platform = None
 
