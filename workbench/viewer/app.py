@@ -163,16 +163,14 @@ class Workbench:
     def _draw_model(self, model: Model) -> None:
         colors = label_colors(self.scene.labels)
         show_void = self.panels.show_void
-        by_label: dict[str, list[np.ndarray]] = {}
-        voids: list[np.ndarray] = []
-        for t in model.terminals:
-            tri = terminal_triangles(t)
-            if len(tri):
-                (voids if t.void else by_label.setdefault(t.label, [])).append(tri)
-        for lab in self.scene.labels[1:]:
-            tris = by_label.get(lab)
+        # the renderer's batched arrays (boxes in one einsum), split by label id; void terminals,
+        # which the renderer never sees, are meshed one by one
+        all_tris, ids = model.triangles(self.objective.label_ids)
+        voids = [tri for t in model.terminals if t.void and len(tri := terminal_triangles(t))]
+        for k, lab in enumerate(self.scene.labels[1:], start=1):
+            tris = [all_tris[ids == k]]
             name = f"/model/{lab}"
-            if not tris:
+            if not len(tris[0]):
                 self.server.scene.add_mesh_simple(name, np.zeros((3, 3)), np.array([[0, 1, 2]]),
                                                   visible=False)  # fmt: skip
                 continue
