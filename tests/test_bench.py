@@ -69,3 +69,16 @@ def test_bench_speed_table(capsys):
     assert main(["bench", "speed", "three_blocks", "--repeat", "2"]) == 0
     out = capsys.readouterr().out
     assert "| three_blocks |" in out and "speedup_vs_paper_way" in out
+
+
+def test_bench_suite_fit_view_starts_from_a_wrong_camera_and_reports_the_view_error(tmp_path):
+    out = tmp_path / "suite.json"
+    rc = main(["bench", "suite", "three_blocks", "--trials", "2", "--methods", "cmaes", "--workers", "2",
+               "--repeat", "1", "--fit-view", "yaw,pitch", "--view-offset", "4", "--json", str(out)])  # fmt: skip
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert doc["settings"]["fit_view"] == ["yaw", "pitch"] and doc["settings"]["view_offset"] == 4.0
+    row = doc["scenes"]["three_blocks"]
+    assert row["success_rate"] == 1.0, row
+    assert row["median_view_start_axis_deg"] > 1.5 and row["median_view_axis_deg"] < 0.5, row
+    assert row["median_view_yfov_deg"] < 1e-9  # not estimated, not moved

@@ -44,7 +44,9 @@ def cmd_suite(args) -> int:
 
     paths = _scene_files(args.scenes, [DATASETS / n / "scene.toml" for n in suite.SUITE_SCENES])
     doc = suite.run({p.parent.name: p for p in paths}, trials=args.trials, methods=tuple(args.methods.split(",")),
-                    seed=args.seed, workers=args.workers, speed_repeat=args.repeat)  # fmt: skip
+                    seed=args.seed, workers=args.workers, speed_repeat=args.repeat,
+                    fit_view=tuple(args.fit_view.split(",")) if args.fit_view else (),
+                    view_offset=args.view_offset)  # fmt: skip
     print(suite.table(doc))
     _write(doc, args.json)
     return 0
@@ -94,6 +96,10 @@ def register(sub) -> None:
     c.add_argument("--seed", type=int, default=0)
     c.add_argument("--workers", type=int, help="trials run side by side (default: cores, at most 4)")
     c.add_argument("--repeat", type=int, default=20, help="calls per speed measurement")
+    c.add_argument("--fit-view", dest="fit_view", nargs="?", const="yaw,pitch", metavar="NAMES",
+                   help="start each trial from a wrong camera and estimate these view parameters too")  # fmt: skip
+    c.add_argument("--view-offset", dest="view_offset", type=float, default=3.0, metavar="D",
+                   help="with --fit-view: the wrong camera is up to D° (orbit, yfov) and D %% (distance) off")  # fmt: skip
     c.add_argument("--json", metavar="F")
     c.set_defaults(func=cmd_suite)
 

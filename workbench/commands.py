@@ -37,7 +37,10 @@ def cmd_fit(args) -> int:
     from .fit import fit, objective_for, write_fit
 
     scene, theta = _scene_and_theta(args)
-    obj = objective_for(scene)
+    try:
+        obj = objective_for(scene, fit_view=args.fit_view and args.fit_view.split(","))
+    except ValueError as e:
+        raise PSMLError(f"--fit-view: {e}", file="<command line>") from None
     settings = {"seed": args.seed} if args.method != "gd" else {}
     for key in ("gamma", "eps", "max_iter"):
         if getattr(args, key) is not None:
@@ -137,6 +140,10 @@ def register(sub) -> None:
     c.add_argument("--max-iter", dest="max_iter", type=int, help="gd iteration limit")
     c.add_argument("--workers", type=int, default=1,
                    help="processes evaluating gradient perturbations / CMA-ES generations side by side")
+    c.add_argument("--fit-view", dest="fit_view", nargs="?", const="yaw,pitch", metavar="NAMES",
+                   help="estimate the view θv too, near the scene's camera: the orbit yaw,pitch (the "
+                   "default), and distance or yfov on request (hold a size fixed to anchor the "
+                   "scale); writes DIR/camera.toml")  # fmt: skip
     c.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     c.add_argument("--out", required=True, metavar="DIR")
     c.set_defaults(func=cmd_fit)

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -34,8 +34,16 @@ class FitResult:
     stopped: bool = False
 
 
-def objective_for(scene: Scene, renderer=None) -> Objective:
-    return Objective(scene.grammar, scene.camera, scene.likelihood, scene.parameters, renderer)
+def objective_for(scene: Scene, renderer=None, *, fit_view: bool | Sequence[str] = False) -> Objective:
+    """The scene's E(θ); with ``fit_view`` θ also carries the view θv (:mod:`workbench.view`):
+    ``True`` for its orbit (yaw, pitch), or the names of those to estimate."""
+    view = None
+    if fit_view:
+        from .view import DEFAULT_FREE, OrbitView
+
+        free = DEFAULT_FREE if fit_view is True else tuple(fit_view)
+        view = OrbitView.around(scene.camera, scene.grammar.derive(scene.parameters.as_dict()), free=free)
+    return Objective(scene.grammar, scene.camera, scene.likelihood, scene.parameters, renderer, view=view)
 
 
 def fit(scene: Scene, method: str = "robust", *, theta0: np.ndarray | None = None,
@@ -59,13 +67,14 @@ def fit(scene: Scene, method: str = "robust", *, theta0: np.ndarray | None = Non
             obj.pool = None
     ps = obj.params
     theta0 = ps.values if theta0 is None else np.asarray(theta0, float)
+    if len(theta0) == obj.n_model < len(ps):  # θg alone: the view starts at the scene's camera
+        theta0 = np.concatenate([theta0, ps.values[obj.n_model :]])
     ev0, r0 = obj.evaluations, obj.renders
     t0 = time.perf_counter()
-    opt = make_optimizer(method, **settings)
     history: list[Iteration] = []
     best: Iteration | None = None
     stopped = False
-    for step in opt.iterate(obj, theta0):
+    for step in _iterations(obj, method, theta0, settings):
         history.append(step)
         if best is None or step.energy <= best.energy:
             best = step
@@ -79,6 +88,36 @@ def fit(scene: Scene, method: str = "robust", *, theta0: np.ndarray | None = Non
     return FitResult(method, theta0, theta, obj.report(theta).total, obj.report(theta0).total,
                      history, obj.evaluations - ev0, obj.renders - r0,
                      time.perf_counter() - t0, stopped)  # fmt: skip
+
+
+# With a view to estimate: θg alone at the current view, globally and with more restarts (at
+# a view a few degrees off, the right repeat-count basin is narrower), then θg and θv together
+# from there, locally.
+HELD_SETTINGS = {"restarts": 3}
+JOINT_SETTINGS = {"sigma0": 0.05, "restarts": 0}
+VIEW_ROUNDS = 2
+
+
+def _iterations(obj: Objective, method: str, theta0: np.ndarray, settings: dict) -> Iterator[Iteration]:
+    """The searcher's iterations. With a view to estimate, alternate: θg at the current view
+    (a global search over θg and θv together lands in wrong repeat-count basins far more often),
+    then θg and θv together from there, locally; twice, so θg is searched again at a better view."""
+    if obj.view is None or not obj.params.free[obj.n_model :].any():
+        yield from make_optimizer(method, **settings).iterate(obj, theta0)
+        return
+    held, start, index = obj.with_view_free(()), np.asarray(theta0, float), 0
+    gd = method == "gd"
+    alone = {**({} if gd else HELD_SETTINGS), **settings}
+    joint = {**({} if gd else JOINT_SETTINGS), **settings}
+    for _ in range(VIEW_ROUNDS):
+        for o, kw in ((held, alone), (obj, joint)):
+            best = None
+            for step in make_optimizer(method, **kw).iterate(o, start):
+                if gd or best is None or step.energy <= best.energy:
+                    best = step
+                yield replace(step, index=index + step.index)
+            index += step.index + 1
+            start = best.theta
 
 
 def truth_summary(scene: Scene, values: dict[str, float], label_map: np.ndarray) -> dict | None:
@@ -114,12 +153,12 @@ def write_fit(scene: Scene, obj: Objective, result: FitResult, out: str | Path) 
     from .plots import energy_plot
 
     out = Path(out)
-    ps = obj.params
-    values = ps.as_dict(result.theta)
+    ps, n = obj.params, obj.n_model
+    values = obj.model_params.as_dict(result.theta[:n])
     lm, rep = write_render(scene, obj, result.theta, out)
     write_properties(
         out / "params.properties",
-        ps.with_values(result.theta),
+        obj.model_params.with_values(result.theta[:n]),
         header=f"fitted by workbench fit --method {result.method}\nscene: {scene.path}",
     )
     names = ps.names
@@ -135,7 +174,7 @@ def write_fit(scene: Scene, obj: Objective, result: FitResult, out: str | Path) 
         "method": result.method,
         "scene": str(scene.path),
         "params": values,
-        "initial_params": ps.as_dict(result.theta0),
+        "initial_params": obj.model_params.as_dict(result.theta0[:n]),
         "energy": result.energy,
         "initial_energy": result.initial_energy,
         "per_label": rep.per_label,
@@ -149,6 +188,13 @@ def write_fit(scene: Scene, obj: Objective, result: FitResult, out: str | Path) 
             for h in result.history
         ],
     }
+    if obj.view is not None:
+        from .synth import camera_toml
+
+        table = obj.view.table(result.theta[n:])
+        doc["view"] = {"params": dict(zip(ps.names[n:], map(float, result.theta[n:]))), "camera": table}
+        write_text_atomic(out / "camera.toml", f"# the view fitted by workbench fit --fit-view\n"
+                                               f"{camera_toml(table)}\n")  # fmt: skip
     truth = truth_summary(scene, values, lm)
     if truth is not None:
         doc["truth"] = truth

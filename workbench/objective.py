@@ -15,6 +15,7 @@ from .likelihood import Likelihood
 from .model import Model
 from .psml import Grammar, ParameterSet
 from .render import LabelRenderer, default_renderer
+from .view import OrbitView
 
 
 class Objective:
@@ -22,16 +23,23 @@ class Objective:
 
     ``energy`` returns the mean cost per pixel (E / pixels) so that step sizes and tolerances
     do not depend on the image size; :meth:`report` gives the paper's total E.
+
+    With a ``view`` (:class:`~workbench.view.OrbitView`) θ = (θg, θv): its last entries move the
+    camera too, so the view is estimated with the model.
     """
 
     def __init__(self, grammar: Grammar, camera: Camera, likelihood: Likelihood,
                  params: ParameterSet | None = None, renderer: LabelRenderer | None = None,
-                 _counts: list[int] | None = None) -> None:  # fmt: skip
+                 _counts: list[int] | None = None, view: OrbitView | None = None) -> None:  # fmt: skip
         if likelihood.shape != (camera.height, camera.width):
             raise ValueError(f"likelihood {likelihood.shape} does not match camera "
                              f"{camera.height}×{camera.width}")  # fmt: skip
         self.grammar, self.camera, self.likelihood = grammar, camera, likelihood
-        self.params = params or grammar.parameters
+        self.model_params = params or grammar.parameters
+        self.view = view
+        self.params = (self.model_params if view is None else
+                       ParameterSet(self.model_params.params + view.parameters.params))  # fmt: skip
+        self.n_model = len(self.model_params)
         self.renderer = renderer or default_renderer()
         self.energy_fn = EnergyFunction(likelihood)
         self.label_ids = {lab: k for k, lab in enumerate(likelihood.labels)}
@@ -56,15 +64,22 @@ class Objective:
         return self.params.as_dict(theta)
 
     def model(self, theta: np.ndarray) -> Model:
-        return self.grammar.derive(self.values(theta))
+        return self.grammar.derive(self.model_params.as_dict(np.asarray(theta)[: self.n_model]))
+
+    def camera_at(self, theta: np.ndarray) -> Camera:
+        """The view at θ: the scene's own unless θv is being estimated."""
+        if self.view is None:
+            return self.camera
+        return self.view.camera(np.asarray(theta)[self.n_model :], like=self.camera)
 
     def label_map(self, theta: np.ndarray, model: Model | None = None) -> np.ndarray:
         model = model or self.model(theta)
-        key = model.fingerprint
+        camera = self.camera_at(theta)
+        key = model.fingerprint + camera.pose.tobytes() + np.float64(camera.fy).tobytes()
         with self._lock:
             if self._last is not None and self._last[0] == key:
                 return self._last[1]
-            lm = self.renderer.render(model, self.camera, self.label_ids)
+            lm = self.renderer.render(model, camera, self.label_ids)
             self._counts[1] += 1
             self._last = (key, lm)
         return lm
@@ -89,7 +104,18 @@ class Objective:
     def scaled(self, factor: float) -> Objective:
         """The same problem at ``factor`` × resolution (shares the renderer)."""
         cam = self.camera.scaled(factor)
-        out = Objective(self.grammar, cam, self.likelihood.resized(cam.height, cam.width),
-                        self.params, self.renderer, self._counts)  # fmt: skip
+        return self._sibling(cam, self.likelihood.resized(cam.height, cam.width), self.view, factor)
+
+    def with_view_free(self, free: tuple[str, ...]) -> Objective:
+        """The same problem with only the view parameters ``free`` free (θ keeps its length)."""
+        from dataclasses import replace
+
+        return self._sibling(self.camera, self.likelihood, replace(self.view, free=tuple(free)), 1.0)
+
+    def _sibling(self, camera: Camera, likelihood: Likelihood, view, factor: float) -> Objective:
+        # shares the renderer, the counters and the worker pool: the pool's workers only need
+        # θ, its length unchanged, and the resolution factor
+        out = Objective(self.grammar, camera, likelihood, self.model_params, self.renderer,
+                        self._counts, view)  # fmt: skip
         out.factor, out.pool = self.factor * factor, self.pool
         return out

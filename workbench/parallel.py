@@ -20,7 +20,8 @@ def _init(state: tuple) -> None:
     global _BASE
     from .objective import Objective
 
-    _BASE = Objective(*state)
+    *args, view = state
+    _BASE = Objective(*args, view=view)
 
 
 def _energy(job: tuple[float, np.ndarray]) -> tuple[float, int]:
@@ -37,7 +38,8 @@ class EvaluatorPool:
     """``workers`` processes evaluating one problem's energy; see :meth:`Objective.energies`."""
 
     def __init__(self, objective, workers: int = 2) -> None:
-        state = (objective.grammar, objective.camera, objective.likelihood, objective.params)
+        state = (objective.grammar, objective.camera, objective.likelihood, objective.model_params,
+                 objective.view)  # fmt: skip
         self.workers = workers
         self._pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init,
                                          initargs=(state,))  # fmt: skip

@@ -37,34 +37,58 @@ def worst_error_pct(params, theta: np.ndarray, truth: dict[str, float]) -> float
 _SCENES: dict = {}  # per worker process: scene path → (scene, objective)
 
 
-def _trial(job: tuple[str, str, list[float]]) -> dict:
+def view_offsets(names: tuple[str, ...], trials: int, offset: float, seed: int) -> np.ndarray:
+    """(trials, 4) θv offsets (yaw°, pitch°, distance factor − 1, yfov°), zero where not estimated."""
+    from .view import VIEW_NAMES
+
+    rng = np.random.default_rng(seed + 1)
+    d = rng.uniform(-offset, offset, (trials, 4)) * np.array([1, 1, 0.01, 1])
+    return d * np.array([n[5:] in names for n in VIEW_NAMES])
+
+
+def _trial(job: tuple) -> dict:
+    from dataclasses import replace
+
     from .fit import fit, objective_for
     from .scene import load_scene
+    from .view import view_error
 
-    path, method, theta0 = job
+    path, method, theta0, view, offset = job
     if path not in _SCENES:
         scene = load_scene(path)
         _SCENES[path] = (scene, objective_for(scene))
     scene, obj = _SCENES[path]
+    out = {}
+    if view:
+        ref = objective_for(scene, obj.renderer, fit_view=view).view
+        wrong = ref.camera(ref.parameters.values + np.asarray(offset))
+        truth_cam, scene = scene.camera, replace(scene, camera=wrong)
+        obj = objective_for(scene, obj.renderer, fit_view=view)
     t = time.perf_counter()
     res = fit(scene, method, theta0=np.asarray(theta0), objective=obj)
-    err = worst_error_pct(obj.params, res.theta, scene.truth_params)
+    err = worst_error_pct(obj.model_params, res.theta[: obj.n_model], scene.truth_params)
+    if view:
+        out = {"view_" + k: v for k, v in view_error(obj.camera_at(res.theta), truth_cam).items()}
+        out["view_start_axis_deg"] = view_error(wrong, truth_cam)["axis_deg"]
     return {"error_pct": err, "seconds": time.perf_counter() - t, "renders": res.renders,
-            "evaluations": res.evaluations, "success": err <= SUCCESS_PCT}  # fmt: skip
+            "evaluations": res.evaluations, "success": err <= SUCCESS_PCT, **out}  # fmt: skip
 
 
 def summarize(trials: list[dict]) -> dict:
+    med = {k: float(np.median([t[k] for t in trials])) for k in trials[0] if k.startswith("view_")}
     return {
         "success_rate": float(np.mean([t["success"] for t in trials])),
         "median_error_pct": float(np.median([t["error_pct"] for t in trials])),
         "median_seconds": float(np.median([t["seconds"] for t in trials])),
         "median_renders": float(np.median([t["renders"] for t in trials])),
         "trials": len(trials),
+        **{"median_" + k: v for k, v in med.items()},
     }
 
 
 def run(scene_paths: dict[str, Path], *, trials: int = 20, methods=("robust", "gd"), seed: int = 0,
-        workers: int | None = None, speed_repeat: int = 20, log=print) -> dict:  # fmt: skip
+        workers: int | None = None, speed_repeat: int = 20, fit_view: tuple[str, ...] = (),
+        view_offset: float = 3.0, log=print) -> dict:  # fmt: skip
     """The suite document: ``scenes`` (first method), ``baseline`` (the others), ``speed``, ``machine``."""
     from . import bench
     from .scene import load_scene
@@ -74,9 +98,10 @@ def run(scene_paths: dict[str, Path], *, trials: int = 20, methods=("robust", "g
         scene = load_scene(path)
         if not scene.truth_params:
             raise ValueError(f"{path}: the suite needs a scene with [truth] properties")
+        offsets = view_offsets(fit_view, trials, view_offset, seed)
         for method in methods:
             for k, th in enumerate(starts(scene.parameters, trials, seed)):
-                jobs.append((str(path), method, th.tolist()))
+                jobs.append((str(path), method, th.tolist(), tuple(fit_view), offsets[k].tolist()))
                 keys.append((name, method, k))
     workers = workers or min(os.cpu_count() or 1, 4)
     results: dict[tuple[str, str], list[dict]] = {}
@@ -88,7 +113,8 @@ def run(scene_paths: dict[str, Path], *, trials: int = 20, methods=("robust", "g
                 f"{r['seconds']:6.1f} s  {r['renders']:5d} renders")  # fmt: skip
     doc: dict = {"scenes": {}, "baseline": {m: {} for m in methods[1:]}, "speed": {},
                  "settings": {"trials": trials, "seed": seed, "workers": workers, "methods": list(methods),
-                              "success_pct": SUCCESS_PCT, "wall_seconds": time.perf_counter() - t0}}  # fmt: skip
+                              "success_pct": SUCCESS_PCT, "wall_seconds": time.perf_counter() - t0,
+                              "fit_view": list(fit_view), "view_offset": view_offset if fit_view else 0.0}}  # fmt: skip
     for (name, method), rs in results.items():
         (doc["scenes"] if method == methods[0] else doc["baseline"][method])[name] = summarize(rs)
     for name, path in scene_paths.items():
@@ -104,12 +130,17 @@ def machine() -> dict:
 
 def table(doc: dict) -> str:
     methods = doc["settings"]["methods"]
-    lines = ["| scene | method | success | median worst error % | median s | median renders |",
-             "|---|---|---|---|---|---|"]  # fmt: skip
+    view = bool(doc["settings"].get("fit_view"))
+    lines = ["| scene | method | success | median worst error % | median s | median renders |"
+             + (" median start axis ° | median view axis ° | median eye offset | median yfov ° |" if view else ""),
+             "|---|---|---|---|---|---|" + ("---|---|---|---|" if view else "")]  # fmt: skip
     for name in doc["scenes"]:
         for m in methods:
             row = doc["scenes"][name] if m == methods[0] else doc["baseline"][m].get(name)
             if row:
                 lines.append(f"| {name} | {m} | {row['success_rate'] * 100:.0f} % | {row['median_error_pct']:.3f} "
-                             f"| {row['median_seconds']:.1f} | {row['median_renders']:.0f} |")  # fmt: skip
+                             f"| {row['median_seconds']:.1f} | {row['median_renders']:.0f} |"
+                             + (f" {row['median_view_start_axis_deg']:.2f} | {row['median_view_axis_deg']:.3f} "
+                                f"| {row['median_view_eye']:.3f} "
+                                f"| {row['median_view_yfov_deg']:.3f} |" if view else ""))  # fmt: skip
     return "\n".join(lines)

@@ -5,13 +5,16 @@
 2. CMA-ES again at half resolution from the best point with a smaller step;
 3. a compass (pattern) search at full resolution, with random diagonal moves when no axis move
    helps: derivative-free, so the discrete jumps of repeat counts cannot send it astray, and it
-   only ever accepts lower energies.
+   only ever accepts lower energies;
+4. while it helps (``fine_rounds``), a narrow CMA-ES at full resolution and the compass search
+   again: CMA-ES follows coupled, weakly observed valleys where the compass search stalls.
 ``restarts`` repeats stage 1 from fresh random starts and keeps the best.
 """
 
 from __future__ import annotations
 
 import warnings
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -34,6 +37,9 @@ class CoarseToFineCMA:
     sweep_starts: int = 1  # the sweeps run from θ0 and from sweep_starts − 1 random points
     pattern_step: float = 0.02  # first compass step, fraction of each range
     pattern_min: float = 5e-4
+    fine_rounds: int = 2  # compass search, then a narrow full-resolution CMA-ES, while it helps
+    fine_evals: int = 300
+    fine_sigma: float = 0.01
     max_iter: int = 10_000
     seed: int = 0
     name: str = "cmaes"
@@ -58,6 +64,11 @@ class CoarseToFineCMA:
                 best = es.result.xbest
                 if best is not None:
                     yield self._embed(u0, free, np.asarray(best)[:n]), float(es.result.fbest)
+
+    def _cma_end(self, obj, u0, sigma, evals, seed, free) -> np.ndarray:
+        """The best point of a whole CMA-ES run (``u0`` if it stops at once)."""
+        last = deque(self._cma(obj, u0, sigma, evals, seed, free), maxlen=1)
+        return last[0][0] if last else u0
 
     @staticmethod
     def _embed(u0, free, x) -> np.ndarray:
@@ -110,15 +121,26 @@ class CoarseToFineCMA:
             if e < e_best:
                 u_best, e_best = u_stage, e
             yield rec
-        u_mid = u_best
-        for u, _ in self._cma(mid, u_best, 0.05,
-                              self.mid_evals, self.seed + 99, free):  # fmt: skip
-            u_mid = u
+        u_mid = self._cma_end(mid, u_best, 0.05, self.mid_evals, self.seed + 99, free)
         rec, e = emit(u_mid)
         if e < e_best:
             u_best, e_best = u_mid, e
         yield rec
-        yield from self._pattern(objective, u_best, e_best, free, emit)
+        for polish in range(self.fine_rounds + 1):
+            for rec in self._pattern(objective, u_best, e_best, free, emit):
+                yield rec
+            u_best, e_best = ps.to_unit(rec.theta), rec.energy
+            if polish == self.fine_rounds:
+                break
+            # a narrow CMA-ES at full resolution: it follows the coupled, weakly observed valleys
+            # (a handle's depth against its reach) where the compass search stalls on a bump
+            u_fine = self._cma_end(objective, u_best, self.fine_sigma, self.fine_evals,
+                                   self.seed + 55 + polish, free)  # fmt: skip
+            rec, e = emit(u_fine)
+            yield rec
+            if e >= e_best - 1e-12:
+                break
+            u_best, e_best = u_fine, e
 
     def _sweep(self, obj: Objective, u: np.ndarray, free: np.ndarray) -> np.ndarray:
         """Scan each free coordinate over a grid of its whole range, keep the best, repeat: global
@@ -126,12 +148,15 @@ class CoarseToFineCMA:
         ps = obj.params
         grid = np.linspace(0.0, 1.0, self.sweep_points)
         u = u.copy()
+        e = obj.energy(ps.from_unit(u))
         for _ in range(self.sweeps):
             for i in free:
-                cands = np.repeat(u[None], len(grid) + 1, axis=0)
-                cands[1:, i] = grid
+                cands = np.repeat(u[None], len(grid), axis=0)
+                cands[:, i] = grid
                 es = obj.energies([ps.from_unit(c) for c in cands])
-                u = cands[int(np.argmin(es))]
+                k = int(np.argmin(es))
+                if es[k] < e:  # ties keep the current point
+                    u, e = cands[k], float(es[k])
         return u
 
     def _pattern(self, objective, u, e, free, emit) -> Iterator[Iteration]:
