@@ -89,8 +89,7 @@ class OrbitView:
         """A scene's ``[camera]`` table for θv (DESIGN.md): paste it to fix the fitted view."""
         cam = self.camera(v)
         return {"width": cam.width, "height": cam.height, "eye": cam.eye.tolist(),
-                "target": (cam.eye - cam.pose[:3, 2] * np.linalg.norm(self.pivot - self.base.eye)
-                           * float(v[2])).tolist(),
+                "target": self.pivot.tolist(),  # the orbit keeps the camera aimed at it
                 "up": cam.pose[:3, 1].tolist(), "fx": cam.fx, "fy": cam.fy, "cx": cam.cx,
                 "cy": cam.cy, "znear": cam.znear, "zfar": cam.zfar}  # fmt: skip
 

@@ -82,9 +82,9 @@ class CoarseToFineCMA:
         rng = np.random.default_rng(self.seed)
         it = 0
 
-        def emit(u):
+        def emit(u, e=None):  # e: u's full-resolution energy when already known
             nonlocal it
-            e = objective.energy(ps.from_unit(u))
+            e = objective.energy(ps.from_unit(u)) if e is None else e
             it += 1
             return Iteration(it, ps.from_unit(u), e, objective.evaluations, objective.renders), e
 
@@ -191,5 +191,5 @@ class CoarseToFineCMA:
             # expand after a success (a crawl at a step too small to move a pixel edge ends early
             # on a quantised energy), contract after a failure
             step = min(2 * step, self.pattern_step) if improved else step / 2
-            rec, _ = emit(u)
+            rec, _ = emit(u, e)
             yield rec
