@@ -79,7 +79,7 @@ def test_depth_and_shape_limits_stop_with_error():
     assert "more than 10 shapes" in err.message
     extra = "method M() { double x = 0; for (int i = 0; i < 1e12; i++) { x = x + 1; } }"
     err = error_of(f"grammar T {{ {extra} method main() {{ rules {{ Axiom::{{m()}}; }} }} }}")
-    assert "statement steps" in err.message
+    assert "evaluation steps" in err.message
 
 
 def test_deep_nesting_is_an_error_not_a_crash():

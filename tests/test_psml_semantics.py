@@ -6,7 +6,7 @@ from conftest import GRAMMARS
 from psml_util import derive
 
 from workbench import load_grammar
-from workbench.geometry import terminal_triangles
+from workbench.geometry import model_triangles, terminal_triangles
 
 
 def by_label(model):
@@ -141,7 +141,7 @@ def test_every_shipped_grammar_derives(name):
     g = load_grammar(GRAMMARS / f"{name}.psml")
     m = g.derive()
     assert m.visible and len(g.parameters) >= 4
-    tris, ids = m.triangles()
+    tris, ids = model_triangles(m)
     assert tris.shape[1:] == (3, 3) and len(ids) == len(tris) and np.isfinite(tris).all()
 
 

@@ -8,6 +8,7 @@ import numpy as np
 
 from .camera import Camera
 from .fit import objective_for
+from .geometry import model_triangles
 from .objective import Objective
 from .scene import load_scene
 
@@ -20,31 +21,34 @@ def _per_call(fn, n: int) -> float:
     return (time.perf_counter() - t) / n * 1e3
 
 
-def paper_way_energy(scene, theta, renderer_factory) -> float:
-    """The paper's cost model: a fresh scene with one node per terminal, one pass per label."""
+def paper_way_energy(scene, theta, renderer) -> float:
+    """The paper's cost model, made fair: one derivation and one pyrender scene per θ (a node
+    per terminal, meshed once), then one flat render pass per label, each colouring that label's
+    terminals white and the rest black so occlusion holds; background is what no pass covers."""
     import pyrender
 
     from .geometry import terminal_triangles
 
     model = scene.grammar.derive(scene.parameters.as_dict(theta))
     cam = scene.camera
-    total = 0.0
-    r = renderer_factory()
+    ps = pyrender.Scene(bg_color=[0, 0, 0, 0], ambient_light=[1, 1, 1])
+    materials: list[tuple[str, pyrender.Material]] = []
+    for t in model.visible:
+        tri = terminal_triangles(t).reshape(-1, 3).astype(np.float32)
+        if len(tri):
+            mat = pyrender.MetallicRoughnessMaterial(baseColorFactor=[0.0, 0.0, 0.0, 1.0])
+            ps.add(pyrender.Mesh([pyrender.Primitive(positions=tri, material=mat, mode=4)]))
+            materials.append((t.label, mat))
+    ps.add(pyrender.IntrinsicsCamera(cam.fx, cam.fy, cam.cx, cam.cy, znear=cam.znear, zfar=cam.zfar),
+           pose=cam.pose)  # fmt: skip
     cost = scene.likelihood.cost
+    total = 0.0
     covered = np.zeros((cam.height, cam.width), bool)
+    flags = pyrender.RenderFlags.FLAT | pyrender.RenderFlags.SKIP_CULL_FACES
     for k, lab in enumerate(scene.labels[1:], start=1):
-        ps = pyrender.Scene(bg_color=[0, 0, 0, 0], ambient_light=[1, 1, 1])
-        for t in model.visible:
-            tri = terminal_triangles(t).reshape(-1, 3).astype(np.float32)
-            if not len(tri):
-                continue
-            col = np.zeros((len(tri), 4), np.float32)
-            col[:, 0] = 1.0 if t.label == lab else 0.0
-            col[:, 3] = 1
-            ps.add(pyrender.Mesh([pyrender.Primitive(positions=tri, color_0=col, mode=4)]))
-        ps.add(pyrender.IntrinsicsCamera(cam.fx, cam.fy, cam.cx, cam.cy, znear=cam.znear,
-                                         zfar=cam.zfar), pose=cam.pose)  # fmt: skip
-        color, depth = r.render(ps, flags=pyrender.RenderFlags.FLAT | pyrender.RenderFlags.SKIP_CULL_FACES)
+        for label, mat in materials:
+            mat.baseColorFactor = [1.0, 1.0, 1.0, 1.0] if label == lab else [0.0, 0.0, 0.0, 1.0]
+        color, depth = renderer.render(ps, flags=flags)
         mask = color[..., 0] > 127
         covered |= depth > 0
         total += float(cost[k][mask].sum())
@@ -64,8 +68,8 @@ def _box_costs(obj: Objective, theta: np.ndarray, n: int) -> dict:
     jitter = lambda i: _jitter(theta, i)  # noqa: E731
     derive_ms = _per_call(lambda i: g.derive(ps.as_dict(jitter(i))), n)
     model = obj.model(theta)
-    tris_ms = _per_call(lambda i: model.triangles(obj.label_ids), n)
-    tris, ids = model.triangles(obj.label_ids)
+    tris_ms = _per_call(lambda i: model_triangles(model, obj.label_ids), n)
+    tris, ids = model_triangles(model, obj.label_ids)
     render_ms = _per_call(lambda i: obj.renderer.render_triangles(tris, ids, obj.camera), n)
     lm = obj.label_map(theta)
     energy_ms = _per_call(lambda i: obj.energy_fn.total(lm), n)
@@ -85,7 +89,7 @@ def speed(scene_path, n: int = 30) -> dict:
     out = _box_costs(obj, theta, n)
     jitter = lambda i: _jitter(theta, i)  # noqa: E731
     r = pyrender.OffscreenRenderer(scene.camera.width, scene.camera.height)
-    paper_ms = _per_call(lambda i: paper_way_energy(scene, jitter(i), lambda: r), max(3, n // 5))
+    paper_ms = _per_call(lambda i: paper_way_energy(scene, jitter(i), r), max(3, n // 5))
     r.delete()
     out["paper_way_ms_per_eval"] = paper_ms
     out["speedup_vs_paper_way"] = paper_ms / out["ms_per_eval"]
@@ -121,9 +125,15 @@ def scaling(scene_path, n: int = 10, sizes=(0.25, 0.5, 1.0, 2.0),
 
 
 def run(scenes, n: int = 30) -> dict:
-    from .suite import machine
-
     return {"speed": {_name(s): speed(s, n) for s in scenes}, "machine": machine()}
+
+
+def machine() -> dict:
+    import os
+    import platform
+
+    return {"python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(), "system": platform.platform()}  # fmt: skip
 
 
 def _name(path) -> str:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .cli import _EXTRA, DEFAULT_SCENE
+from .commands import DEFAULT_SCENE
 
 DATASETS = DEFAULT_SCENE.parents[1]
 
@@ -77,6 +77,7 @@ def cmd_artdeco(args) -> int:
 
 
 def register(sub) -> None:
+    """Add ``workbench bench`` and its sub-commands to ``sub``."""
     b = sub.add_parser("bench", help="benchmarks: speed (default), suite, scaling, artdeco")
     b.set_defaults(func=cmd_speed, scenes=[], repeat=30, json=None)
     bs = b.add_subparsers(dest="bench_command", metavar="{speed,suite,scaling,artdeco}")
@@ -122,5 +123,3 @@ def register(sub) -> None:
     c.add_argument("--json", metavar="F")
     c.set_defaults(func=cmd_artdeco)
 
-
-_EXTRA.append(register)

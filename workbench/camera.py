@@ -114,7 +114,7 @@ def camera_from_dict(d: Mapping, file: str = "<camera>") -> Camera:
             return default
         v = d[key]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise PSMLError(f"[camera] {key} must be a number, got {v!r}", file=file)
+            raise PSMLError(f"[camera] {key} must be a finite number, got {v!r}", file=file)
         return float(v)
 
     def vec(key, default=None):
@@ -122,13 +122,16 @@ def camera_from_dict(d: Mapping, file: str = "<camera>") -> Camera:
         if v is None:
             raise PSMLError(f"[camera] needs {key!r} = [x, y, z]", file=file)
         if not (isinstance(v, (list, tuple)) and len(v) == 3 and
-                all(isinstance(c, (int, float)) and not isinstance(c, bool) for c in v)):  # fmt: skip
-            raise PSMLError(f"[camera] {key} must be three numbers, got {v!r}", file=file)
+                all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)
+                    for c in v)):  # fmt: skip
+            raise PSMLError(f"[camera] {key} must be three finite numbers, got {v!r}", file=file)
         return v
 
-    width, height = int(num("width")), int(num("height"))
-    if width <= 0 or height <= 0 or width > 8192 or height > 8192:
-        raise PSMLError(f"[camera] width and height must be in 1..8192, got {width}×{height}", file=file)
+    w, h = num("width"), num("height")
+    if not (w.is_integer() and h.is_integer() and 1 <= w <= 8192 and 1 <= h <= 8192):
+        raise PSMLError(f"[camera] width and height must be whole numbers in 1..8192, got {w:g}×{h:g}",
+                        file=file)  # fmt: skip
+    width, height = int(w), int(h)
     znear, zfar = num("znear", 0.05), num("zfar", 1000.0)
     if not 0 < znear < zfar:
         raise PSMLError(f"[camera] needs 0 < znear < zfar, got {znear}, {zfar}", file=file)

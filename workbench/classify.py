@@ -229,11 +229,11 @@ def write_probabilities(prob: np.ndarray, labels: tuple[str, ...], out) -> list:
     """One 8-bit gray image per label (``OUT/LABEL.png``, white = likely): a scene's likelihood/."""
     from pathlib import Path
 
-    from .io import write_image_atomic
+    from .io import child, write_image_atomic
 
     out = Path(out)
     paths = []
     for k, lab in enumerate(labels):
-        paths.append(out / f"{lab}.png")
+        paths.append(child(out, f"{lab}.png"))
         write_image_atomic(paths[-1], np.round(np.clip(prob[k], 0, 1) * 255).astype(np.uint8))
     return paths

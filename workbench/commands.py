@@ -1,12 +1,78 @@
-"""The pipeline's sub-commands (render, fit, synth, serve), registered on the CLI."""
+"""The pipeline's sub-commands (check, derive, render, fit, synth, classify, serve)."""
 
 from __future__ import annotations
 
+import json
+import math
 import sys
 from pathlib import Path
 
-from .cli import _EXTRA, DEFAULT_SCENE, _check_names, _sets
 from .psml import PSMLError
+
+DEFAULT_SCENE = Path(__file__).resolve().parent.parent / "datasets" / "three_blocks" / "scene.toml"
+
+
+def _sets(pairs: list[str] | None) -> dict[str, float]:
+    out = {}
+    for item in pairs or []:
+        key, sep, value = item.partition("=")
+        try:
+            if not sep or not math.isfinite(v := float(value)):
+                raise ValueError
+            out[key.strip()] = v
+        except ValueError:
+            raise PSMLError(f"--set {item!r}: expected NAME=NUMBER (a finite number), e.g. building.width=10",
+                            file="<command line>") from None  # fmt: skip
+    return out
+
+
+def _check_names(values: dict[str, float], names, where: str) -> None:
+    import difflib
+
+    for k in values:
+        if k not in names:
+            close = difflib.get_close_matches(k, list(names), 3)
+            raise PSMLError(f"--set: {k!r} is not a parameter of {where}", file="<command line>",
+                            hint=f"did you mean {', '.join(close)}?" if close else
+                            "parameters: " + ", ".join(names))  # fmt: skip
+
+
+def cmd_check(args) -> int:
+    from .psml import load_grammar
+
+    g = load_grammar(args.grammar, args.properties)
+    d = g.check()
+    for w in d.warnings:
+        print(w)
+    vis = d.model.visible
+    print(f"{args.grammar}: ok: {len(vis)} visible terminal(s), "
+          f"{len(d.model.terminals) - len(vis)} void, {len(g.parameters)} parameter(s), "
+          f"labels: {', '.join(d.model.labels) or '(none)'}")  # fmt: skip
+    return 0
+
+
+def cmd_derive(args) -> int:
+    from .geometry import export
+    from .psml import load_grammar
+
+    g = load_grammar(args.grammar, args.properties)
+    values = _sets(args.set)
+    _check_names(values, g.parameters.names, args.grammar)
+    model = g.derive(values)
+    params = g.parameters.with_values(values) if values else g.parameters
+    doc = {
+        "parameters": [p.as_dict() for p in params.params],
+        "terminals": [t.as_dict() for t in model.visible],
+    }
+    if args.json:
+        from .io import write_json_atomic
+
+        write_json_atomic(args.json, doc)
+    if args.out:
+        export(model, args.out)
+    if not args.json:
+        print(json.dumps(doc, indent=2))
+    return 0
 
 
 def _scene_and_theta(args):
@@ -21,13 +87,10 @@ def _scene_and_theta(args):
 
 def cmd_render(args) -> int:
     from .fit import objective_for, write_render
-    from .io import write_json_atomic
 
     scene, theta = _scene_and_theta(args)
     obj = objective_for(scene)
     _, rep = write_render(scene, obj, theta, Path(args.out))
-    doc = {**rep.as_dict(), "params": scene.parameters.as_dict(theta)}
-    write_json_atomic(Path(args.out) / "energy.json", doc)
     print(f"Energy {rep.total:.1f} (" + ", ".join(f"{k} {v:.1f}" for k, v in rep.per_label.items())
           + f") → {args.out}")  # fmt: skip
     return 0
@@ -116,7 +179,21 @@ def cmd_synth(args) -> int:
 
 
 def register(sub) -> None:
+    """Add the pipeline's sub-commands to ``sub`` (an argparse sub-parser group)."""
     from .optimize import METHODS
+
+    c = sub.add_parser("check", help="parse and derive a grammar once; print diagnostics")
+    c.add_argument("grammar")
+    c.add_argument("--properties", help="a properties layer read before the grammar's own")
+    c.set_defaults(func=cmd_check)
+
+    c = sub.add_parser("derive", help="build the model; JSON of parameters and terminals")
+    c.add_argument("grammar")
+    c.add_argument("--properties")
+    c.add_argument("--set", action="append", metavar="K=V", help="set a parameter (full name)")
+    c.add_argument("--json", metavar="F", help="write the JSON here instead of stdout")
+    c.add_argument("--out", metavar="MODEL.glb", help="export the model (.glb, .obj, .ply, .stl)")
+    c.set_defaults(func=cmd_derive)
 
     c = sub.add_parser("render", help="label masks, overlay and energy of a scene at θ")
     c.add_argument("scene")
@@ -162,15 +239,31 @@ def register(sub) -> None:
     c.add_argument("--out", required=True, metavar="DIR")
     c.set_defaults(func=cmd_synth)
 
+    register_classify(sub)
+    register_serve(sub)
 
-_EXTRA.append(register)
+
 __all__ = ["DEFAULT_SCENE", "register"]
+
+
+def _labels_option(text: str) -> tuple[str, ...]:
+    """``--labels a,b,…`` → (background, a, b, …); each an identifier (labels name files)."""
+    from .model import BACKGROUND, label_error
+
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    for name in names:
+        if err := label_error(name):
+            raise PSMLError(f"--labels: {err}", file="<command line>")
+    low = [BACKGROUND if n.lower() == "bg" else n.lower() for n in names]
+    if len(set(low)) < len(low):
+        raise PSMLError(f"--labels {text!r} names a label twice (labels compare case-insensitively)",
+                        file="<command line>")  # fmt: skip
+    return tuple(dict.fromkeys([BACKGROUND, *low]))
 
 
 def cmd_classify(args) -> int:
     from .classify import classify_scribbles, write_probabilities
-    from .io import read_image, write_image_atomic, write_json_atomic
-    from .model import BACKGROUND
+    from .io import read_image, result_set, write_image_atomic, write_json_atomic
     from .overlay import label_image
 
     if args.scene:
@@ -178,19 +271,19 @@ def cmd_classify(args) -> int:
 
         labels = load_scene(args.scene).labels
     elif args.labels:
-        labels = tuple(dict.fromkeys([BACKGROUND, *(x.strip().lower() for x in args.labels.split(",") if x.strip())]))
+        labels = _labels_option(args.labels)
     else:
         raise ValueError("give the labels: --labels wall,window,... or --scene scene.toml")
     image = read_image(args.image, mode="RGB")
     scribbles = read_image(args.scribbles, mode="RGBA")
     prob, clf = classify_scribbles(image, scribbles, labels, args.classifier)
-    out = Path(args.out)
-    write_probabilities(prob, labels, out)
-    write_image_atomic(out / "argmax.png", label_image(prob.argmax(0), labels))
-    write_json_atomic(out / "classifier.json", {"classifier": args.classifier, "labels": list(labels),
-                                                "scribbled_pixels": clf.trained_on, "temperature": clf.temperature,
-                                                "image": str(args.image), "scribbles": str(args.scribbles)})  # fmt: skip
-    print(f"{len(labels)} likelihood images ({', '.join(labels)}) → {out}")
+    with result_set(args.out) as out:
+        write_probabilities(prob, labels, out)
+        write_image_atomic(out / "argmax.png", label_image(prob.argmax(0), labels))
+        write_json_atomic(out / "classifier.json", {
+            "classifier": args.classifier, "labels": list(labels), "scribbled_pixels": clf.trained_on,
+            "temperature": clf.temperature, "image": str(args.image), "scribbles": str(args.scribbles)})  # fmt: skip
+    print(f"{len(labels)} likelihood images ({', '.join(labels)}) → {args.out}")
     return 0
 
 
@@ -208,22 +301,24 @@ def register_classify(sub) -> None:
     c.set_defaults(func=cmd_classify)
 
 
-_EXTRA.append(register_classify)
-
-
 def cmd_serve(args) -> int:
     from .viewer import serve
 
-    serve(args.scene or DEFAULT_SCENE, host=args.host, port=args.port)
+    serve(args.scene or DEFAULT_SCENE, host=args.host, port=args.port, root=args.root,
+          allow_origins=tuple(args.allow_origin or ()))  # fmt: skip
     return 0
 
 
 def register_serve(sub) -> None:
     c = sub.add_parser("serve", help="the browser workbench (default scene: datasets/three_blocks)")
     c.add_argument("scene", nargs="?")
-    c.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1)")
-    c.add_argument("--port", type=int, default=8080)
+    c.add_argument("--host", default="127.0.0.1",
+                   help="bind address (default 127.0.0.1, this machine only; any other address "
+                        "requires the secret token printed in the URL)")  # fmt: skip
+    c.add_argument("--port", type=int, default=8080, help="port (default 8080; a busy port is an error)")
+    c.add_argument("--root", metavar="DIR",
+                   help="Save and Export write only inside this folder (default: the current folder)")
+    c.add_argument("--allow-origin", dest="allow_origin", action="append", metavar="URL",
+                   help="another page origin allowed to drive the server, e.g. http://myhost:8080 "
+                        "(repeatable)")  # fmt: skip
     c.set_defaults(func=cmd_serve)
-
-
-_EXTRA.append(register_serve)

@@ -11,7 +11,7 @@ import numpy as np
 
 from .energy import EnergyReport
 from .geometry import export
-from .io import write_image_atomic, write_json_atomic, write_text_atomic
+from .io import child, result_set, write_image_atomic, write_json_atomic, write_text_atomic
 from .metrics import segmentation_scores
 from .objective import Objective
 from .optimize import Iteration, make_optimizer
@@ -134,33 +134,44 @@ def truth_summary(scene: Scene, values: dict[str, float], label_map: np.ndarray)
     return out
 
 
-def write_render(
-    scene: Scene, obj: Objective, theta: np.ndarray, out: Path
-) -> tuple[np.ndarray, EnergyReport]:
-    """``labels.png``, ``masks/LABEL.png``, ``overlay.png`` for θ; returns the map and energy."""
-    out = Path(out)
+def write_render(scene: Scene, obj: Objective, theta: np.ndarray, out: str | Path) -> tuple[np.ndarray, EnergyReport]:
+    """What ``workbench render`` writes, as one result set (:func:`~workbench.io.result_set`):
+    ``labels.png``, ``masks/LABEL.png``, ``overlay.png`` and ``energy.json`` for θ."""
+    with result_set(out) as stage:
+        lm, rep = _render_files(scene, obj, theta, stage)
+        doc = {**rep.as_dict(), "params": obj.model_params.as_dict(np.asarray(theta)[: obj.n_model])}
+        write_json_atomic(stage / "energy.json", doc)
+    return lm, rep
+
+
+def _render_files(scene: Scene, obj: Objective, theta: np.ndarray, out: Path) -> tuple[np.ndarray, EnergyReport]:
     lm = obj.label_map(theta)
     rep = obj.report(theta)
     write_image_atomic(out / "labels.png", label_image(lm, scene.labels))
     for k, lab in enumerate(scene.labels):
-        write_image_atomic(out / "masks" / f"{lab}.png", ((lm == k) * 255).astype(np.uint8))
+        write_image_atomic(child(out, "masks", f"{lab}.png"), ((lm == k) * 255).astype(np.uint8))
     write_image_atomic(out / "overlay.png", overlay(scene.image, lm, scene.labels))
     return lm, rep
 
 
-def write_fit(scene: Scene, obj: Objective, result: FitResult, out: str | Path) -> dict:
-    """Every file ``workbench fit`` writes; returns the ``result.json`` document."""
+def write_fit(scene: Scene, obj: Objective, result: FitResult, out: str | Path, *,
+              command: str | None = None) -> dict:  # fmt: skip
+    """Every file ``workbench fit`` writes, as one result set; returns the ``result.json`` document.
+
+    ``command`` is how the result was made, for the properties header (default: the CLI's
+    ``workbench fit --method M``)."""
+    with result_set(out) as stage:
+        return _fit_files(scene, obj, result, stage, command or f"workbench fit --method {result.method}")
+
+
+def _fit_files(scene: Scene, obj: Objective, result: FitResult, out: Path, command: str) -> dict:
     from .plots import energy_plot
 
-    out = Path(out)
     ps, n = obj.params, obj.n_model
     values = obj.model_params.as_dict(result.theta[:n])
-    lm, rep = write_render(scene, obj, result.theta, out)
-    write_properties(
-        out / "params.properties",
-        obj.model_params.with_values(result.theta[:n]),
-        header=f"fitted by workbench fit --method {result.method}\nscene: {scene.path}",
-    )
+    lm, rep = _render_files(scene, obj, result.theta, out)
+    write_properties(out / "params.properties", obj.model_params.with_values(result.theta[:n]),
+                     header=f"fitted by {command}\nscene: {scene.path}")  # fmt: skip
     names = ps.names
     rows = ["iteration,energy,evaluations,renders," + ",".join(names)]
     npix = obj.npix

@@ -7,6 +7,7 @@ a cached, clipped unit mesh per primitive kind.
 from __future__ import annotations
 
 import functools
+import threading
 
 import numpy as np
 import trimesh
@@ -70,11 +71,20 @@ def _box_tris() -> np.ndarray:
 
 
 _BOX = _box_tris()
+_MESH_LOCK = threading.Lock()  # trimesh fills caches inside a shared mesh while it slices
 
 
 @functools.lru_cache(maxsize=4096)
 def _clipped_unit(kind: str, lo: tuple, hi: tuple) -> np.ndarray:
-    """Triangles (n, 3, 3) of the unit primitive clipped to the box [lo, hi] (primitive coords)."""
+    """Triangles (n, 3, 3) of the unit primitive clipped to the box [lo, hi] (primitive coords),
+    read-only: the cache hands the same array to every caller and thread."""
+    with _MESH_LOCK:
+        tris = _slice_unit(kind, lo, hi)
+    tris.flags.writeable = False
+    return tris
+
+
+def _slice_unit(kind: str, lo: tuple, hi: tuple) -> np.ndarray:
     mesh = unit_mesh(kind)
     for axis in range(3):
         for bound, sign in ((lo[axis], 1.0), (hi[axis], -1.0)):
@@ -107,11 +117,21 @@ def terminal_triangles(t: Terminal) -> np.ndarray:
     return t.to_world(u)
 
 
-def model_triangles(model: Model, label_ids: dict[str, int]) -> tuple[np.ndarray, np.ndarray]:
-    """Every visible terminal's triangles with a label id each (see :meth:`Model.triangles`).
+def model_triangles(model: Model, label_ids: dict[str, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """All visible terminals' triangles, the renderer's fast path.
 
     Boxes (most terminals) go through one batched transform; other primitives are meshed one by one.
+
+    Returns
+    -------
+    tris : (n, 3, 3) float32
+        World-space triangle corners.
+    ids : (n,) int32
+        ``label_ids[label]`` per triangle (default: index in ``model.labels`` plus one; 0 for a
+        label missing from ``label_ids``).
     """
+    if label_ids is None:
+        label_ids = {lab: i + 1 for i, lab in enumerate(model.labels)}
     vis = [t for t in model.terminals if not t.void]
     if not vis:
         return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32)

@@ -1,16 +1,124 @@
-"""Atomic file writes and image I/O: a crash or Ctrl-C never leaves a half-written result."""
+"""Files in and out. Reads are size-limited and every problem names the file; writes are atomic
+per file (a crash never leaves half a PNG), and a command's outputs go out as one set
+(:func:`result_set`), so a folder never mixes files from two runs.
+"""
 
 from __future__ import annotations
 
+import contextlib
+import io as _io
 import json
 import os
+import re
+import shutil
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
 
+MAX_TEXT_BYTES = 1 << 20  # a grammar, properties or scene file
+MAX_IMAGE_BYTES = 256 << 20  # an image file or upload
+MAX_IMAGE_PIXELS = 8192 * 8192  # the camera's own limit; larger images are refused before decoding
+MANIFEST = ".workbench-set.json"  # written last into every result set: what belongs to it
 
+# the process umask, read once (os.umask can only be read by setting it); outputs get
+# 0666 & ~umask like any file the user makes, not mkstemp's private 0600
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
+
+
+def _error(message: str, path, hint: str | None = None):
+    from .psml.errors import PSMLError
+
+    return PSMLError(message, file=str(path), hint=hint)
+
+
+# -- reading -------------------------------------------------------------------------------------
+def read_bytes_limited(path: str | os.PathLike, limit: int, what: str) -> bytes:
+    """The bytes of a regular file of at most ``limit`` bytes; anything else is a PSMLError."""
+    path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            data = f.read(limit + 1)
+    except FileNotFoundError:
+        raise _error(f"{what} file not found", path) from None
+    except IsADirectoryError:
+        raise _error(f"{what} path is a folder, not a file", path) from None
+    except OSError as e:
+        raise _error(f"cannot read {what} file: {e.strerror or e}", path) from None
+    if len(data) > limit:
+        raise _error(f"{what} file is larger than {limit >> 20} MiB", path,
+                     hint=f"is this really a {what} file?")  # fmt: skip
+    return data
+
+
+def open_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None) -> Image.Image:
+    """Decode image bytes, refusing a decompression bomb (or a size other than ``shape``, (H, W))
+    from the header, before any pixel is decoded."""
+    from .psml.errors import PSMLError
+
+    if len(data) > MAX_IMAGE_BYTES:
+        raise _error(f"image is larger than {MAX_IMAGE_BYTES >> 20} MiB", name)
+    try:
+        im = Image.open(_io.BytesIO(data))
+        w, h = im.size
+        if w * h > MAX_IMAGE_PIXELS:
+            raise _error(f"image is {w}×{h} pixels, more than the {MAX_IMAGE_PIXELS:,} allowed", name)
+        if shape is not None and (h, w) != tuple(shape):
+            raise _error(f"image is {w}×{h}; the scene's camera is {shape[1]}×{shape[0]}", name,
+                         hint="use an image of the camera's size")  # fmt: skip
+        im.load()
+        return im
+    except Image.DecompressionBombError:
+        raise _error("image is a decompression bomb (far more pixels than bytes)", name) from None
+    except PSMLError:
+        raise
+    except Exception as e:  # PIL raises many kinds for broken files
+        raise _error(f"cannot read image: {e}", name, hint="use PNG or JPEG") from None
+
+
+def read_image(path: str | os.PathLike, *, mode: str | None = None) -> np.ndarray:
+    """Read an image as an array (``mode`` as in PIL: "L", "RGB", "RGBA"); errors name the file."""
+    im = open_image(read_bytes_limited(path, MAX_IMAGE_BYTES, "image"), str(path))
+    if mode is not None and im.mode != mode:
+        im = im.convert(mode)
+    return np.asarray(im).copy()
+
+
+def gray01(im: Image.Image, name: str) -> np.ndarray:
+    """(H, W) float32 in [0, 1] from a gray-scale-meaning image in any common PIL mode: white = 1.
+
+    1-bit, 8-bit, palette and colour images (the mean of R, G, B), 16-bit integers (÷ 65535)
+    and floats already in [0, 1]; anything else is refused rather than guessed.
+    """
+    mode = im.mode
+    if mode == "1":
+        return np.asarray(im, dtype=np.float32)
+    if mode in ("L", "LA", "La"):
+        return np.asarray(im.getchannel(0), dtype=np.float32) / 255.0
+    if mode in ("I;16", "I;16L", "I;16B", "I;16N"):
+        return np.asarray(im).astype(np.float32) / 65535.0
+    if mode == "I":  # Pillow opens a 16-bit gray PNG as 32-bit "I"; other 32-bit images are ambiguous
+        a = np.asarray(im)
+        if im.format != "PNG" or a.min() < 0 or a.max() > 65535:
+            raise _error("32-bit integer image: its scale is unknown", name,
+                         hint="save likelihoods as 8- or 16-bit gray PNG, or as floats in 0..1")  # fmt: skip
+        return a.astype(np.float32) / 65535.0
+    if mode == "F":
+        a = np.asarray(im, dtype=np.float32)
+        if not np.isfinite(a).all() or a.min() < 0 or a.max() > 1:
+            raise _error("floating-point image with values outside 0..1", name,
+                         hint="a likelihood image holds probabilities: 0 (unlikely) to 1 (likely)")  # fmt: skip
+        return a.copy()
+    if mode in ("P", "PA", "RGB", "RGBA", "RGBX", "RGBa", "CMYK", "YCbCr"):
+        rgb = np.asarray(im.convert("RGB"), dtype=np.float32)
+        return rgb.mean(axis=2) / 255.0
+    raise _error(f"unsupported image mode {mode!r}", name, hint="use a gray-scale or RGB PNG")
+
+
+# -- writing -------------------------------------------------------------------------------------
 def _atomic(path: str | os.PathLike, data: bytes) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -18,6 +126,7 @@ def _atomic(path: str | os.PathLike, data: bytes) -> Path:
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
@@ -39,8 +148,6 @@ def write_json_atomic(path: str | os.PathLike, obj) -> Path:
 
 def image_bytes(array: np.ndarray, fmt: str = "PNG") -> bytes:
     """Encode an (H, W), (H, W, 3) or (H, W, 4) uint8 array."""
-    import io as _io
-
     buf = _io.BytesIO()
     im = array if isinstance(array, Image.Image) else Image.fromarray(np.ascontiguousarray(array))
     im.save(buf, format=fmt)
@@ -51,18 +158,79 @@ def write_image_atomic(path: str | os.PathLike, array: np.ndarray) -> Path:
     return _atomic(path, image_bytes(array, "PNG"))
 
 
-def read_image(path: str | os.PathLike, *, mode: str | None = None) -> np.ndarray:
-    """Read an image as uint8 (``mode`` as in PIL: "L", "RGB", "RGBA"); errors name the file."""
-    from .psml.errors import PSMLError
+_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
 
-    path = Path(path)
+
+def child(folder: str | os.PathLike, *parts: str) -> Path:
+    """``folder/part/...`` for plain names only: a name from input (a label) can never reach
+    outside ``folder``."""
+    for p in parts:
+        if not _NAME.fullmatch(p) or ".." in p:
+            raise ValueError(f"{p!r} is not a plain file name")
+    return Path(folder).joinpath(*parts)
+
+
+# -- result sets ---------------------------------------------------------------------------------
+def _files_under(folder: Path) -> set[str]:
+    return {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file() or p.is_symlink()}
+
+
+def _manifest(folder: Path) -> set[str] | None:
     try:
-        with Image.open(path) as im:
-            im.load()
-            if mode is not None and im.mode != mode:
-                im = im.convert(mode)
-            return np.asarray(im).copy()
-    except FileNotFoundError:
-        raise PSMLError("image not found", file=str(path)) from None
-    except Exception as e:  # PIL raises many kinds for broken files
-        raise PSMLError(f"cannot read image: {e}", file=str(path)) from None
+        doc = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))
+        return set(doc["files"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def _owned(out: Path) -> bool:
+    """Whether ``out`` holds nothing but an earlier result set (so it may be replaced whole)."""
+    if out.is_symlink():
+        return False
+    present = _files_under(out) - {MANIFEST}
+    return not present or present <= (_manifest(out) or set())
+
+
+@contextlib.contextmanager
+def result_set(out: str | os.PathLike) -> Iterator[Path]:
+    """Stage a command's output files in a hidden sibling folder; on success move them into
+    ``out`` as one set, on failure (or Ctrl-C) leave ``out`` as it was.
+
+    ``out`` absent, empty or holding only an earlier result set: it is replaced whole (a rename),
+    so stale files (``camera.toml`` of an earlier ``--fit-view`` run) go too. ``out`` holding files
+    of the user's (a scene's ``likelihood/``): the new files are moved in one by one, files of the
+    earlier set that this one lacks are removed, and the manifest is written last.
+    """
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise _error("the output path is a file, not a folder", out, hint="give --out a folder")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    try:
+        yield stage
+        _commit(stage, out)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+
+
+def _commit(stage: Path, out: Path) -> None:
+    files = sorted(_files_under(stage))
+    for d in [stage, *(p for p in stage.rglob("*") if p.is_dir())]:
+        os.chmod(d, 0o777 & ~_UMASK)
+    write_json_atomic(stage / MANIFEST, {"files": files})
+    if not out.exists():
+        os.rename(stage, out)
+    elif _owned(out):
+        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".old", dir=out.parent))
+        os.rename(out, old / "set")
+        os.rename(stage, out)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        before = _manifest(out) or set()
+        (out / MANIFEST).unlink(missing_ok=True)  # the set is incomplete until the manifest is back
+        for stale in before - set(files):
+            (out / stale).unlink(missing_ok=True)
+        for f in files:
+            (out / f).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(stage / f, out / f)
+        os.replace(stage / MANIFEST, out / MANIFEST)

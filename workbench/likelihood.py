@@ -11,7 +11,7 @@ import numpy as np
 from skimage.filters import gaussian
 from skimage.transform import resize
 
-from .io import read_image
+from .io import MAX_IMAGE_BYTES, gray01, open_image, read_bytes_limited
 from .psml.errors import PSMLError
 
 EPS = 1e-3  # p is clipped below at EPS, so one wrong pixel costs at most −log(EPS) ≈ 6.9
@@ -68,16 +68,15 @@ def from_probabilities(prob: np.ndarray, labels, *, blur_sigma: float = 0.0,
 
 def load_likelihoods(paths: Mapping[str, str | os.PathLike], *, width: int, height: int,
                      blur_sigma: float = 0.0, eps: float = EPS) -> Likelihood:  # fmt: skip
-    """Read one gray-scale image per label (white = likely), check sizes, blur, clip, −log."""
+    """Read one gray-scale image per label (white = likely; any mode :func:`~workbench.io.gray01`
+    reads), check sizes, blur, clip, −log."""
     layers = []
     for label, path in paths.items():
-        img = read_image(path)
-        if img.ndim == 3:
-            img = img[..., :3].mean(axis=2) if img.shape[2] >= 3 else img[..., 0]
-        if img.shape != (height, width):
+        im = open_image(read_bytes_limited(path, MAX_IMAGE_BYTES, "likelihood image"), str(Path(path)))
+        if im.size != (width, height):
             raise PSMLError(
-                f"likelihood image for {label!r} is {img.shape[1]}×{img.shape[0]}, "
+                f"likelihood image for {label!r} is {im.size[0]}×{im.size[1]}, "
                 f"the camera is {width}×{height}", file=str(Path(path)),
                 hint="likelihood images must match the camera's width and height")  # fmt: skip
-        layers.append(img.astype(np.float32) / (65535.0 if img.dtype == np.uint16 else 255.0))
+        layers.append(gray01(im, str(Path(path))))
     return from_probabilities(np.stack(layers), tuple(paths), blur_sigma=blur_sigma, eps=eps)

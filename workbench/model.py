@@ -8,12 +8,29 @@ splits that cut it. World position of u: ``origin + (u * size) @ axes`` (axes ar
 from __future__ import annotations
 
 import functools
+import re
 from dataclasses import dataclass, field
 
 import numpy as np
 
 PRIMITIVES = ("box", "cylinder", "sphere", "hemisphere", "halfcylinder", "wedge", "cone")
 BACKGROUND = "background"
+# Upper bounds on the render triangles of one terminal (a clipped curved piece gains cap
+# triangles): what the derivation's triangle budget counts. A test checks them against geometry.
+TRIANGLE_BOUND = {"box": 12, "wedge": 256, "cone": 1024, "cylinder": 1024, "halfcylinder": 2048,
+                  "hemisphere": 4096, "sphere": 4096}  # fmt: skip
+_LABEL = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*")
+
+
+def label_error(name: object) -> str | None:
+    """Why ``name`` cannot be a label, or None. Labels become file names (``masks/LABEL.png``),
+    so they are identifiers: ``[A-Za-z_][A-Za-z0-9_.-]*`` without ``..``."""
+    if not isinstance(name, str) or not _LABEL.fullmatch(name) or ".." in name:
+        return (f"label {name!r} is not an identifier: use letters, digits, '_', '.' and '-', "
+                "starting with a letter or '_' (no '..')")  # fmt: skip
+    if len(name) > 64:
+        return f"label {name[:20]!r}… is longer than 64 characters"
+    return None
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,22 +117,6 @@ class Model:
             return np.zeros((2, 3))
         corners = np.concatenate([t.to_world(_UNIT_CORNERS) for t in vis])
         return np.stack([corners.min(0), corners.max(0)])
-
-    def triangles(self, label_ids: dict[str, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """All visible terminals' triangles, the renderer's fast path.
-
-        Returns
-        -------
-        tris : (n, 3, 3) float32
-            World-space triangle corners.
-        ids : (n,) int32
-            ``label_ids[label]`` per triangle (default: index in :attr:`labels` plus one).
-        """
-        from .geometry import model_triangles
-
-        if label_ids is None:
-            label_ids = {lab: i + 1 for i, lab in enumerate(self.labels)}
-        return model_triangles(self, label_ids)
 
     @functools.cached_property
     def fingerprint(self) -> bytes:

@@ -18,6 +18,19 @@ from .render import LabelRenderer, default_renderer
 from .view import OrbitView
 
 
+class _Counters:
+    """Evaluations and renders, shared by an objective and its scaled siblings, locked."""
+
+    def __init__(self) -> None:
+        self.evaluations = self.renders = 0
+        self.lock = threading.Lock()
+
+    def add(self, evaluations: int = 0, renders: int = 0) -> None:
+        with self.lock:
+            self.evaluations += evaluations
+            self.renders += renders
+
+
 class Objective:
     """E(θ) for a vector θ in ``params`` order. Thread-safe; counts evaluations and renders.
 
@@ -30,7 +43,7 @@ class Objective:
 
     def __init__(self, grammar: Grammar, camera: Camera, likelihood: Likelihood,
                  params: ParameterSet | None = None, renderer: LabelRenderer | None = None,
-                 _counts: list[int] | None = None, view: OrbitView | None = None) -> None:  # fmt: skip
+                 _counts: _Counters | None = None, view: OrbitView | None = None) -> None:  # fmt: skip
         if likelihood.shape != (camera.height, camera.width):
             raise ValueError(f"likelihood {likelihood.shape} does not match camera "
                              f"{camera.height}×{camera.width}")  # fmt: skip
@@ -43,7 +56,7 @@ class Objective:
         self.renderer = renderer or default_renderer()
         self.energy_fn = EnergyFunction(likelihood)
         self.label_ids = {lab: k for k, lab in enumerate(likelihood.labels)}
-        self._counts = _counts if _counts is not None else [0, 0]  # evaluations, renders (shared)
+        self._counts = _counts if _counts is not None else _Counters()
         self._lock = threading.Lock()
         self._last: tuple[bytes, np.ndarray] | None = None
         self.npix = camera.width * camera.height
@@ -53,12 +66,12 @@ class Objective:
     @property
     def evaluations(self) -> int:
         """Energy evaluations so far, at every resolution of this problem."""
-        return self._counts[0]
+        return self._counts.evaluations
 
     @property
     def renders(self) -> int:
         """GL label passes so far (an unchanged model is not rendered again)."""
-        return self._counts[1]
+        return self._counts.renders
 
     def values(self, theta: np.ndarray) -> dict[str, float]:
         return self.params.as_dict(theta)
@@ -80,13 +93,13 @@ class Objective:
             if self._last is not None and self._last[0] == key:
                 return self._last[1]
             lm = self.renderer.render(model, camera, self.label_ids)
-            self._counts[1] += 1
+            self._counts.add(renders=1)
             self._last = (key, lm)
         return lm
 
     def energy(self, theta: np.ndarray) -> float:
         """Mean −log p per pixel at θ."""
-        self._counts[0] += 1
+        self._counts.add(evaluations=1)
         return self.energy_fn.total(self.label_map(theta)) / self.npix
 
     def energies(self, thetas: list[np.ndarray]) -> np.ndarray:
@@ -94,8 +107,7 @@ class Objective:
         if self.pool is None or len(thetas) < 2:
             return np.array([self.energy(t) for t in thetas])
         out = self.pool.energies(self.factor, thetas)
-        self._counts[0] += len(out)
-        self._counts[1] += sum(r for _, r in out)
+        self._counts.add(len(out), sum(r for _, r in out))
         return np.array([e for e, _ in out])
 
     def report(self, theta: np.ndarray) -> EnergyReport:

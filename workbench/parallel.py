@@ -41,13 +41,18 @@ class EvaluatorPool:
         state = (objective.grammar, objective.camera, objective.likelihood, objective.model_params,
                  objective.view)  # fmt: skip
         self.workers = workers
+        # the workers hold ``objective`` as it is: a request at factor f of the original problem
+        # is f / this factor of theirs (built from a scaled objective, it is not scaled twice)
+        self.factor = objective.factor
         self._pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init,
                                          initargs=(state,))  # fmt: skip
         # start every worker now (imports, GL context) rather than inside the first gradient
         list(self._pool.map(_energy, [(1.0, objective.params.values)] * workers))
 
     def energies(self, factor: float, thetas: list[np.ndarray]) -> list[tuple[float, int]]:
-        return list(self._pool.map(_energy, [(factor, np.asarray(t, float)) for t in thetas]))
+        """(E, renders) per θ at ``factor`` × the resolution of the original problem."""
+        rel = factor / self.factor
+        return list(self._pool.map(_energy, [(rel, np.asarray(t, float)) for t in thetas]))
 
     def close(self) -> None:
         self._pool.shutdown(cancel_futures=True)

@@ -4,15 +4,15 @@ from __future__ import annotations
 
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from .camera import Camera, camera_from_dict
-from .io import read_image
+from .io import MAX_TEXT_BYTES, read_bytes_limited, read_image
 from .likelihood import Likelihood, load_likelihoods
-from .model import BACKGROUND
+from .model import BACKGROUND, label_error
 from .psml import Grammar, ParameterSet, PSMLError, load_grammar, read_properties
 
 if sys.version_info >= (3, 11):
@@ -21,9 +21,10 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 
-@dataclass(eq=False)
+@dataclass(frozen=True, eq=False)
 class Scene:
-    """Everything one fit needs. ``labels[0]`` is always ``background``."""
+    """Everything one fit needs. ``labels[0]`` is always ``background``. Immutable: a change
+    (new likelihoods, a new grammar) is a new Scene (``dataclasses.replace``)."""
 
     path: Path
     grammar: Grammar
@@ -48,12 +49,19 @@ class Scene:
         return self.grammar.parameters
 
     def with_likelihood(self, likelihood: Likelihood) -> Scene:
-        from dataclasses import replace
-
         if likelihood.labels != self.labels or likelihood.shape != self.likelihood.shape:
             raise PSMLError("new likelihoods must keep the scene's labels and image size",
                             file=str(self.path))  # fmt: skip
         return replace(self, likelihood=likelihood)
+
+    def with_grammar(self, grammar: Grammar) -> Scene:
+        """The scene scored with another grammar, which may render only the scene's labels."""
+        missing = [lab for lab in grammar.derive().labels if lab not in self.labels]
+        if missing:
+            raise PSMLError(f"label(s) {', '.join(missing)} have no likelihood image in this scene",
+                            file=grammar.file, hint="label terminals with the scene's labels: "
+                            + ", ".join(self.labels[1:]))  # fmt: skip
+        return replace(self, grammar=grammar)
 
 
 def _file(base: Path, value, key: str, scene: str) -> Path:
@@ -65,44 +73,60 @@ def _file(base: Path, value, key: str, scene: str) -> Path:
     return p
 
 
+def _likelihood_paths(table, base: Path, name: str) -> dict[str, Path]:
+    """``[likelihoods]`` as label → image path, background first; labels are identifiers and
+    unique after lower-casing (``bg`` is ``background``)."""
+    if not isinstance(table, dict) or not table:
+        raise PSMLError("[likelihoods] must map each label to an image", file=name)
+    paths: dict[str, Path] = {}
+    keys: dict[str, str] = {}
+    for key, value in table.items():
+        if err := label_error(key):
+            raise PSMLError(f"[likelihoods] {err}", file=name)
+        label = BACKGROUND if key.lower() == "bg" else key.lower()
+        if label in paths:
+            raise PSMLError(f"[likelihoods] {keys[label]!r} and {key!r} name the same label {label!r}",
+                            file=name, hint="labels compare case-insensitively, and bg is background")  # fmt: skip
+        keys[label] = key
+        paths[label] = _file(base, value, f"likelihoods.{key}", name)
+    if BACKGROUND not in paths:
+        raise PSMLError("[likelihoods] needs a 'background' image", file=name)
+    return {BACKGROUND: paths.pop(BACKGROUND), **paths}
+
+
 def load_scene(path: str | os.PathLike) -> Scene:
     """Read and validate a ``scene.toml``; every problem is a :class:`PSMLError` naming a file."""
     path = Path(path)
     if path.is_dir():
         path = path / "scene.toml"
     name = str(path)
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
+    if not path.exists():
         raise PSMLError("scene file not found", file=name,
-                        hint="pass a scene.toml or a folder holding one") from None  # fmt: skip
+                        hint="pass a scene.toml or a folder holding one")  # fmt: skip
+    data = read_bytes_limited(path, MAX_TEXT_BYTES, "scene")
+    try:
+        doc = tomllib.loads(data.decode("utf-8").removeprefix("\ufeff"))
     except tomllib.TOMLDecodeError as e:
         line, col = getattr(e, "lineno", None), getattr(e, "colno", None)
         raise PSMLError(f"bad TOML: {e}", file=name, line=line, column=col) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise PSMLError(f"cannot read scene: {e}", file=name) from None
+    except UnicodeDecodeError as e:
+        raise PSMLError(f"not UTF-8 text (byte {e.start})", file=name) from None
     base = path.resolve().parent
     for key in ("grammar", "camera", "likelihoods"):
         if key not in doc:
             raise PSMLError(f"scene needs a {key!r} entry", file=name)
     props = read_properties(_file(base, doc["properties"], "properties", name)) \
         if "properties" in doc else None  # fmt: skip
-    grammar = load_grammar(_file(base, doc["grammar"], "grammar", name), props)
+    grammar = load_grammar(_file(base, doc["grammar"], "grammar", name), props, roots=(base,))
     if not isinstance(doc["camera"], dict):
         raise PSMLError("[camera] must be a table", file=name)
     camera = camera_from_dict(doc["camera"], name)
     blur = doc.get("blur_sigma", 0.0)
-    if isinstance(blur, bool) or not isinstance(blur, (int, float)) or blur < 0:
-        raise PSMLError(f"blur_sigma must be a number ≥ 0, got {blur!r}", file=name)
-    lk = doc["likelihoods"]
-    if not isinstance(lk, dict) or not lk:
-        raise PSMLError("[likelihoods] must map each label to an image", file=name)
-    paths = {str(k).lower(): _file(base, v, f"likelihoods.{k}", name) for k, v in lk.items()}
-    if "bg" in paths:
-        paths[BACKGROUND] = paths.pop("bg")
-    if BACKGROUND not in paths:
-        raise PSMLError("[likelihoods] needs a 'background' image", file=name)
-    paths = {BACKGROUND: paths.pop(BACKGROUND), **paths}
+    blur_max = min(camera.width, camera.height) / 4
+    if isinstance(blur, bool) or not isinstance(blur, (int, float)) or not 0 <= blur <= blur_max:
+        raise PSMLError(f"blur_sigma must be a number in [0, {blur_max:g}] pixels (a quarter of the "
+                        f"image's shorter side), got {blur!r}", file=name)  # fmt: skip
+    paths = _likelihood_paths(doc["likelihoods"], base, name)
     rendered = [lab for lab in grammar.derive().labels if lab not in paths]
     if rendered:
         raise PSMLError(f"label(s) {', '.join(rendered)} are rendered by the grammar but have no "

@@ -8,7 +8,6 @@ value lies within 2 % of it. Trials run in worker processes, one OSMesa context 
 from __future__ import annotations
 
 import os
-import platform
 import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -119,13 +118,8 @@ def run(scene_paths: dict[str, Path], *, trials: int = 20, methods=("robust", "g
         (doc["scenes"] if method == methods[0] else doc["baseline"][method])[name] = summarize(rs)
     for name, path in scene_paths.items():
         doc["speed"][name] = bench.speed(path, speed_repeat)
-    doc["machine"] = machine()
+    doc["machine"] = bench.machine()
     return doc
-
-
-def machine() -> dict:
-    return {"python": platform.python_version(), "cpu": platform.processor() or platform.machine(),
-            "cores": os.cpu_count(), "system": platform.platform()}  # fmt: skip
 
 
 def table(doc: dict) -> str:

@@ -15,7 +15,7 @@ import numpy as np
 from scipy import ndimage
 
 from .camera import Camera
-from .io import write_image_atomic, write_text_atomic
+from .io import child, result_set, write_image_atomic, write_text_atomic
 from .model import BACKGROUND, Model
 from .overlay import label_image
 from .palette import label_colors
@@ -106,33 +106,37 @@ def synthesize(grammar_path: str | os.PathLike, truth: dict[str, float], camera_
     from .camera import camera_from_dict
     from .render.pyrender_backend import PyrenderLabelRenderer
 
-    out = Path(out)
+    final = Path(out)
     rng = np.random.default_rng(seed)
     g = Grammar.from_file(grammar_path, grammar_properties)
     ps: ParameterSet = g.parameters
-    camera = camera_from_dict(camera_table, str(out / "scene.toml"))
+    camera = camera_from_dict(camera_table, str(final / "scene.toml"))
     model = g.derive(truth)
     labels = (BACKGROUND, *model.labels)
     ids = {lab: k for k, lab in enumerate(labels)}
     renderer = PyrenderLabelRenderer()
     truth_map = renderer.render(model, camera, ids)
     renderer.close()
-    write_image_atomic(out / "input.png", shaded_image(model, camera, rng))
-    write_image_atomic(out / "truth_labels.png", label_image(truth_map, labels))
-    for k, img in enumerate(paint(truth_map, len(labels), noise, rng)):
-        write_image_atomic(out / "likelihood" / f"{labels[k]}.png", img)
-    write_text_atomic(out / "truth.properties",
-                      format_properties(ps.with_values(truth), "truth θg"))  # fmt: skip
-    if init is None:
-        u = ps.to_unit(ps.with_values(truth).values)
-        init_v = ps.from_unit(np.clip(u + rng.uniform(-0.2, 0.2, len(u)), 0.02, 0.98))
-        init = ps.as_dict(np.where(ps.free, init_v, ps.values))
-    write_text_atomic(out / "init.properties", format_properties(ps.with_values(init), "θ0"))
-    rel = os.path.relpath(Path(grammar_path).resolve(), out.resolve())
+    with result_set(final) as out:
+        write_image_atomic(out / "input.png", shaded_image(model, camera, rng))
+        write_image_atomic(out / "truth_labels.png", label_image(truth_map, labels))
+        for k, img in enumerate(paint(truth_map, len(labels), noise, rng)):
+            write_image_atomic(child(out, "likelihood", f"{labels[k]}.png"), img)
+        write_text_atomic(out / "truth.properties",
+                          format_properties(ps.with_values(truth), "truth θg"))  # fmt: skip
+        if init is None:
+            u = ps.to_unit(ps.with_values(truth).values)
+            init_v = ps.from_unit(np.clip(u + rng.uniform(-0.2, 0.2, len(u)), 0.02, 0.98))
+            init = ps.as_dict(np.where(ps.free, init_v, ps.values))
+        write_text_atomic(out / "init.properties", format_properties(ps.with_values(init), "θ0"))
+        write_text_atomic(out / "scene.toml", _scene_toml(grammar_path, final, labels, camera_table, blur_sigma, seed))
+    return final / "scene.toml"
+
+
+def _scene_toml(grammar_path, final: Path, labels, camera_table: dict, blur_sigma: float, seed: int) -> str:
+    rel = os.path.relpath(Path(grammar_path).resolve(), final.resolve())
     lik = "\n".join(f'{lab} = "likelihood/{lab}.png"' for lab in labels)
-    write_text_atomic(
-        out / "scene.toml",
-        f'''# synthetic scene made by `workbench synth` (seed {seed})
+    return f'''# synthetic scene made by `workbench synth` (seed {seed})
 grammar = "{rel}"
 properties = "init.properties"
 image = "input.png"
@@ -145,6 +149,4 @@ blur_sigma = {blur_sigma}
 [truth]
 properties = "truth.properties"
 labels = "truth_labels.png"
-''',
-    )
-    return out / "scene.toml"
+'''

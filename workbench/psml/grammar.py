@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-import functools
 import os
+import threading
 from collections.abc import Mapping
 from pathlib import Path
 
+from ..io import MAX_TEXT_BYTES, read_bytes_limited
 from ..model import Model
 from .errors import PSMLError
 from .interp import Derivation, Interpreter, Limits
@@ -25,42 +26,51 @@ class Grammar:
         Name used in error messages; relative ``useattributes`` paths resolve beside it.
     properties : Properties, optional
         A layer read before the grammar's own properties files (a scene's θ0).
+    roots : tuple of paths
+        Folders besides the grammar's own that ``useattributes`` files may come from (a scene's).
+
+    A Grammar is immutable: ``derive`` may be called from several threads at once.
     """
 
     def __init__(self, program_text: str, file: str = "<string>", *,
                  properties: Properties | None = None, limits: Limits | None = None,
-                 base_dir: str | os.PathLike | None = None) -> None:  # fmt: skip
+                 base_dir: str | os.PathLike | None = None, roots: tuple = ()) -> None:  # fmt: skip
         self.file = file
-        self.source = program_text
         self.program = parse(program_text, file)
+        self.source = self.program.source  # BOM dropped, line endings made "\n"
         base = base_dir if base_dir is not None else (
             Path(file).resolve().parent if not file.startswith("<") else Path.cwd())  # fmt: skip
-        self.interpreter = Interpreter(self.program, limits=limits, base_dir=base)
+        self.interpreter = Interpreter(self.program, limits=limits, base_dir=base, roots=roots)
         self.overlay = properties
+        self.roots = tuple(roots)
+        self._parameters_lock = threading.Lock()
+        self._parameters: ParameterSet | None = None
+
+    def __reduce__(self):  # to worker processes: the text and its settings, parsed again there
+        kw = {"properties": self.overlay, "limits": self.interpreter.limits,
+              "base_dir": self.interpreter.base_dir, "roots": self.roots}  # fmt: skip
+        return _rebuild, (self.source, self.file, kw)
+
+    def with_source(self, program_text: str, *, limits: Limits | None = None) -> Grammar:
+        """The same file, properties layer and folders with new PSML text (the browser's Apply)."""
+        return Grammar(program_text, self.file, properties=self.overlay, limits=limits,
+                       base_dir=self.interpreter.base_dir, roots=self.roots)  # fmt: skip
 
     @classmethod
     def from_file(cls, path: str | os.PathLike, properties: str | os.PathLike | Properties | None = None,
-                  limits: Limits | None = None) -> Grammar:  # fmt: skip
+                  limits: Limits | None = None, roots: tuple = ()) -> Grammar:  # fmt: skip
         path = Path(path)
-        try:
-            text = path.read_bytes()
-        except FileNotFoundError:
-            raise PSMLError("grammar file not found", file=str(path)) from None
-        except OSError as e:
-            raise PSMLError(f"cannot read grammar: {e}", file=str(path)) from None
-        try:
-            text = text.decode("utf-8")
-        except UnicodeDecodeError as e:
-            raise PSMLError(f"not UTF-8 text (byte {e.start})", file=str(path),
-                            hint="save the grammar as UTF-8") from None  # fmt: skip
+        text = read_bytes_limited(path, MAX_TEXT_BYTES, "grammar")
         if properties is not None and not isinstance(properties, Properties):
             properties = read_properties(properties)
-        return cls(text, str(path), properties=properties, limits=limits)
+        return cls(text, str(path), properties=properties, limits=limits, roots=roots)
 
-    def derivation(self, values: Mapping[str, float] | None = None) -> Derivation:
-        """Full derivation (model, parameters read, warnings, trace)."""
+    def derivation(self, values: Mapping[str, float] | None = None, *,
+                   cancel: threading.Event | None = None) -> Derivation:  # fmt: skip
+        """Full derivation (model, parameters read, warnings, trace); a set ``cancel`` event
+        stops it with :class:`~workbench.psml.interp.DerivationCancelled`."""
         try:
-            return self.interpreter.derive(values, self.overlay)
+            return self.interpreter.derive(values, self.overlay, cancel=cancel)
         except RecursionError:
             raise PSMLError("derivation nested too deeply", file=self.file) from None
 
@@ -68,20 +78,35 @@ class Grammar:
         """θg (full name → value; missing names keep their properties value) → Model."""
         return self.derivation(values).model
 
-    @functools.cached_property
+    def check(self, *, cancel: threading.Event | None = None) -> Derivation:
+        """Derive at the properties' values and read θg's bounds (any error surfaces here, at
+        once): what ``workbench check`` and the browser's Apply do first."""
+        d = self.derivation(cancel=cancel)
+        params = ParameterSet(tuple(
+            make_parameter(name, use.value, *use.layers, anchor=use.anchor) for name, use in d.params.items()
+        ))  # fmt: skip
+        with self._parameters_lock:
+            if self._parameters is None:
+                self._parameters = params
+        return d
+
+    @property
     def parameters(self) -> ParameterSet:
         """θg as read by a derivation at the properties' values, in order of first use."""
-        params = self.derivation().params
-        return ParameterSet(tuple(
-            make_parameter(name, use.value, *use.layers, anchor=use.anchor)
-            for name, use in params.items()
-        ))  # fmt: skip
+        if self._parameters is None:  # computed once; two threads asking first both get equal sets
+            self.check()
+        return self._parameters
 
     @property
     def labels(self) -> tuple[str, ...]:
         return self.derive().labels
 
 
-def load_grammar(path: str | os.PathLike, properties=None, limits: Limits | None = None) -> Grammar:
+def _rebuild(source: str, file: str, kw: dict) -> Grammar:
+    return Grammar(source, file, **kw)
+
+
+def load_grammar(path: str | os.PathLike, properties=None, limits: Limits | None = None,
+                 roots: tuple = ()) -> Grammar:  # fmt: skip
     """Read a ``.psml`` file (and optionally a properties layer over its own files)."""
-    return Grammar.from_file(path, properties, limits)
+    return Grammar.from_file(path, properties, limits, roots)

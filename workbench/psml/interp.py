@@ -1,7 +1,12 @@
 """PSML derivation: an AST walker over shapes. No ``eval``/``exec`` of grammar text, ever.
 
 Derivation is iterative (an explicit stack of shapes), so neither deep grammars nor runaway
-recursion can overflow Python's stack; depth, shape count and statement steps are bounded.
+recursion can overflow Python's stack. Every evaluation step (statement, rule tried, expression
+node) counts against one budget, and depth, shapes, string lengths and triangles are bounded, so
+any program ends with a model or a positioned error.
+
+An :class:`Interpreter` is immutable once built; each :meth:`Interpreter.derive` call keeps its
+state in a :class:`_Run` of its own, so one grammar derives from many threads at once.
 """
 
 from __future__ import annotations
@@ -10,13 +15,15 @@ import difflib
 import itertools
 import math
 import os
+import threading
+import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..model import PRIMITIVES, Model, Terminal
+from ..model import PRIMITIVES, TRIANGLE_BOUND, Model, Terminal, label_error
 from . import ast
 from .errors import PSMLError, PSMLWarning
 from .properties import Properties, read_properties
@@ -28,11 +35,25 @@ _COMP_FACES = ("front", "back", "left", "right", "top", "bottom")
 
 @dataclass(frozen=True)
 class Limits:
-    """Bounds that keep any program finite: derivation depth, shape count, statement steps."""
+    """Bounds that keep any program finite and small.
+
+    ``max_steps`` counts every statement, every rule tried and every expression node evaluated;
+    ``max_seconds`` (None: no clock) is a wall-clock budget, what the browser's Apply uses.
+    """
 
     max_depth: int = 64
     max_shapes: int = 100_000
     max_steps: int = 1_000_000
+    max_string: int = 10_000  # characters in one string value
+    max_triangles: int = 4_000_000  # render triangles of the model (TRIANGLE_BOUND per terminal)
+    max_seconds: float | None = None
+
+
+class DerivationCancelled(PSMLError):
+    """The derivation was cancelled from outside (a newer Apply, a Cancel button)."""
+
+
+_CHECK_EVERY = 4096  # steps between checks of the clock and the cancel flag
 
 
 @dataclass(frozen=True)
@@ -109,49 +130,137 @@ _MATH_ARITY = {"math.min": (2, 99), "math.max": (2, 99), "math.pow": (2, 2), "ma
 _CONSTANTS = {"math.pi": math.pi, "math.e": math.e}
 
 
+def _error(program: ast.Program, msg: str, pos: ast.Pos, hint: str | None = None,
+           cls: type[PSMLError] = PSMLError) -> PSMLError:  # fmt: skip
+    return cls(msg, file=program.file, line=pos[0], column=pos[1], source=program.source, hint=hint)
+
+
 class Interpreter:
-    """Derives a parsed program. One instance caches the attribute files it loads."""
+    """A parsed program ready to derive: its methods, fields, limits and where its attribute files
+    may come from. Immutable after construction (the attribute-file cache is locked).
+
+    ``roots``: folders a ``useattributes`` file may resolve into (default: ``base_dir``); paths
+    are resolved relative to ``base_dir`` and must not leave every root.
+    """
 
     def __init__(self, program: ast.Program, *, limits: Limits | None = None,
-                 base_dir: str | os.PathLike | None = None) -> None:  # fmt: skip
+                 base_dir: str | os.PathLike | None = None,
+                 roots: tuple[str | os.PathLike, ...] = ()) -> None:  # fmt: skip
         self.program = program
         self.limits = limits or Limits()
         self.base_dir = Path(base_dir) if base_dir else Path(program.file).resolve().parent
+        self.roots = tuple(Path(r).resolve() for r in (self.base_dir, *roots))
         self._files: dict[str, Properties] = {}
-        self.methods: dict[str, ast.Method] = {}
-        self.fields: list[ast.Field] = []
+        self._files_lock = threading.Lock()
+        methods: dict[str, ast.Method] = {}
+        fields: list[ast.Field] = []
         for g in program.grammars:
-            self.fields.extend(g.fields)
+            fields.extend(g.fields)
             for m in g.methods:
                 key = m.name.lower()
-                if key in self.methods:
-                    first = self.methods[key].pos
-                    self._raise(f"method {m.name!r} defined twice (first at line {first[0]})", m.pos)
-                self.methods[key] = m
-        if "main" not in self.methods:
-            self._raise("no main() method: derivation starts from main()", program.grammars[0].pos)
+                if key in methods:
+                    first = methods[key].pos
+                    raise _error(program, f"method {m.name!r} defined twice (first at line {first[0]})", m.pos)
+                methods[key] = m
+        if "main" not in methods:
+            raise _error(program, "no main() method: derivation starts from main()", program.grammars[0].pos)
+        self.methods: Mapping[str, ast.Method] = methods
+        self.fields: tuple[ast.Field, ...] = tuple(fields)
 
-    # -- errors ---------------------------------------------------------------------------------
-    def _raise(self, msg: str, pos: ast.Pos, hint: str | None = None):
-        raise PSMLError(msg, file=self.program.file, line=pos[0], column=pos[1],
-                        source=self.program.source, hint=hint)  # fmt: skip
-
-    # -- entry ----------------------------------------------------------------------------------
-    def derive(self, values: Mapping[str, float] | None = None,
-               overlay: Properties | None = None) -> Derivation:  # fmt: skip
+    def derive(self, values: Mapping[str, float] | None = None, overlay: Properties | None = None, *,
+               cancel: threading.Event | None = None) -> Derivation:  # fmt: skip
         """Run ``main()`` from the ``Axiom`` unit scope.
 
         ``values`` overrides parameters by full name (θg); ``overlay`` is a properties layer read
-        before every ``useattributes`` file (a scene's starting guess, say).
+        before every ``useattributes`` file (a scene's starting guess, say); a set ``cancel``
+        event stops the derivation with :class:`DerivationCancelled`.
         """
+        return _Run(self, values, overlay, cancel).derive()
+
+    def load(self, name: str, pos: ast.Pos) -> Properties:
+        """An attribute file by the name a grammar gives it, confined to :attr:`roots`.
+
+        An absolute path or one that leaves every root is refused without being opened, so the
+        error can never quote another file's contents.
+        """
+        if os.path.isabs(name) or name.startswith(("~", "\\")):
+            raise _error(self.program, f"properties path {name!r} is absolute", pos,
+                         hint="name attribute files relative to the grammar's folder")  # fmt: skip
+        path = (self.base_dir / name).resolve()
+        if not any(path.is_relative_to(r) for r in self.roots):
+            raise _error(self.program, f"properties path {name!r} leaves the grammar's folder", pos,
+                         hint="keep attribute files in the grammar's folder (or the scene's)")  # fmt: skip
+        key = str(path)
+        with self._files_lock:
+            cached = self._files.get(key)
+        if cached is None:
+            if not path.is_file():
+                raise _error(self.program, f"properties file {name!r} not found (looked in {self.base_dir})", pos)
+            cached = read_properties(path)
+            with self._files_lock:
+                cached = self._files.setdefault(key, cached)
+        return cached
+
+
+class _Run:
+    """The state of one derivation: values, parameters read, warnings, the step budget."""
+
+    def __init__(self, interp: Interpreter, values: Mapping[str, float] | None,
+                 overlay: Properties | None, cancel: threading.Event | None) -> None:  # fmt: skip
+        self.interp = interp
+        self.program, self.limits, self.methods = interp.program, interp.limits, interp.methods
         self._values = dict(values or {})
         self._overlay = overlay
         self._params: dict[str, ParamUse] = {}
         self._steps = 0
+        self._next_check = min(_CHECK_EVERY, self.limits.max_steps + 1)
+        self._cancel = cancel
+        self._deadline = (time.monotonic() + self.limits.max_seconds
+                          if self.limits.max_seconds is not None else None)  # fmt: skip
+        self._triangles = 0
         self._warn: list[PSMLWarning] = []
+        self._warned: set[tuple] = set()
         self._globals: dict = {}
+        self._pos: ast.Pos = (1, 1)  # the rule being applied, for errors without a node
+
+    # -- errors and budget ----------------------------------------------------------------------
+    def _raise(self, msg: str, pos: ast.Pos, hint: str | None = None):
+        raise _error(self.program, msg, pos, hint)
+
+    def _warn_once(self, key: tuple, msg: str, pos: ast.Pos) -> None:
+        if key not in self._warned:
+            self._warned.add(key)
+            self._warn.append(PSMLWarning(msg, self.program.file, *pos))
+
+    def _tick(self, pos: ast.Pos) -> None:
+        self._steps += 1
+        if self._steps >= self._next_check:
+            self._checkpoint(pos)
+
+    def _checkpoint(self, pos: ast.Pos) -> None:
+        lim = self.limits
+        if self._steps > lim.max_steps:
+            self._raise(f"derivation took more than {lim.max_steps:,} evaluation steps", pos,
+                        hint="a loop or a rule set that never ends, or far too many shapes; "
+                             "raise Limits.max_steps if the work is intended")  # fmt: skip
+        if self._cancel is not None and self._cancel.is_set():
+            raise _error(self.program, "derivation cancelled", pos, cls=DerivationCancelled)
+        if self._deadline is not None and time.monotonic() > self._deadline:
+            self._raise(f"derivation took longer than {lim.max_seconds:g} s", pos,
+                        hint="simplify the grammar, or raise Limits.max_seconds")  # fmt: skip
+        self._next_check = min(self._steps + _CHECK_EVERY, lim.max_steps + 1)
+
+    # -- entry ----------------------------------------------------------------------------------
+    def derive(self) -> Derivation:
+        try:
+            return self._derive()
+        except MemoryError:
+            self._raise("derivation ran out of memory", self._pos,
+                        hint="check repeat() sizes, recursive rules and growing strings")  # fmt: skip
+
+    def _derive(self) -> Derivation:
         main = self.methods["main"]
-        for f in self.fields:
+        for f in self.interp.fields:
             self._globals[f.name] = self._eval(f.expr, None, None)
         axiom = _Shape()
         axiom.symbol, axiom.kind, axiom.color, axiom.attrs, axiom.label, axiom.void = (
@@ -178,6 +287,7 @@ class Interpreter:
                         self.program.file, None, None))  # fmt: skip
                 terminals.append(self._terminal(shape, shape.symbol, frame.method.pos))
                 continue
+            self._pos = rule.pos
             if depth >= self.limits.max_depth:
                 self._raise(f"derivation deeper than {self.limits.max_depth} rules "
                             f"(at symbol {shape.symbol!r})", rule.pos,
@@ -210,10 +320,7 @@ class Interpreter:
 
     def _exec(self, body: tuple, frame: _Frame, shape: _Shape) -> None:
         for stmt in body:
-            self._steps += 1
-            if self._steps > self.limits.max_steps:
-                self._raise(f"more than {self.limits.max_steps} statement steps", stmt.pos,
-                            hint="a for loop probably never ends")  # fmt: skip
+            self._tick(stmt.pos)
             if isinstance(stmt, ast.RulesBlock):
                 for r in stmt.rules:
                     frame.rules.setdefault(r.symbol, []).append(r)
@@ -227,10 +334,7 @@ class Interpreter:
                 while self._truth(stmt.test, frame, shape):
                     self._exec(stmt.body, frame, shape)
                     self._assign(stmt.update, frame, shape)
-                    self._steps += 1
-                    if self._steps > self.limits.max_steps:
-                        self._raise(f"more than {self.limits.max_steps} statement steps",
-                                    stmt.pos, hint="a for loop probably never ends")  # fmt: skip
+                    self._tick(stmt.pos)
 
     def _assign(self, stmt: ast.Assign, frame: _Frame, shape: _Shape) -> None:
         value = self._eval(stmt.expr, frame, shape)
@@ -243,11 +347,18 @@ class Interpreter:
 
     def _select(self, frame: _Frame, shape: _Shape) -> ast.Rule | None:
         for rule in frame.rules.get(shape.symbol, ()):
+            self._tick(rule.pos)
             if rule.condition is None or self._truth(rule.condition, frame, shape):
                 return rule
         return None
 
     def _terminal(self, shape: _Shape, symbol: str, pos: ast.Pos) -> Terminal:
+        if not shape.void:
+            self._triangles += TRIANGLE_BOUND[shape.kind]
+            if self._triangles > self.limits.max_triangles:
+                self._raise(f"the model would have more than {self.limits.max_triangles:,} triangles", pos,
+                            hint="fewer or simpler terminals (curved primitives cost up to "
+                                 f"{max(TRIANGLE_BOUND.values())} triangles each)")  # fmt: skip
         return Terminal(
             label=(shape.label or symbol).lower(), symbol=symbol, primitive=shape.kind,
             origin=shape.origin, axes=shape.axes, size=shape.size, prim_lo=shape.plo,
@@ -385,6 +496,8 @@ class Interpreter:
         (name,) = self._args(call, frame, s, 1, 1)
         if not isinstance(name, str) or not name.strip():
             self._raise('label() takes a non-empty string, like label("window")', call.pos)
+        if err := label_error(name.strip()):
+            self._raise(err, call.args[0].pos, hint="labels name files (masks/LABEL.png): keep them plain")
         s.label = name.strip()
 
     def _op_color(self, call, s, frame):
@@ -408,28 +521,22 @@ class Interpreter:
         name, prefix = args[0], args[1] if len(args) == 2 else ""
         if not isinstance(name, str) or not isinstance(prefix, str):
             self._raise("useattributes() takes (file, prefix) strings", call.pos)
-        s.attrs = (self._load(name, call.args[0].pos), prefix)
-
-    def _load(self, name: str, pos: ast.Pos) -> Properties:
-        path = (self.base_dir / name).resolve()
-        key = str(path)
-        if key not in self._files:
-            if not path.is_file():
-                self._raise(f"properties file {name!r} not found (looked in {self.base_dir})", pos)
-            self._files[key] = read_properties(path)
-        return self._files[key]
+        s.attrs = (self.interp.load(name, call.args[0].pos), prefix)
 
     def _split_sizes(self, v, L: float, pos: ast.Pos) -> list[float]:
+        """Piece sizes. A negative size yields no piece and takes no room (PSML.md: "a piece
+        of size ≤ 0 yields no shape"), so it never lends its length to a ``flt`` piece."""
         items = v if isinstance(v, list) else [v]
         fixed, weights = 0.0, 0.0
         for it in items:
-            if isinstance(it, Size):
-                if it.kind == "flt":
-                    weights += max(0.0, it.value)
-                else:
-                    fixed += it.value * L
+            value = it.value if isinstance(it, Size) else self._num(it, "split size", pos)
+            if value < 0:
+                self._warn_once(("negative", pos), f"split size {_fmt(value)} is negative: its piece "
+                                "yields no shape", pos)  # fmt: skip
+            if isinstance(it, Size) and it.kind == "flt":
+                weights += max(0.0, value)
             else:
-                fixed += self._num(it, "split size", pos)
+                fixed += max(0.0, value * L if isinstance(it, Size) else value)
         rest = max(0.0, L - fixed)
         out = []
         for it in items:
@@ -534,6 +641,9 @@ class Interpreter:
         return v
 
     def _eval(self, e: ast.Expr, frame: _Frame | None, shape: _Shape | None):
+        self._steps += 1  # _tick, inlined: this is the interpreter's hottest line
+        if self._steps >= self._next_check:
+            self._checkpoint(e.pos)
         t = type(e)
         if t is ast.Num or t is ast.Str or t is ast.Bool:
             return e.value
@@ -558,7 +668,11 @@ class Interpreter:
             branch = e.then if self._truth(e.test, frame, shape) else e.other
             return self._eval(branch, frame, shape)
         if t is ast.ListExpr:
-            return [self._eval(x, frame, shape) for x in e.items]
+            out = [self._eval(x, frame, shape) for x in e.items]
+            for x, v in zip(e.items, out):
+                if isinstance(v, list):  # flat lists only: nested ones could grow exponentially
+                    self._raise("a list cannot hold a list", x.pos, hint="lists hold numbers, strings or sizes")
+            return out
         return self._call(e, frame, shape)
 
     def _lookup(self, e: ast.Name, frame: _Frame | None, shape: _Shape | None):
@@ -642,7 +756,10 @@ class Interpreter:
 
     def _arith(self, op: str, a, b, pos: ast.Pos):
         if op == "+" and (isinstance(a, str) or isinstance(b, str)):
-            return _fmt(a) + _fmt(b)
+            out = _fmt(a) + _fmt(b)
+            if len(out) > self.limits.max_string:
+                self._raise(f"string longer than {self.limits.max_string:,} characters", pos)
+            return out
         if op in ("==", "!="):
             if type(a) is not type(b) and not (_isnum(a) and _isnum(b)):
                 self._raise(f"cannot compare {_kind(a)} with {_kind(b)}", pos)
@@ -667,9 +784,8 @@ _BIN = {
 }  # fmt: skip
 
 _OPS = {
-    "i": Interpreter._op_i, "t": Interpreter._op_t, "s": Interpreter._op_s,
-    "r": Interpreter._op_r, "void": Interpreter._op_void, "label": Interpreter._op_label,
-    "color": Interpreter._op_color, "useattributes": Interpreter._op_useattributes,
+    "i": _Run._op_i, "t": _Run._op_t, "s": _Run._op_s, "r": _Run._op_r, "void": _Run._op_void,
+    "label": _Run._op_label, "color": _Run._op_color, "useattributes": _Run._op_useattributes,
 }  # fmt: skip
 
 

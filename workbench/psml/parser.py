@@ -286,6 +286,12 @@ def _scan_method(method: ast.Method, text: str, file: str) -> ast.Method:
     return ast.Method(method.name, method.params, method.body, method.pos, frozenset(names))
 
 
+def normalize_source(text: str) -> str:
+    """Drop a UTF-8 byte-order mark and make every line end "\\n" (CR LF and a lone CR, as old
+    Mac editors write, included), so that line and column numbers match what an editor shows."""
+    return text.removeprefix("\ufeff").replace("\r\n", "\n").replace("\r", "\n")
+
+
 def parse(text: str | bytes, file: str = "<string>") -> ast.Program:
     """Parse PSML source into an :class:`ast.Program`.
 
@@ -301,6 +307,7 @@ def parse(text: str | bytes, file: str = "<string>") -> ast.Program:
             raise PSMLError(
                 f"not UTF-8 text (byte {e.start})", file=file, hint="save the grammar as UTF-8"
             ) from None
+    text = normalize_source(text)
     if "\x00" in text:
         line = text.count("\n", 0, text.index("\x00")) + 1
         raise PSMLError("NUL byte in source", file=file, line=line, column=1, source=text)

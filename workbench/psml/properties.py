@@ -9,7 +9,6 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
@@ -41,15 +40,23 @@ class Properties:
         except ValueError:
             value = float("nan")
         if not np.isfinite(value):
-            line, col = self.positions.get(key, (None, None))
-            raise PSMLError(
-                f"value of {key!r} is not a finite number: {raw!r}",
-                file=self.file, line=line, column=col, source=self.source,
-            )  # fmt: skip
+            raise self.error(key, f"value of {key!r} is not a finite number: {raw!r}")
         return value
 
     def boolean(self, key: str) -> bool:
-        return self.values[key].strip().lower() in ("true", "1", "yes", "on")
+        """``true``/``false`` (also yes/no, on/off, 1/0), or a positioned error."""
+        raw = self.values[key].strip().lower()
+        if raw in _TRUE or raw in _FALSE:
+            return raw in _TRUE
+        raise self.error(key, f"value of {key!r} must be true or false, got {self.values[key]!r}")
+
+    def error(self, key: str, message: str, hint: str | None = None) -> PSMLError:
+        """A :class:`PSMLError` at ``key``'s line in this file."""
+        line, col = self.positions.get(key, (None, None))
+        return PSMLError(message, file=self.file, line=line, column=col, source=self.source, hint=hint)
+
+
+_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
 
 
 _ESCAPES = {"t": "\t", "n": "\n", "r": "\r", "f": "\f"}
@@ -120,6 +127,7 @@ def _split_key(line: str) -> tuple[str, str, int]:
 
 def parse_properties(text: str, file: str = "<properties>") -> Properties:
     """Parse Java ``.properties`` text (``=``, ``:`` or space separators; ``#``/``!`` comments)."""
+    text = text.removeprefix("\ufeff")
     values: dict[str, str] = {}
     positions: dict[str, tuple[int, int]] = {}
     for line_no, line, indent in _logical_lines(text):
@@ -127,20 +135,25 @@ def parse_properties(text: str, file: str = "<properties>") -> Properties:
             continue
         raw_key, raw_value, offset = _split_key(line)
         key = _unescape(raw_key)
+        if key in values:  # Java keeps the last silently; a repeated θ is more often a mistake
+            raise PSMLError(f"key {key!r} is defined twice (first at line {positions[key][0]})",
+                            file=file, line=line_no, column=indent + 1, source=text,
+                            hint="keep one line per key")  # fmt: skip
         values[key] = _unescape(raw_value).rstrip()
         positions[key] = (line_no, indent + offset + 1)
     return Properties(values, positions, file, text)
 
 
 def read_properties(path: str | os.PathLike) -> Properties:
-    """Read a ``.properties`` file; a missing or unreadable file is a :class:`PSMLError`."""
-    path = Path(path)
+    """Read a ``.properties`` file (UTF-8, at most 1 MiB); any problem is a :class:`PSMLError`."""
+    from ..io import MAX_TEXT_BYTES, read_bytes_limited
+
+    data = read_bytes_limited(path, MAX_TEXT_BYTES, "properties")
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise PSMLError("properties file not found", file=str(path)) from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise PSMLError(f"cannot read properties file: {e}", file=str(path)) from None
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise PSMLError(f"not UTF-8 text (byte {e.start})", file=str(path),
+                        hint="save the properties file as UTF-8") from None  # fmt: skip
     return parse_properties(text, str(path))
 
 
@@ -195,15 +208,18 @@ def make_parameter(name: str, value: float, *layers: Properties, anchor: float |
         hi = max(a * 2 if a > 0 else a + 1, value)
     if hi < lo:
         props, key = meta(".max") or meta(".min")
-        line, col = props.positions.get(key, (None, None))
-        raise PSMLError(
-            f"{name}: max {hi} is below min {lo}", file=props.file, line=line, column=col,
-            source=props.source,
-        )  # fmt: skip
+        raise props.error(key, f"{name}: max {hi} is below min {lo}")
+    if not lo <= value <= hi:  # only explicit bounds can miss: default ones take the value in
+        msg = (f"{name} = {format_number(value)} lies outside its own bounds "
+               f"[{format_number(lo)}, {format_number(hi)}]")
+        hint = f"move the value inside, or widen {name}.min / {name}.max"
+        src = next((p for p in layers if name in p), None)
+        raise src.error(name, msg, hint) if src else PSMLError(msg, file="<properties>", hint=hint)
     step = (hi - lo) / 1000 if not (m := meta(".step")) else m[0].number(m[1])
-    if step <= 0:
-        step = (hi - lo) / 1000 or 1e-3
-    fixed = bool(m[0].boolean(m[1])) if (m := meta(".fixed")) else False
+    if m and step <= 0:
+        raise m[0].error(m[1], f"{m[1]} must be > 0, got {format_number(step)}")
+    step = step or 1e-3
+    fixed = m[0].boolean(m[1]) if (m := meta(".fixed")) else False
     return Parameter(name, float(value), float(lo), float(hi), float(step), fixed)
 
 

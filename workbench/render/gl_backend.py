@@ -14,6 +14,7 @@ import ctypes
 import numpy as np
 
 from ..camera import Camera
+from ..geometry import model_triangles
 from ..model import Model
 from .pyrender_backend import _GL_LOCK, _import_pyrender
 
@@ -131,7 +132,7 @@ class GLLabelRenderer:
             return np.array(self._buffer[:, :, 0])  # a copy: the buffer is drawn over next time
 
     def render(self, model: Model, camera: Camera, label_ids: dict[str, int]) -> np.ndarray:
-        tris, ids = model.triangles(label_ids)
+        tris, ids = model_triangles(model, label_ids)
         return self.render_triangles(tris, ids, camera)
 
     def close(self) -> None:

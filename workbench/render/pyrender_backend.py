@@ -15,6 +15,7 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
 import numpy as np
 
 from ..camera import Camera
+from ..geometry import model_triangles
 from ..model import Model
 
 _GL_LOCK = threading.RLock()  # one GL caller at a time, across every renderer in the process
@@ -104,7 +105,7 @@ class PyrenderLabelRenderer:
         return np.ascontiguousarray(color[:, :, 0])
 
     def render(self, model: Model, camera: Camera, label_ids: dict[str, int]) -> np.ndarray:
-        tris, ids = model.triangles(label_ids)
+        tris, ids = model_triangles(model, label_ids)
         return self.render_triangles(tris, ids, camera)
 
     def close(self) -> None:

@@ -1,45 +1,84 @@
 """The browser workbench: model, camera frustum and overlay in 3D; θg sliders; fitting; grammar
-editing; scenes. GUI callbacks only post requests; one worker thread derives, renders and scores
-the latest θ (stale slider values are dropped), and one lock guards the shared state.
+editing; scenes. A thin layer over the Python API the CLI uses.
+
+Threads: GUI callbacks only validate and post; one render worker derives, renders and scores the
+latest θ (stale requests are dropped); Apply and Run have a thread each. What they share is one
+:class:`Session` (scene + objective), replaced whole under ``lock``: every change (a new grammar,
+an upload, another scene) is built from the session current at commit time, so none is lost.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import viser
 import viser.transforms as vtf
 
-from ..fit import FitResult, objective_for, write_fit
-from ..geometry import export, terminal_triangles
+from ..fit import FitResult, fit, objective_for, write_fit
+from ..geometry import model_triangles, terminal_triangles
+from ..io import MAX_TEXT_BYTES
+from ..likelihood import from_probabilities
 from ..model import Model
-from ..optimize import METHODS, make_optimizer
+from ..objective import Objective
+from ..optimize import Iteration, make_optimizer
 from ..overlay import colorize, heat, mask_overlay, overlay
 from ..palette import label_colors
-from ..psml import Grammar, PSMLError, write_properties
-from ..scene import load_scene
-from .panels import build_panels
+from ..psml import Limits, PSMLError, write_properties
+from ..psml.interp import DerivationCancelled
+from ..scene import Scene, load_scene
+from .guard import Access, guarded_server
+from .inputs import InputError, inside
+from .panels import Panels
 
 DATASETS = Path(__file__).resolve().parents[2] / "datasets"
+APPLY_LIMITS = Limits(max_seconds=10.0)  # grammar text from the page: bounded in time too
+
+
+@dataclass(frozen=True)
+class Session:
+    """The scene on screen and its objective; ``serial`` changes when another scene opens, so
+    work started on the old one (an Apply, an upload) is dropped instead of applied to the new."""
+
+    scene: Scene
+    objective: Objective
+    theta0: np.ndarray
+    serial: int
+
+
+def scenes_available() -> dict[str, Path]:
+    """The scenes the page may open: name → scene file (the shipped datasets)."""
+    return {p.parent.name: p for p in sorted(DATASETS.glob("*/scene.toml"))}
 
 
 class Workbench:
     """State and actions of one workbench server (shared by every browser tab)."""
 
     def __init__(self, scene_path: str | Path, *, host: str = "127.0.0.1", port: int = 8080,
-                 out_dir: str | Path = "workbench-out") -> None:  # fmt: skip
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+                 root: str | Path | None = None, allow_origins: tuple[str, ...] = ()) -> None:  # fmt: skip
+        self.access = Access.for_host(host, allow_origins)
+        with guarded_server(self.access):
+            self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        if port and self.server.get_port() != port:  # viser moves on to the next port silently
+            got = self.server.get_port()
+            self.server.stop()
+            raise OSError(f"port {port} is in use (viser would have moved to {got}); stop the other server "
+                          "or choose --port")  # fmt: skip
         self.server.scene.set_up_direction("+y")
-        self.out_dir = Path(out_dir)
+        self.root = Path(root or Path.cwd()).resolve()
+        self.out_dir = self.root / "workbench-out"
         self.lock = threading.RLock()
         self._wake = threading.Event()
         self._request: np.ndarray | None = None
         self._closing = False
         self._stop_fit = threading.Event()
+        self._apply_cancel: threading.Event | None = None
         self.fit_thread: threading.Thread | None = None
+        self.apply_thread: threading.Thread | None = None
+        self.last_fit: FitResult | None = None
         self.history: list[tuple[int, float]] = []
         self.view_mode = "labels"
         self.renders_done = 0
@@ -47,74 +86,141 @@ class Workbench:
         self.model: Model | None = None
         self.label_map: np.ndarray | None = None
         self._stepper = None
-        self.open_scene(scene_path)
+        self.scenes = scenes_available()
+        start = Path(scene_path).resolve()
+        start = start / "scene.toml" if start.is_dir() else start
+        if start not in self.scenes.values():
+            self.scenes = {start.parent.name: start, **self.scenes}
+        self.state: Session | None = None
+        self.open_scene(next(k for k, v in self.scenes.items() if v == start))
         self._worker = threading.Thread(target=self._work, name="workbench-render", daemon=True)
         self._worker.start()
 
-    # -- scene and grammar ----------------------------------------------------------------------
-    def open_scene(self, path: str | Path) -> None:
-        scene = load_scene(path)
+    # -- the session ----------------------------------------------------------------------------
+    @property
+    def scene(self) -> Scene:
+        return self.state.scene
+
+    @property
+    def objective(self) -> Objective:
+        return self.state.objective
+
+    @property
+    def theta0(self) -> np.ndarray:
+        return self.state.theta0
+
+    def _commit(self, scene: Scene, serial: int, theta0: np.ndarray | None = None) -> bool:
+        """Make ``scene`` current (with a fresh objective on the same GL context) unless another
+        scene was opened since ``serial``; call with ``lock`` held."""
+        old = self.state
+        if old.serial != serial:
+            return False
+        theta0 = old.theta0 if theta0 is None else theta0
+        self.state = Session(scene, objective_for(scene, old.objective.renderer), theta0, serial)
+        self._stepper = None
+        return True
+
+    def open_scene(self, name: str) -> None:
+        """Open one of the offered scenes by name (names only: the page never gives a path)."""
+        if name not in self.scenes:
+            raise InputError(f"no scene {str(name)[:40]!r} is offered here")
+        scene = load_scene(self.scenes[name])
         with self.lock:
-            old = getattr(self, "objective", None)
-            self.scene = scene
-            self.objective = objective_for(scene, old.renderer if old else None)  # one GL context
-            self.theta0 = scene.parameters.values
+            old = self.state
+            renderer = old.objective.renderer if old else None  # one GL context for the server
+            self.state = Session(scene, objective_for(scene, renderer), scene.parameters.values,
+                                 old.serial + 1 if old else 0)  # fmt: skip
+            self._stepper = None
             self.theta = self.theta0.copy()
             self.history = []
-            self._stepper = None
             self.source = scene.grammar.source
-        self.panels = build_panels(self)
+        self.panels = Panels(self, tuple(self.scenes), name)
         self._draw_static()
         self.request(self.theta)
 
-    def apply_grammar(self, text: str) -> str | None:
-        """Rebuild from new PSML text; on error keep the last good model and return the message."""
-        s = self.scene
-        try:
-            g = Grammar(text, s.grammar.file, properties=s.grammar.overlay)
-            ps = g.parameters
-            model = g.derive()
-            missing = [lab for lab in model.labels if lab not in s.labels]
-            if missing:
-                raise PSMLError(f"label(s) {', '.join(missing)} have no likelihood image in this "
-                                "scene", file=s.grammar.file)  # fmt: skip
-        except PSMLError as e:
-            return str(e)
+    def apply_grammar(self, text: str) -> None:
+        """Derive new PSML text off the render worker, within :data:`APPLY_LIMITS`; the last good
+        model stays live meanwhile. A newer Apply (or Cancel) cancels an older one."""
+        if not isinstance(text, str) or len(text.encode("utf-8", "replace")) > MAX_TEXT_BYTES:
+            self.panels.apply_done(f"the grammar text must be at most {MAX_TEXT_BYTES >> 20} MiB", ok=False)
+            return
+        cancel = threading.Event()
         with self.lock:
-            changed = ps.names != self.objective.params.names
-            s.grammar = g
-            self.objective = objective_for(s, self.objective.renderer)
-            self.source = text
+            if self._apply_cancel is not None:
+                self._apply_cancel.set()
+            self._apply_cancel = cancel
+            st = self.state
+        self.panels.applying()
+        self.apply_thread = threading.Thread(target=self._apply, args=(text, st, cancel),
+                                             name="workbench-apply", daemon=True)  # fmt: skip
+        self.apply_thread.start()
+
+    def cancel_apply(self) -> None:
+        with self.lock:
+            if self._apply_cancel is not None:
+                self._apply_cancel.set()
+
+    def _apply(self, text: str, st: Session, cancel: threading.Event) -> None:
+        try:
+            g = st.scene.grammar.with_source(text, limits=APPLY_LIMITS)
+            g.check(cancel=cancel)
+            st.scene.with_grammar(g)  # its labels must be the scene's
+        except DerivationCancelled:
+            self.panels.apply_done("cancelled; the last good model is kept", ok=False)
+            return
+        except PSMLError as e:
+            self.panels.apply_done(str(e), ok=False)
+            return
+        except Exception as e:  # a bug must not kill the thread silently
+            self.panels.apply_done(f"internal error: {type(e).__name__}: {e}", ok=False)
+            return
+        with self.lock:
+            if cancel.is_set():
+                return
+            changed = g.parameters.names != self.state.objective.params.names
+            # the current session's scene, not the snapshot: an upload meanwhile is kept
+            if not self._commit(replace(self.state.scene, grammar=g), st.serial,
+                                g.parameters.values if changed else None):  # fmt: skip
+                return
             if changed:
-                self.theta0 = ps.values
-                self.theta = ps.values.copy()
-            self._stepper = None
-        if changed:
-            self.panels.rebuild_sliders()
-        self.request(self.theta)
-        return None
+                self.theta = self.theta0.copy()
+            self.source = g.source
+            theta = self.theta
+        self.panels.apply_done("Applied.", ok=True, sliders=changed)
+        self.request(theta)
 
     def set_image(self, image: np.ndarray) -> None:
         """Show (and classify scribbles on) another photograph of the scene's size."""
-        from dataclasses import replace
-
         with self.lock:
-            self.scene = replace(self.scene, image=image)
+            st = self.state
+            self._commit(replace(st.scene, image=image), st.serial)
         self.request(self.theta)
 
-    def set_likelihood(self, likelihood) -> None:
-        """Score against new likelihoods (same labels and size) from now on, and redraw."""
+    def set_likelihood_layer(self, label: str, layer: np.ndarray, serial: int) -> bool:
+        """Replace one label's likelihood (probabilities in [0, 1], unblurred) in the current
+        scene; False if another scene was opened since ``serial``."""
         with self.lock:
-            self.scene = self.scene.with_likelihood(likelihood)
-            self.objective = objective_for(self.scene, self.objective.renderer)  # one GL context
-            self._stepper = None
+            s = self.state.scene
+            prob = s.likelihood.prob.copy()
+            prob[s.labels.index(label)] = from_probabilities(layer[None], (label,), blur_sigma=s.blur_sigma).prob[0]
+            ok = self._commit(s.with_likelihood(from_probabilities(prob, s.labels)), serial)
         self.request(self.theta)
+        return ok
+
+    def set_likelihood(self, prob: np.ndarray, serial: int) -> bool:
+        """Score against new probabilities (L, H, W) from now on; False if the scene changed."""
+        with self.lock:
+            s = self.state.scene
+            ok = self._commit(s.with_likelihood(from_probabilities(prob, s.labels, blur_sigma=s.blur_sigma)), serial)
+        self.request(self.theta)
+        return ok
 
     # -- the render worker ----------------------------------------------------------------------
     def request(self, theta: np.ndarray) -> None:
         """Ask for a render of θ; only the latest request is ever rendered."""
         with self.lock:
-            self._request = np.array(theta, float)
+            self.theta = np.array(theta, float)
+            self._request = self.theta.copy()
         self._wake.set()
 
     def _work(self) -> None:
@@ -133,18 +239,21 @@ class Workbench:
     def refresh(self, theta: np.ndarray) -> None:
         """Derive, render, score θ and publish it to every client."""
         with self.lock:
-            obj = self.objective
-            t0 = time.perf_counter()
-            model = obj.model(theta)
-            lm = obj.label_map(theta, model)
-            rep = obj.report(theta)
-            self.theta, self.model, self.label_map = np.array(theta, float), model, lm
-            self.last_energy = rep.total
+            st = self.state
+        obj = st.objective
+        t0 = time.perf_counter()
+        model = obj.model(theta)
+        lm = obj.label_map(theta, model)
+        rep = obj.energy_fn.report(lm)
+        ms = (time.perf_counter() - t0) * 1e3
+        with self.lock:
+            if self.state is not st:  # a newer session asked for its own render
+                return
+            self.model, self.label_map, self.last_energy = model, lm, rep.total
             self.renders_done += 1
-            ms = (time.perf_counter() - t0) * 1e3
         with self.server.atomic():
-            self._draw_model(model)
-            self._draw_images()
+            self._draw_model(st, model)
+            self._draw_images(st)
             self.panels.show_energy(rep, ms)
 
     # -- drawing --------------------------------------------------------------------------------
@@ -160,50 +269,48 @@ class Workbench:
             client.camera.look_at = self.server.initial_camera.look_at
         self.frustum_scale = float(np.linalg.norm(cam.eye - centre) * 0.35)
 
-    def _draw_model(self, model: Model) -> None:
-        colors = label_colors(self.scene.labels)
+    def _draw_model(self, st: Session, model: Model) -> None:
+        labels = st.scene.labels
+        colors = label_colors(labels)
         show_void = self.panels.show_void
         # the renderer's batched arrays (boxes in one einsum), split by label id; void terminals,
         # which the renderer never sees, are meshed one by one
-        all_tris, ids = model.triangles(self.objective.label_ids)
+        all_tris, ids = model_triangles(model, st.objective.label_ids)
         voids = [tri for t in model.terminals if t.void and len(tri := terminal_triangles(t))]
-        for k, lab in enumerate(self.scene.labels[1:], start=1):
-            tris = [all_tris[ids == k]]
+        for k, lab in enumerate(labels[1:], start=1):
+            tris = all_tris[ids == k]
             name = f"/model/{lab}"
-            if not len(tris[0]):
-                self.server.scene.add_mesh_simple(name, np.zeros((3, 3)), np.array([[0, 1, 2]]),
-                                                  visible=False)  # fmt: skip
+            if not len(tris):
+                self.server.scene.add_mesh_simple(name, np.zeros((3, 3)), np.array([[0, 1, 2]]), visible=False)
                 continue
-            v = np.concatenate(tris).reshape(-1, 3).astype(np.float32)
-            f = np.arange(len(v)).reshape(-1, 3)
-            self.server.scene.add_mesh_simple(name, v, f, color=tuple(colors[lab]), flat_shading=True)
+            v = tris.reshape(-1, 3).astype(np.float32)
+            self.server.scene.add_mesh_simple(name, v, np.arange(len(v)).reshape(-1, 3), color=tuple(colors[lab]),
+                                              flat_shading=True)  # fmt: skip
         if voids:
             v = np.concatenate(voids).reshape(-1, 3).astype(np.float32)
-            self.server.scene.add_mesh_simple("/void", v, np.arange(len(v)).reshape(-1, 3),
-                                              wireframe=True, color=(0.5, 0.5, 0.5),
-                                              visible=show_void)  # fmt: skip
+            self.server.scene.add_mesh_simple("/void", v, np.arange(len(v)).reshape(-1, 3), wireframe=True,
+                                              color=(0.5, 0.5, 0.5), visible=show_void)  # fmt: skip
         else:
-            self.server.scene.add_mesh_simple("/void", np.zeros((3, 3)), np.array([[0, 1, 2]]),
-                                              visible=False)  # fmt: skip
+            self.server.scene.add_mesh_simple("/void", np.zeros((3, 3)), np.array([[0, 1, 2]]), visible=False)
 
-    def view_image(self) -> np.ndarray:
+    def view_image(self, st: Session | None = None) -> np.ndarray:
         """The image the overlay shows now: labels, one label's mask, or the per-pixel cost."""
-        s, lm = self.scene, self.label_map
-        if lm is None:
+        st = st or self.state
+        s, lm = st.scene, self.label_map
+        if lm is None or lm.shape != s.image.shape[:2]:
             return s.image
         if self.view_mode == "cost":
-            return heat(self.objective.energy_fn.cost_image(lm), vmax=7.0)
-        if self.view_mode.startswith("mask: "):
-            k = s.labels.index(self.view_mode[6:])
-            return mask_overlay(s.image, lm == k)
+            return heat(st.objective.energy_fn.cost_image(lm), vmax=7.0)
+        if self.view_mode.startswith("mask: ") and self.view_mode[6:] in s.labels:
+            return mask_overlay(s.image, lm == s.labels.index(self.view_mode[6:]))
         if self.view_mode == "label map":
             return colorize(lm, s.labels)
         return overlay(s.image, lm, s.labels)
 
-    def _draw_images(self) -> None:
-        img = self.view_image()
+    def _draw_images(self, st: Session) -> None:
+        img = self.view_image(st)
         self.current_view = img
-        cam = self.scene.camera
+        cam = st.scene.camera
         R = cam.pose[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # OpenGL camera → viser's OpenCV frame
         small = img[:: max(1, cam.width // 320), :: max(1, cam.width // 320)]
         self.server.scene.add_camera_frustum(
@@ -212,49 +319,63 @@ class Workbench:
         self.panels.show_image(img)
 
     # -- fitting --------------------------------------------------------------------------------
-    def _optimizer(self):
-        p = self.panels
-        if p.method == "gd":
-            return make_optimizer("gd", gamma=p.gamma, eps=p.eps, max_iter=p.max_iter)
-        return make_optimizer(p.method)
-
     def step(self) -> float:
         """One iteration of the selected method from the current θ; returns the new energy."""
+        method, settings = self.panels.fit_settings()
         with self.lock:
+            st = self.state
             if self._stepper is None:
-                self._stepper = self._optimizer().iterate(self.objective, self.theta)
-                first = next(self._stepper)
+                obj = objective_for(st.scene, st.objective.renderer)
+                self._stepper = (obj, make_optimizer(method, **settings).iterate(obj, self.theta))
+                first = next(self._stepper[1])
                 if not self.history:
-                    self.history.append((0, first.energy * self.objective.npix))
+                    self.history.append((0, first.energy * obj.npix))
+            obj, stepper = self._stepper
             try:
-                it = next(self._stepper)
+                it = next(stepper)
             except StopIteration:
                 self._stepper = None
                 return float(self.last_energy or 0.0)
-            self.history.append((len(self.history), it.energy * self.objective.npix))
+            self.history.append((len(self.history), it.energy * obj.npix))
         self._publish_theta(it.theta)
-        return it.energy * self.objective.npix
+        return it.energy * obj.npix
 
     def run(self) -> None:
+        """Fit with the selected method and settings from the current θ, in a thread: the same
+        :func:`~workbench.fit.fit` as ``workbench fit``, so the same θ."""
         if self.fit_thread is not None and self.fit_thread.is_alive():
             return
+        method, settings = self.panels.fit_settings()
+        with self.lock:
+            st, theta = self.state, self.theta.copy()
         self._stop_fit.clear()
-        self.fit_thread = threading.Thread(target=self._run, name="workbench-fit", daemon=True)
+        self.fit_thread = threading.Thread(target=self._run, args=(st, theta, method, settings),
+                                           name="workbench-fit", daemon=True)  # fmt: skip
         self.fit_thread.start()
 
-    def _run(self) -> None:
-        opt = self._optimizer()
-        with self.lock:
-            theta, obj = self.theta.copy(), self.objective
-        total = getattr(opt, "max_iter", 200)
+    def _run(self, st: Session, theta: np.ndarray, method: str, settings: dict) -> None:
+        obj = objective_for(st.scene, st.objective.renderer)  # its own counters and cache
         self.panels.progress(0.0, running=True)
-        for it in opt.iterate(obj, theta):
+        total = settings.get("max_iter", 200) if method == "gd" else None
+
+        def on_iteration(it: Iteration) -> None:
             with self.lock:
                 self.history.append((len(self.history), it.energy * obj.npix))
-            self._publish_theta(it.theta)
-            self.panels.progress(min(99.0, 100.0 * it.index / max(total, 1)), running=True)
-            if self._stop_fit.is_set():
-                break
+            if self.state.serial == st.serial:
+                self._publish_theta(it.theta)
+            if total:
+                self.panels.progress(min(99.0, 100.0 * it.index / total), running=True)
+
+        try:
+            res = fit(st.scene, method, theta0=theta, objective=obj, on_iteration=on_iteration,
+                      should_stop=self._stop_fit.is_set, **settings)  # fmt: skip
+        except Exception as e:
+            self.panels.show_fit_message(f"fit failed: {e}")
+            self.panels.progress(0.0, running=False)
+            return
+        self.last_fit = res
+        if self.state.serial == st.serial:
+            self._publish_theta(res.theta)
         self.panels.progress(100.0, running=False)
 
     def stop(self) -> None:
@@ -262,10 +383,13 @@ class Workbench:
 
     def reset(self) -> None:
         self.stop()
+        if self.fit_thread is not None:
+            self.fit_thread.join(timeout=30)
         with self.lock:
             self.history = []
             self._stepper = None
-        self._publish_theta(self.theta0)
+            theta0 = self.theta0
+        self._publish_theta(theta0)
 
     def _publish_theta(self, theta: np.ndarray) -> None:
         self.panels.set_slider_values(theta)
@@ -277,48 +401,63 @@ class Workbench:
             self._stepper = None
         self.request(theta)
 
-    def save(self) -> Path:
-        path = self.out_dir / "params.properties"
-        ps = self.objective.params
-        write_properties(
-            path, ps.with_values(self.theta), header=f"saved from the workbench: {self.scene.path}"
-        )
-        return path
-
-    def export(self) -> Path:
-        obj, theta = self.objective, self.theta
-        its = self._history_iterations()
-        res = FitResult("workbench", self.theta0, theta, obj.report(theta).total,
-                        obj.report(self.theta0).total, its, obj.evaluations, obj.renders)  # fmt: skip
-        write_fit(self.scene, obj, res, self.out_dir)
-        export(obj.model(theta), self.out_dir / "model.glb")
+    def output_folder(self, text: str) -> Path:
+        """The page's output folder, which must lie inside :attr:`root`."""
+        self.out_dir = inside(self.root, text, "output folder")
         return self.out_dir
 
-    def _history_iterations(self):
-        from ..optimize import Iteration
+    def save(self, folder: str | None = None) -> Path:
+        out = self.output_folder(folder) if folder is not None else self.out_dir
+        with self.lock:
+            st, theta = self.state, self.theta.copy()
+        path = out / "params.properties"
+        write_properties(path, st.objective.params.with_values(theta),
+                         header=f"saved from the workbench: {st.scene.path}")  # fmt: skip
+        return path
 
-        npix = self.objective.npix
-        its = [Iteration(i, self.theta0, e / npix, 0, 0) for i, e in self.history[:-1]]
+    def export(self, folder: str | None = None) -> Path:
+        """Every file ``workbench fit`` writes, for the θ on screen."""
+        out = self.output_folder(folder) if folder is not None else self.out_dir
+        with self.lock:
+            st, theta = self.state, self.theta.copy()
+        obj, res = st.objective, self.last_fit
+        if res is None or not np.array_equal(res.theta, theta):  # θ set by hand since
+            its = self._history_iterations(st, theta)
+            res = FitResult("manual", st.theta0, theta, obj.report(theta).total, obj.report(st.theta0).total, its)
+        write_fit(st.scene, obj, res, out, command=f"the browser workbench ({res.method})")
+        return out
+
+    def _history_iterations(self, st: Session, theta: np.ndarray) -> list[Iteration]:
+        npix = st.objective.npix
+        its = [Iteration(i, st.theta0, e / npix, 0, 0) for i, e in self.history[:-1]]
         e_now = (self.last_energy or 0.0) / npix
-        return [*its, Iteration(len(its), self.theta.copy(), e_now, 0, 0)]
+        return [*its, Iteration(len(its), theta, e_now, 0, 0)]
 
     def close(self) -> None:
         self._closing = True
         self.stop()
+        self.cancel_apply()
         self._wake.set()
         self.server.stop()
 
+    @property
+    def url(self) -> str:
+        host = self.server.get_host()
+        shown = "127.0.0.1" if host in ("0.0.0.0", "::", "") else host
+        query = f"/?token={self.access.token}" if self.access.token else ""
+        return f"http://{shown}:{self.server.get_port()}{query}"
 
-def scenes_available() -> list[str]:
-    return sorted(str(p.parent.relative_to(DATASETS)) for p in DATASETS.glob("*/scene.toml"))
 
-
-def serve(scene: str | Path | None = None, *, host: str = "127.0.0.1", port: int = 8080,
-          block: bool = True) -> Workbench:  # fmt: skip
+def serve(scene: str | Path | None = None, *, host: str = "127.0.0.1", port: int = 8080, block: bool = True,
+          root: str | Path | None = None, allow_origins: tuple[str, ...] = ()) -> Workbench:  # fmt: skip
     """Open the workbench on ``scene`` (default: datasets/three_blocks)."""
-    wb = Workbench(scene or DATASETS / "three_blocks", host=host, port=port)
+    wb = Workbench(scene or DATASETS / "three_blocks", host=host, port=port, root=root, allow_origins=allow_origins)
     if block:
-        print(f"workbench: http://{host}:{port}  (Ctrl-C to stop)", flush=True)
+        if wb.access.token:
+            print(f"warning: serving on {host}, not this machine only: anyone who can reach port "
+                  f"{wb.server.get_port()} and has the token below can run grammars and write files under "
+                  f"{wb.root}", flush=True)  # fmt: skip
+        print(f"workbench: {wb.url}  (Ctrl-C to stop)", flush=True)
         try:
             while True:
                 time.sleep(3600)
@@ -327,4 +466,4 @@ def serve(scene: str | Path | None = None, *, host: str = "127.0.0.1", port: int
     return wb
 
 
-__all__ = ["METHODS", "Workbench", "scenes_available", "serve"]
+__all__ = ["Session", "Workbench", "scenes_available", "serve"]

@@ -1,0 +1,97 @@
+"""Values from the browser page are untrusted: each is checked against what the server offered.
+
+A page (or anything speaking viser's protocol) can send any value for any widget, and can even
+rewrite a widget's own ``options``/``min``/``max``; so the checks here compare with the server's
+own copies, never with the widget's.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+
+from ..io import open_image
+from ..psml import PSMLError
+
+MAX_UPLOAD_BYTES = 64 << 20
+
+
+class InputError(ValueError):
+    """A value from the page that the server did not offer; the message says what is allowed."""
+
+
+def choice(value: object, options: tuple[str, ...], what: str) -> str:
+    if not isinstance(value, str) or value not in options:
+        raise InputError(f"{what}: {str(value)[:40]!r} is not one of the offered choices")
+    return value
+
+
+def number(value: object, lo: float, hi: float, what: str) -> float:
+    """A finite number within [lo, hi]."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(f"{what} must be a number")
+    v = float(value)
+    if not math.isfinite(v) or not lo <= v <= hi:
+        raise InputError(f"{what} must be a finite number in [{lo:g}, {hi:g}], got {v:g}")
+    return v
+
+
+def vector(values, lower: np.ndarray, upper: np.ndarray, what: str = "θ") -> np.ndarray:
+    """Slider values: finite and inside the parameters' own bounds (not the sliders' props)."""
+    try:
+        v = np.asarray(values, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be numbers") from None
+    tol = 1e-9 * np.maximum(1.0, np.abs(upper - lower))
+    if v.shape != lower.shape or not np.isfinite(v).all() or (v < lower - tol).any() or (v > upper + tol).any():
+        raise InputError(f"{what} must be {len(lower)} finite numbers within the parameters' bounds")
+    return np.clip(v, lower, upper)
+
+
+def inside(root: Path, text: object, what: str = "folder") -> Path:
+    """``text`` as a path inside ``root`` (relative to it, or absolute but within it)."""
+    if not isinstance(text, str) or not text.strip() or "\x00" in text or len(text) > 1024:
+        raise InputError(f"{what}: give a folder name inside {root}")
+    root = root.resolve()
+    resolved = (root / text.strip()).resolve()  # an absolute path replaces root; symlinks are followed
+    if not resolved.is_relative_to(root):
+        raise InputError(f"{what} {text.strip()!r} is outside {root}: the workbench writes only inside it "
+                         "(start `workbench serve --root DIR` to change that)")  # fmt: skip
+    return resolved
+
+
+_SAFE = re.compile(r"[^A-Za-z0-9._ ()+-]")
+
+
+def shown(name: object) -> str:
+    """A name from the page, safe to put into markdown: plain characters only, at most 64."""
+    text = _SAFE.sub("_", str(name))
+    return text[:64] + ("…" if len(text) > 64 else "")
+
+
+def fenced(text: str) -> str:
+    """``text`` in a markdown code fence that nothing inside can close."""
+    run = max((len(m) for m in re.findall(r"`+", text)), default=0)
+    fence = "`" * max(3, run + 1)
+    return f"{fence}\n{text}\n{fence}"
+
+
+def upload_image(name: str, content: bytes, shape: tuple[int, int]):
+    """An uploaded image of the camera's size (H, W), decoded (PIL): bombs, other sizes and
+    non-images are refused with a message that names the upload."""
+    label = shown(name)
+    if len(content) > MAX_UPLOAD_BYTES:
+        raise InputError(f"`{label}` is larger than {MAX_UPLOAD_BYTES >> 20} MiB")
+    try:
+        return open_image(content, label, shape=shape)
+    except PSMLError as e:
+        raise InputError(f"`{label}`: {e.message}") from None
+
+
+def read_upload(name: str, content: bytes, shape: tuple[int, int], mode: str) -> np.ndarray:
+    """:func:`upload_image` as an array in PIL ``mode``."""
+    im = upload_image(name, content, shape)
+    return np.asarray(im.convert(mode) if im.mode != mode else im).copy()
