@@ -1,8 +1,10 @@
 """The benchmark commands and the parallel evaluator, run for real on small settings."""
 
 import json
+import os
 
 import numpy as np
+import pytest
 from conftest import DATASETS
 
 from workbench import bench, suite
@@ -33,13 +35,18 @@ def test_pool_energies_equal_sequential_and_gd_is_unchanged():
         obj.pool = None
     np.testing.assert_allclose(par, seq, rtol=1e-12)
     np.testing.assert_allclose(coarse, [obj.scaled(0.5).energy(t) for t in thetas], rtol=1e-12)
+    half = obj.scaled(0.5)  # a pool built from an already scaled problem scales it once, not twice
+    with EvaluatorPool(half, 2) as pool:
+        half.pool = pool
+        np.testing.assert_allclose(half.energies(thetas), [obj.scaled(0.5).energy(t) for t in thetas], rtol=1e-12)
+        half.pool = None
     one = fit(scene, "gd", max_iter=3)
     two = fit(scene, "gd", max_iter=3, workers=2)
     np.testing.assert_allclose(one.theta, two.theta, rtol=1e-12)
     assert two.evaluations == one.evaluations
 
 
-def test_bench_suite_cli_writes_the_documented_json(tmp_path):
+def test_bench_suite_cli_writes_the_documented_json(tmp_path, capsys):
     out = tmp_path / "suite.json"
     rc = main(["bench", "suite", "silo", "--trials", "2", "--methods", "robust,gd", "--workers", "2",
                "--repeat", "2", "--json", str(out)])  # fmt: skip
@@ -50,25 +57,48 @@ def test_bench_suite_cli_writes_the_documented_json(tmp_path):
     assert row["success_rate"] == 1.0 and row["median_error_pct"] < 1.0  # the default searcher works
     assert "silo" in doc["baseline"]["gd"]
     sp = doc["speed"]["silo"]
-    assert set(sp) >= {"evals_per_s", "ms_per_derive", "ms_per_render", "ms_per_energy"}
-    assert sp["speedup_vs_paper_way"] > 1
-    assert doc["machine"]["cores"] >= 1
+    assert sp["terminals"] == len(load_scene(DATASETS / "silo").grammar.derive().visible)
+    assert sp["evals_per_s"] == pytest.approx(1e3 / sp["ms_per_eval"])
+    assert doc["machine"]["cores"] == os.cpu_count()
+    capsys.readouterr()
     assert main(["bench", "suite", "nowhere"]) == 1
+    assert "nowhere: no such scene" in capsys.readouterr().err
 
 
-def test_scaling_grows_with_image_size_and_terminals():
-    doc = bench.scaling(DATASETS / "facade" / "scene.toml", n=1, sizes=(0.25, 1.0), grids=((1, 2), (6, 8)))
+def test_scaling_grids_have_the_terminal_counts_worked_out_by_hand():
+    grids = ((1, 2), (3, 4), (6, 8))
+    doc = bench.scaling(DATASETS / "facade" / "scene.toml", n=1, sizes=(0.25, 1.0), grids=grids)
     assert list(doc["image_size"]) == ["160x120", "640x480"]
-    counts = [int(k) for k in doc["terminals"]]
-    assert counts[1] > 5 * counts[0]
-    assert all(r["ms_per_eval"] > 0 for r in doc["terminals"].values())
-    assert "| terminals |" in bench.scaling_tables(doc)
+    # facade.width = bays × tile leaves room for bays − 1 window columns (the wall pane margin),
+    # each 5 terminals, plus two side walls per floor; the height is exactly floors × floor.height
+    assert [int(k) for k in doc["terminals"]] == [f * (2 + 5 * (b - 1)) for f, b in grids]
+    table = bench.scaling_tables(doc)
+    for k, row in doc["terminals"].items():
+        assert f"| {k} | {row['ms_per_derive']:.2f} | {row['ms_per_triangles']:.2f} |" in table
 
 
-def test_bench_speed_table(capsys):
-    assert main(["bench", "speed", "three_blocks", "--repeat", "2"]) == 0
-    out = capsys.readouterr().out
-    assert "| three_blocks |" in out and "speedup_vs_paper_way" in out
+def test_bench_speed_table_reports_the_json(tmp_path, capsys):
+    out = tmp_path / "speed.json"
+    assert main(["bench", "speed", "three_blocks", "--repeat", "2", "--json", str(out)]) == 0
+    row = json.loads(out.read_text())["speed"]["three_blocks"]
+    printed = capsys.readouterr().out
+    assert f"| three_blocks | {row['terminals']} | {row['ms_per_derive']:.2f} |" in printed
+    assert row["speedup_vs_paper_way"] == pytest.approx(row["paper_way_ms_per_eval"] / row["ms_per_eval"])
+
+
+@pytest.mark.parametrize("name", ["three_blocks", "facade", "house", "silo", "mug"])
+def test_the_papers_way_scores_the_same_energy(name):
+    # the baseline renders with pyrender, one pass per label: an independent renderer and energy
+    import pyrender
+
+    scene = load_scene(DATASETS / name)
+    theta = suite.starts(scene.parameters, 1, seed=5)[0]
+    r = pyrender.OffscreenRenderer(scene.camera.width, scene.camera.height)
+    try:
+        paper = bench.paper_way_energy(scene, theta, r)
+    finally:
+        r.delete()
+    assert paper == pytest.approx(objective_for(scene).report(theta).total, rel=2e-3)
 
 
 def test_bench_suite_fit_view_starts_from_a_wrong_camera_and_reports_the_view_error(tmp_path):

@@ -2,11 +2,10 @@
 
 import re
 import shutil
-import socket
 import time
 
 import pytest
-from conftest import DATASETS, scribbles_from
+from conftest import DATASETS, free_port, scribbles_from, wait_for
 
 pytestmark = pytest.mark.browser
 playwright = pytest.importorskip("playwright.sync_api")
@@ -17,17 +16,11 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-net
 ENERGY = re.compile(r"Energy ([\d.]+)")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def workbench():
     from workbench.viewer import serve
 
-    wb = serve(DATASETS / "three_blocks", port=_free_port(), block=False)
+    wb = serve(DATASETS / "three_blocks", port=free_port(), block=False)
     yield wb
     wb.close()
 
@@ -87,17 +80,17 @@ def test_moving_a_slider_changes_energy_and_overlay(browser, workbench):
 
 
 def test_two_tabs_see_the_same_slider_values(browser, workbench):
+    workbench.reset()
     a, b = open_page(browser, workbench), open_page(browser, workbench)
+    top = workbench.objective.params.upper[1]
+    assert workbench.theta[1] < top  # the press below must move it
     slider = a.locator("[role=slider]").nth(1)
     slider.focus()
     slider.press("End")
-    target = a.locator("[role=slider]").nth(1).get_attribute("aria-valuenow")
-    got = wait_change(lambda: b.locator("[role=slider]").nth(1).get_attribute("aria-valuenow"), None)
-    end = time.time() + 10
-    while got != target and time.time() < end:
-        time.sleep(0.2)
-        got = b.locator("[role=slider]").nth(1).get_attribute("aria-valuenow")
-    assert got == target
+    wait_for(lambda: workbench.theta[1] == pytest.approx(top))
+    other = b.locator("[role=slider]").nth(1)
+    assert float(wait_for(lambda: (v := other.get_attribute("aria-valuenow")) and abs(float(v) - top) < 1e-6 and v)) \
+        == pytest.approx(top)  # fmt: skip
     a.close()
     b.close()
 
@@ -147,4 +140,36 @@ def test_uploaded_scribbles_retrain_the_likelihoods(browser, workbench, tmp_path
     assert new is not old and new.labels == old.labels
     # the forest's likelihoods agree with the truth on most pixels
     assert (new.prob.argmax(0) == scene.truth_labels).mean() > 0.9
+    page.close()
+
+
+def test_a_browser_fit_gives_the_clis_theta_every_time(browser, workbench, tmp_path):
+    import json
+
+    from workbench.cli import main
+
+    assert main(["fit", str(DATASETS / "three_blocks"), "--method", "gd", "--max-iter", "12", "--quiet",
+                 "--out", str(tmp_path / "cli")]) == 0  # fmt: skip
+    cli = json.loads((tmp_path / "cli" / "result.json").read_text())["params"]
+    page = open_page(browser, workbench)
+    page.get_by_role("tab", name="Scene").click()  # the scene as on disk (other tests uploaded)
+    serial = workbench.state.serial
+    page.get_by_role("button", name="Open scene").click()
+    wait_for(lambda: workbench.state.serial > serial)
+    page.get_by_role("tab", name="Fit").click()
+    box = page.get_by_label("max iterations (gd)")
+    box.fill("12")
+    box.press("Enter")
+    wait_for(lambda: workbench.panels.fit_settings()[1]["max_iter"] == 12)
+    got = []
+    for _ in range(2):
+        page.get_by_role("button", name="Reset").click()
+        wait_for(lambda: not workbench.history and (workbench.theta == workbench.theta0).all())
+        workbench.last_fit = None
+        page.get_by_role("button", name="Run").click()
+        wait_for(lambda: workbench.last_fit is not None, timeout=60)
+        got.append(workbench.objective.params.as_dict(workbench.last_fit.theta))
+        # while the fit ran, the render worker drew every step: it must not have disturbed it
+        assert workbench.renders_done > 0
+    assert got[0] == got[1] == cli  # exactly, not approximately
     page.close()

@@ -11,7 +11,6 @@ from workbench.classify import UNLABELLED, classify_scribbles, make_classifier, 
 from workbench.cli import main
 from workbench.fit import objective_for
 from workbench.io import read_image
-from workbench.metrics import segmentation_scores
 from workbench.scene import load_scene
 
 FIXTURES = ROOT / "tests" / "fixtures" / "artdeco"
@@ -39,12 +38,22 @@ def test_scribble_colours_decode_to_labels(three_blocks):
 @pytest.mark.parametrize("kind, floor", [("forest", 0.9), ("gmm", 0.8)])
 def test_classifier_from_scribbles_segments_the_photo(three_blocks, kind, floor):
     scene, scr = three_blocks
-    prob, clf = classify_scribbles(scene.image, scr, scene.labels, kind)
+    prob, _ = classify_scribbles(scene.image, scr, scene.labels, kind)
     assert prob.shape == (len(scene.labels), *scene.image.shape[:2])
     np.testing.assert_allclose(prob.sum(0), 1.0, atol=1e-4)
     acc = (prob.argmax(0) == scene.truth_labels).mean()
     assert acc > floor, f"{kind} pixel accuracy {acc:.3f}"
-    assert 0.05 < clf.temperature < 20
+
+
+def test_temperature_scaling_recovers_a_known_overconfidence():
+    from workbench.classify import _fit_temperature, _temper
+
+    rng = np.random.default_rng(0)
+    q = rng.dirichlet(np.ones(4), 20000)  # the true class probabilities of 20,000 pixels
+    y = np.array([rng.choice(4, p=row) for row in q])  # labels drawn from them
+    for a in (0.5, 2.5):  # a classifier that reports q**a, renormalised: T = a undoes it
+        p = _temper(q, 1 / a)
+        assert _fit_temperature(p, y) == pytest.approx(a, rel=0.08)
 
 
 def test_classifier_needs_two_labels(three_blocks):
@@ -59,7 +68,7 @@ def test_classifier_needs_two_labels(three_blocks):
         make_classifier("svm", scene.labels)
 
 
-def test_classify_cli_writes_a_scene_likelihood_folder(three_blocks, tmp_path):
+def test_classify_cli_writes_a_scene_likelihood_folder(three_blocks, tmp_path, capsys):
     from PIL import Image
 
     scene, scr = three_blocks
@@ -73,6 +82,7 @@ def test_classify_cli_writes_a_scene_likelihood_folder(three_blocks, tmp_path):
     assert json.loads((out / "classifier.json").read_text())["labels"] == list(scene.labels)
     assert main(["classify", str(DATASETS / "three_blocks" / "input.png"), "--scribbles",
                  str(tmp_path / "missing.png"), "--labels", "a,b", "--out", str(out)]) == 1  # fmt: skip
+    assert f"error: {tmp_path / 'missing.png'}: image file not found" in capsys.readouterr().err
 
 
 def test_frontal_camera_spans_the_facade_and_grammar_renders_every_class():
@@ -108,26 +118,22 @@ def test_perspective_warp_is_the_turned_cameras_view_of_the_plane():
     assert agree > 0.9  # nearest-pixel sampling differs only at label edges
 
 
-def test_oracle_fit_of_a_real_facade_explains_most_pixels():
-    from workbench.artdeco_bench import fit_labels
-
-    p = A.problem(FIXTURES, 1)
-    classes, info = fit_labels(p, A.oracle_probabilities(p.truth))
-    s = segmentation_scores(classes, p.truth, A.CLASSES)
-    assert s["pixel_accuracy"] > 0.8, s
-    assert info["params"]["facade.width"] == pytest.approx(A.facade_size(*p.size)[0])
-
-
-def test_bench_artdeco_cli_on_fixture_facades(tmp_path):
+def test_bench_artdeco_cli_on_a_fixture_facade(tmp_path, capsys):
     out = tmp_path / "doc.json"
-    rc = main(["bench", "artdeco", "--data", str(FIXTURES), "--limit", "1", "--workers", "1",
+    rc = main(["bench", "artdeco", "--data", str(FIXTURES), "--limit", "1", "--workers", "1", "--quick",
                "--out", str(tmp_path / "img"), "--json", str(out)])  # fmt: skip
     assert rc == 0
     doc = json.loads(out.read_text())
-    assert doc["images"] == 1 and doc["split"] == "test"
+    assert doc["images"] == 1 and doc["split"] == "test" and doc["settings"]["quick"]
+    acc = {v: doc[v]["pixel_accuracy_pooled"] for v in ("classifier", "grammar", "oracle", "perspective")}
+    # the grammar prior helps the forest; fitted to the truth itself it does better still
+    assert acc["oracle"] > acc["grammar"] > acc["classifier"], acc
+    assert acc["perspective"] > doc["perspective"]["classifier"]["pixel_accuracy_pooled"], acc
+    assert acc["oracle"] > 0.8, acc
     for v in ("classifier", "grammar", "oracle", "perspective"):
-        assert set(doc[v]) >= {"pixel_accuracy_pooled", "pixel_accuracy_mean", "per_class", "mean_iou"}
-        assert 0.2 < doc[v]["pixel_accuracy_pooled"] <= 1.0
+        assert set(doc[v]["per_class"]) <= set(A.CLASSES) and 0 <= doc[v]["mean_iou"] <= doc[v]["pixel_accuracy_pooled"]
     side = read_image(tmp_path / "img" / "facade_50.png")
     assert side.shape[1] > 4 * read_image(FIXTURES / "images" / "facade_50.png").shape[1]
+    capsys.readouterr()
     assert main(["bench", "artdeco", "--data", str(tmp_path)]) == 1  # no dataset: a message, not a traceback
+    assert f"{tmp_path}: no Art-deco dataset here" in capsys.readouterr().err

@@ -1,11 +1,10 @@
 """Camera, OSMesa label renders, likelihoods, energy, descent and the scene loader, for real."""
 
 import json
-import shutil
 
 import numpy as np
 import pytest
-from conftest import DATASETS, GRAMMARS
+from conftest import DATASETS, GRAMMARS, scene_copy
 from psml_util import derive
 
 from workbench.camera import Camera, camera_from_dict
@@ -155,18 +154,10 @@ def test_render_command_writes_masks_and_energy(tmp_path):
     assert {"background", "south", "north", "east"} <= set(doc["per_label"])
 
 
-def _scene_copy(tmp_path):
-    dst = tmp_path / "s"
-    shutil.copytree(DATASETS / "three_blocks", dst)
-    toml = (dst / "scene.toml").read_text()
-    (dst / "scene.toml").write_text(toml.replace('"../../grammars', f'"{GRAMMARS.parent}/grammars'))
-    return dst
-
-
-def test_scene_load_errors(tmp_path):
+def test_scene_load_errors(tmp_path, capsys):
     with pytest.raises(PSMLError, match="scene file not found"):
         load_scene(tmp_path / "nope.toml")
-    d = _scene_copy(tmp_path)
+    d = scene_copy(tmp_path)
     toml = (d / "scene.toml").read_text()
     (d / "scene.toml").write_text(toml.replace("likelihood/east.png", "likelihood/missing.png"))
     with pytest.raises(PSMLError, match="missing file"):
@@ -182,14 +173,30 @@ def test_scene_load_errors(tmp_path):
         load_scene(d)
     assert "east.png" in info.value.file and "10×10" in info.value.message
     assert main(["render", str(d), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {d / 'likelihood' / 'east.png'}: likelihood image for 'east' is 10×10, the camera is")
+    assert not (tmp_path / "o").exists()
 
 
 def test_synth_writes_a_loadable_scene(tmp_path):
     cam = tmp_path / "cam.toml"
-    cam.write_text('[camera]\nwidth = 96\nheight = 72\nyfov_deg = 50\neye = [20.0, 8.0, 22.0]\n'
+    cam.write_text('[camera]\nwidth = 96\nheight = 72\nyfov_deg = 30\neye = [20.0, 8.0, 22.0]\n'
                    'target = [5.0, 2.0, 4.0]\n')  # fmt: skip
     assert main(["synth", str(GRAMMARS / "house.psml"), "--truth", str(GRAMMARS / "house.properties"),
-                 "--camera", str(cam), "--out", str(tmp_path / "house")]) == 0  # fmt: skip
+                 "--camera", str(cam), "--blob-radius", "4", "--out", str(tmp_path / "house")]) == 0  # fmt: skip
     scene = load_scene(tmp_path / "house")
     assert scene.labels[0] == "background" and set(scene.labels) >= {"wall", "roof"}
-    assert scene.image.shape == (72, 96, 3) and scene.truth_labels.max() < len(scene.labels)
+    assert scene.image.shape == (72, 96, 3)
+    # synth renders its truth with pyrender; the GL renderer, given the truth θ, must agree
+    truth = scene.grammar.derive(scene.truth_params)
+    gl = default_renderer("gl").render(truth, scene.camera, scene.label_ids)
+    assert (gl == scene.truth_labels).mean() > 0.995
+    # the shaded photo shows the sky where the truth is background and the model elsewhere
+    sky = np.array([0.62, 0.74, 0.86]) * 255
+    dist = np.linalg.norm(scene.image.astype(float) - sky, axis=2)
+    bg = scene.truth_labels == 0
+    assert np.median(dist[bg]) < 15 and np.median(dist[~bg]) > 40
+    # each painted likelihood marks its own label far more than the others
+    for k in range(len(scene.labels)):
+        painted = scene.likelihood.prob[k] > 0.5
+        assert painted[scene.truth_labels == k].mean() > 4 * painted[scene.truth_labels != k].mean()

@@ -27,6 +27,10 @@ VARIANTS = ("classifier", "grammar", "oracle", "perspective")
 # search refine; at half the photo's resolution (scored at full resolution)
 FIT = {"method": "robust", "scale": 0.5,
        "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 600, "mid_evals": 300}}  # fmt: skip
+# ``--quick``: about a fifth of the evaluations, for smoke runs and tests, never for reported numbers
+QUICK_FIT = {"method": "robust", "scale": 0.25,
+             "settings": {"sweeps": 1, "restarts": 0, "coarse_scale": 0.5, "coarse_evals": 200, "mid_evals": 100,
+                          "fine_rounds": 0, "pattern_min": 4e-3}}  # fmt: skip
 
 
 def train_classifier(data: Path, indices=A.TRAIN, seed: int = 0, log=print):
@@ -55,13 +59,13 @@ def available(data: Path, indices) -> tuple[int, ...]:
                  and (d / "labels" / f"facade_{i}.png").is_file())  # fmt: skip
 
 
-def fit_labels(problem: A.Problem, prob: np.ndarray) -> tuple[np.ndarray, dict]:
+def fit_labels(problem: A.Problem, prob: np.ndarray, settings: dict = FIT) -> tuple[np.ndarray, dict]:
     """The fitted grammar's label map (dataset ids) at the problem's full resolution."""
     from .fit import fit, objective_for
 
     scene = problem.scene(prob)
     full = objective_for(scene)
-    res = fit(scene, FIT["method"], objective=full.scaled(FIT["scale"]), **FIT["settings"])
+    res = fit(scene, settings["method"], objective=full.scaled(settings["scale"]), **settings["settings"])
     info = {"seconds": res.seconds, "evaluations": res.evaluations, "params": full.params.as_dict(res.theta)}
     return A.to_classes(full.label_map(res.theta)), info
 
@@ -74,18 +78,19 @@ def _init(clf) -> None:
     _CLF = clf
 
 
-def _facade(job: tuple[str, int, float, float]) -> dict:
-    data, i, yaw, pitch = job
+def _facade(job: tuple[str, int, float, float, dict]) -> dict:
+    data, i, yaw, pitch, settings = job
     n = len(A.CLASSES)
     out: dict = {"index": i, "cm": {}, "maps": {}, "fits": {}}
     front = A.problem(Path(data), i)
     prob = _CLF.predict_proba(front.image)
     out["maps"]["classifier"] = A.to_classes(prob.argmax(0))
-    out["maps"]["grammar"], out["fits"]["grammar"] = fit_labels(front, A.pixel_likelihoods(prob, _CLF.prior))
-    out["maps"]["oracle"], out["fits"]["oracle"] = fit_labels(front, A.oracle_probabilities(front.truth))
+    out["maps"]["grammar"], out["fits"]["grammar"] = fit_labels(front, A.pixel_likelihoods(prob, _CLF.prior), settings)
+    out["maps"]["oracle"], out["fits"]["oracle"] = fit_labels(front, A.oracle_probabilities(front.truth), settings)
     turned = A.problem(Path(data), i, perspective=True, yaw=yaw, pitch=pitch)
     tprob = _CLF.predict_proba(turned.image)
-    out["maps"]["perspective"], out["fits"]["perspective"] = fit_labels(turned, A.pixel_likelihoods(tprob, _CLF.prior))
+    out["maps"]["perspective"], out["fits"]["perspective"] = fit_labels(
+        turned, A.pixel_likelihoods(tprob, _CLF.prior), settings)
     out["maps"]["perspective_classifier"] = A.to_classes(np.where(turned.valid, tprob.argmax(0), 0))
     for k, m in out["maps"].items():
         truth = turned.truth if k.startswith("perspective") else front.truth
@@ -115,7 +120,7 @@ def side_by_side(r: dict) -> np.ndarray:
 
 
 def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None = None, limit: int | None = None,
-        yaw: float = 30.0, pitch: float = 10.0, examples: int = 3, log=print) -> dict:  # fmt: skip
+        yaw: float = 30.0, pitch: float = 10.0, examples: int = 3, quick: bool = False, log=print) -> dict:  # fmt: skip
     """The benchmark document (see the module docstring); side-by-side PNGs under ``out``."""
     from .io import write_image_atomic
 
@@ -124,9 +129,10 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     if not indices:
         raise ValueError(f"{data}: no {split} facades there")
     clf = train_classifier(data, log=log)
+    settings = QUICK_FIT if quick else FIT
     results = []
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init, initargs=(clf,)) as pool:
-        for r in pool.map(_facade, [(str(data), i, yaw, pitch) for i in indices]):
+        for r in pool.map(_facade, [(str(data), i, yaw, pitch, settings) for i in indices]):
             acc = {k: np.trace(c) / max(c.sum(), 1) for k, c in r["cm"].items()}
             log(f"facade_{r['index']:<3} classifier {acc['classifier']:.3f}  grammar {acc['grammar']:.3f}  "
                 f"oracle {acc['oracle']:.3f}  perspective {acc['perspective']:.3f}  "
@@ -139,8 +145,8 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
         doc[v] = scores([r["cm"][v] for r in results])
     doc["perspective"]["classifier"] = scores([r["cm"]["perspective_classifier"] for r in results])
     forest = {"kind": "forest", "temperature": clf.temperature, "pixels": clf.trained_on}
-    doc["settings"] = {"fit": FIT, "yaw_deg": yaw, "pitch_deg": pitch, "train": [A.TRAIN[0], A.TRAIN[-1]],
-                       "classifier": forest}  # fmt: skip
+    doc["settings"] = {"fit": settings, "quick": quick, "yaw_deg": yaw, "pitch_deg": pitch,
+                       "train": [A.TRAIN[0], A.TRAIN[-1]], "classifier": forest}  # fmt: skip
     doc["per_image"] = {f"facade_{r['index']}": {k: float(np.trace(c) / max(c.sum(), 1)) for k, c in r["cm"].items()}
                         for r in results}  # fmt: skip
     return doc

@@ -70,7 +70,7 @@ def cmd_artdeco(args) -> int:
         raise ValueError(f"{args.data or '../shared/datasets/artdeco'}: no Art-deco dataset here (expected "
                          "images/facade_N.png and labels/facade_N.png); pass --data DIR")  # fmt: skip
     doc = artdeco_bench.run(data, args.split, workers=args.workers, out=Path(args.out), limit=args.limit,
-                            yaw=args.yaw, pitch=args.pitch)  # fmt: skip
+                            yaw=args.yaw, pitch=args.pitch, quick=args.quick)  # fmt: skip
     print(artdeco_bench.table(doc))
     _write(doc, args.json)
     return 0
@@ -119,6 +119,8 @@ def register(sub) -> None:
     c.add_argument("--workers", type=int, default=2, help="facades fitted side by side")
     c.add_argument("--yaw", type=float, default=30.0, help="perspective variant: camera yaw (degrees)")
     c.add_argument("--pitch", type=float, default=10.0, help="perspective variant: camera pitch (degrees)")
+    c.add_argument("--quick", action="store_true",
+                   help="about a fifth of the fitting work (a smoke run; not for reported numbers)")
     c.add_argument("--out", default="artdeco_bench", metavar="DIR", help="side-by-side images")
     c.add_argument("--json", metavar="F")
     c.set_defaults(func=cmd_artdeco)

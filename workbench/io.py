@@ -19,7 +19,7 @@ import numpy as np
 from PIL import Image
 
 MAX_TEXT_BYTES = 1 << 20  # a grammar, properties or scene file
-MAX_IMAGE_BYTES = 256 << 20  # an image file or upload
+MAX_IMAGE_BYTES = 64 << 20  # an image file or upload
 MAX_IMAGE_PIXELS = 8192 * 8192  # the camera's own limit; larger images are refused before decoding
 MANIFEST = ".workbench-set.json"  # written last into every result set: what belongs to it
 

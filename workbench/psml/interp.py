@@ -255,8 +255,10 @@ class _Run:
         try:
             return self._derive()
         except MemoryError:
-            self._raise("derivation ran out of memory", self._pos,
-                        hint="check repeat() sizes, recursive rules and growing strings")  # fmt: skip
+            pass
+        # raised outside the except block, whose traceback keeps the derivation's shapes alive
+        self._raise("derivation ran out of memory", self._pos,
+                    hint="check repeat() sizes, recursive rules and growing strings")  # fmt: skip
 
     def _derive(self) -> Derivation:
         main = self.methods["main"]

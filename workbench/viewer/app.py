@@ -434,10 +434,14 @@ class Workbench:
         return [*its, Iteration(len(its), theta, e_now, 0, 0)]
 
     def close(self) -> None:
+        """Stop the threads (nothing is drawn after this), then the server."""
         self._closing = True
         self.stop()
         self.cancel_apply()
         self._wake.set()
+        for t in (self._worker, self.fit_thread, self.apply_thread):
+            if t is not None and t is not threading.current_thread():
+                t.join(timeout=30)
         self.server.stop()
 
     @property

@@ -21,6 +21,7 @@ class Panels:
         self.app = app
         self.server = app.server
         self._sliders = []
+        self.buttons: dict = {}  # label → handle (tests press them as the page does)
         self._scene_names = scene_names
         labels = app.scene.labels
         self._views = ("labels", "label map", "cost", *(f"mask: {lab}" for lab in labels))
@@ -47,24 +48,23 @@ class Panels:
             self._gamma = gui.add_number("γ (gd)", 0.02, min=1e-5, max=10.0, step=1e-3)
             self._eps = gui.add_number("ε (gd)", 1e-6, min=0.0, max=1.0, step=1e-7)
             self._max_iter = gui.add_number("max iterations (gd)", 200, min=1, max=100000, step=1)
-            b_step, b_run = gui.add_button("Step"), gui.add_button("Run")
-            b_stop, b_reset = gui.add_button("Stop"), gui.add_button("Reset")
+            b_step, b_run, b_stop, b_reset = (self._button(n) for n in ("Step", "Run", "Stop", "Reset"))
             self._progress = gui.add_progress_bar(0.0, animated=False)
             self._plot = gui.add_uplot(
                 (np.zeros(1), np.zeros(1)), (uplot.Series(label="iteration"),
                                              uplot.Series(label="energy", stroke="#1f77b4", width=2)),
                 title="energy per iteration", aspect=2.0)  # fmt: skip
             self._out = gui.add_text("output folder", str(app.out_dir.relative_to(app.root)))
-            b_save, b_export = gui.add_button("Save parameters"), gui.add_button("Export")
+            b_save, b_export = self._button("Save parameters"), self._button("Export")
             self._fit_msg = gui.add_markdown(f"Save and Export write inside `{shown(app.root)}`.")
         with tabs.add_tab("Grammar"):
             self._source = gui.add_text("PSML", app.source, multiline=True)
-            b_apply, b_cancel = gui.add_button("Apply"), gui.add_button("Cancel")
+            b_apply, b_cancel = self._button("Apply"), self._button("Cancel")
             self._grammar_msg = gui.add_markdown("")
             self._tree = gui.add_markdown("")
         with tabs.add_tab("Scene"):
             self._scene = gui.add_dropdown("scene", scene_names, initial_value=current)
-            b_open = gui.add_button("Open scene")
+            b_open = self._button("Open scene")
             up_img = gui.add_upload_button("Upload input image", mime_type="image/*")
             up_lik = gui.add_upload_button("Upload likelihood (LABEL.png)", mime_type="image/*")
             self._classifier = gui.add_dropdown("classifier", CLASSIFIERS, initial_value="forest")
@@ -93,6 +93,10 @@ class Panels:
         up_img.on_upload(self._guarded(lambda e: self._upload_image(e.target.value), self._show_scene_msg))
         up_lik.on_upload(self._guarded(lambda e: self._upload_likelihood(e.target.value), self._show_scene_msg))
         up_scr.on_upload(self._guarded(lambda e: self._upload_scribbles(e.target.value), self._show_scene_msg))
+
+    def _button(self, label: str):
+        self.buttons[label] = self.server.gui.add_button(label)
+        return self.buttons[label]
 
     @staticmethod
     def _guarded(action, report):

@@ -1,0 +1,64 @@
+"""One answer, whatever the threads: derivation, the objective and the workbench's state."""
+
+import threading
+
+import numpy as np
+from conftest import DATASETS, GRAMMARS
+
+from workbench.fit import objective_for
+from workbench.psml import load_grammar
+from workbench.scene import load_scene
+
+
+def _thetas(params, n: int, seed: int) -> list[np.ndarray]:
+    u = np.random.default_rng(seed).random((n, len(params)))
+    return [params.from_unit(row) for row in u]
+
+
+def _in_threads(work, chunks) -> list:
+    results: list = [None] * len(chunks)
+    errors: list = []
+    barrier = threading.Barrier(len(chunks))
+
+    def run(k):
+        try:
+            barrier.wait()  # all threads start together, so they really overlap
+            results[k] = [work(x) for x in chunks[k]]
+        except BaseException as e:  # reported below
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=(k,)) for k in range(len(chunks))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors, errors
+    return results
+
+
+def test_four_threads_derive_exactly_the_sequential_models():
+    g = load_grammar(GRAMMARS / "facade.psml")
+    ps = g.parameters
+    chunks = [_thetas(ps, 200, seed) for seed in range(4)]
+    sequential = [[g.derive(ps.as_dict(t)).fingerprint for t in chunk] for chunk in chunks]
+    threaded = _in_threads(lambda t: g.derive(ps.as_dict(t)).fingerprint, chunks)
+    assert threaded == sequential
+    # and the models differ from θ to θ, so a mix-up could not pass unseen
+    assert len({f for chunk in sequential for f in chunk}) == 800
+
+
+def test_a_fresh_grammars_parameters_are_read_once_from_many_threads():
+    g = load_grammar(GRAMMARS / "house.psml")
+    sets = _in_threads(lambda _: g.parameters, [[0]] * 4)
+    assert all(s[0] is sets[0][0] for s in sets)
+
+
+def test_energies_from_threads_equal_the_sequential_ones():
+    scene = load_scene(DATASETS / "house")
+    obj = objective_for(scene)
+    chunks = [_thetas(scene.parameters, 25, seed) for seed in range(3)]
+    sequential = [[obj.energy(t) for t in chunk] for chunk in chunks]
+    evals = obj.evaluations
+    threaded = _in_threads(obj.energy, chunks)
+    assert threaded == sequential
+    assert obj.evaluations - evals == 75  # the counters are locked too

@@ -1,0 +1,271 @@
+"""Hostile and careless input: every derivation is bounded, and bad files give the correct value
+or a one-line error naming the file (and line:col) — never a wrong number, a traceback or a hang."""
+
+import struct
+import sys
+import zlib
+
+import numpy as np
+import pytest
+from conftest import DATASETS, run_cli, scene_copy
+from PIL import Image
+from psml_util import derive, program
+
+from workbench.likelihood import EPS, load_likelihoods
+from workbench.psml import Grammar, Limits, PSMLError, parse_properties
+from workbench.psml.properties import make_parameter
+from workbench.scene import load_scene
+from workbench.viewer.inputs import InputError, read_upload
+
+# -- derivation work is bounded -----------------------------------------------------------------
+
+
+def _check_file(tmp_path, text: str):
+    path = tmp_path / "hostile.psml"
+    path.write_text(text)
+    return run_cli("check", path, timeout=10)  # a hang fails the test (TimeoutExpired)
+
+
+def test_conditions_count_towards_the_step_budget(tmp_path):
+    conds = "".join(f"            a : scope.sx > {k + 2} : {{b}};\n" for k in range(300))
+    text = program('Axiom::i("box", {300, 1, 300}) repeat("x", 1){row};\n'
+                   'row::repeat("z", 1){a};\n' + conds + "a::{j3d.terminal};")  # 90,000 shapes × 300
+    rc, _, err = _check_file(tmp_path, text)
+    assert rc == 1 and "derivation took more than 1,000,000 evaluation steps" in err, err
+    assert err.startswith(f"{tmp_path / 'hostile.psml'}:")
+
+
+def test_strings_and_lists_cannot_double_forever(tmp_path):
+    grow = "method M() { String s = \"ab\"; for (int i = 0; i < 64; i++) { s = s + s; } rules { parent::{j3d.terminal}; } }"
+    rc, _, err = _check_file(tmp_path, f"grammar T {{ {grow} method main() {{ rules {{ Axiom::{{m()}}; }} }} }}")
+    assert rc == 1 and "string longer than 10,000 characters" in err, err
+    grow = "method M() { var l = {1}; for (int i = 0; i < 64; i++) { l = {l, l}; } rules { parent::{j3d.terminal}; } }"
+    rc, _, err = _check_file(tmp_path, f"grammar T {{ {grow} method main() {{ rules {{ Axiom::{{m()}}; }} }} }}")
+    assert rc == 1 and "a list cannot hold a list" in err, err
+
+
+def test_the_models_triangles_are_bounded(tmp_path):
+    text = program('Axiom::i("box", {2000, 1, 1}) repeat("x", 1){a}; a::i("sphere"){j3d.terminal};')
+    rc, _, err = _check_file(tmp_path, text)
+    assert rc == 1 and "the model would have more than 4,000,000 triangles" in err, err
+
+
+def test_running_out_of_memory_is_a_positioned_error(tmp_path):
+    # a real MemoryError: the child process gets 150 MB more address space than it starts with
+    text = program('Axiom::i("box", {100000, 1, 1}) repeat("x", 1){a};\na::split("y", {0.5, 0.5}){b, b};')
+    (tmp_path / "m.psml").write_text(text)
+    code = f"""
+import resource, sys
+from workbench.psml import Grammar, Limits, PSMLError
+vm = int(open("/proc/self/statm").read().split()[0]) * 4096
+resource.setrlimit(resource.RLIMIT_AS, (vm + 150_000_000, vm + 150_000_000))
+try:
+    Grammar(open({str(tmp_path / "m.psml")!r}).read(), "m.psml", limits=Limits(max_shapes=10**7, max_steps=10**9)).derive()
+except PSMLError as e:
+    print(e.where, e.message)
+"""
+    import subprocess
+
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    # at the rule being applied when memory ran out: the repeat (line 5) or the split (line 6)
+    assert p.stdout.strip() in ("m.psml:5:13 derivation ran out of memory",
+                                "m.psml:6:13 derivation ran out of memory"), (p.stdout, p.stderr[-500:])
+
+
+def test_a_time_budget_and_a_cancel_flag_stop_a_derivation():
+    import threading
+
+    text = program('Axiom::i("box", {3000, 1, 1}) repeat("x", 1){a};\n'
+                   + "".join(f"a : scope.sx > {k + 2} : {{b}};\n" for k in range(300)) + "a::{j3d.terminal};")
+    g = Grammar(text, "slow.psml", limits=Limits(max_seconds=0.2, max_steps=10**9))
+    with pytest.raises(PSMLError, match=r"derivation took longer than 0\.2 s"):
+        g.derive()
+    cancel = threading.Event()
+    cancel.set()
+    from workbench.psml.interp import DerivationCancelled
+
+    with pytest.raises(DerivationCancelled, match="derivation cancelled"):
+        Grammar(text, "slow.psml", limits=Limits(max_steps=10**9)).derivation(cancel=cancel)
+
+
+# -- likelihood images in any mode --------------------------------------------------------------
+
+VALUES = np.array([[0.0, 1.0, 0.5, 0.25]], np.float64)  # what each pixel means
+
+
+def _save(tmp_path, name, im, fmt="PNG"):
+    path = tmp_path / name
+    im.save(path, format=fmt)
+    return path
+
+
+def _mode_images(tmp_path):
+    v = VALUES[0]
+    pal = Image.new("P", (4, 1))
+    pal.putpalette([0, 0, 0, 255, 255, 255, 128, 128, 128, 64, 64, 64] + [0] * 756)
+    pal.putdata([0, 1, 2, 3])
+    return {
+        "1-bit": (_save(tmp_path, "b.png", Image.fromarray(np.array([[0, 1, 1, 0]], bool))), [0, 1, 1, 0]),
+        "8-bit": (_save(tmp_path, "l.png", Image.fromarray(np.round(VALUES * 255).astype(np.uint8))),
+                  np.round(v * 255) / 255),
+        "palette": (_save(tmp_path, "p.png", pal), [0, 1, 128 / 255, 64 / 255]),
+        "16-bit": (_save(tmp_path, "i16.png", Image.fromarray(np.round(VALUES * 65535).astype(np.uint16))),
+                   np.round(v * 65535) / 65535),
+        "float": (_save(tmp_path, "f.tif", Image.fromarray(VALUES.astype(np.float32)), "TIFF"), v),
+        "rgb": (_save(tmp_path, "c.png", Image.fromarray(np.stack([np.round(VALUES * 255).astype(np.uint8)] * 3, -1))),
+                np.round(v * 255) / 255),
+        "gray+alpha": (_save(tmp_path, "la.png", Image.fromarray(np.stack(
+            [np.round(VALUES * 255).astype(np.uint8), np.zeros((1, 4), np.uint8)], -1), "LA")), np.round(v * 255) / 255),
+    }  # fmt: skip
+
+
+def test_likelihood_images_in_every_common_mode_mean_the_same_probabilities(tmp_path):
+    for kind, (path, want) in _mode_images(tmp_path).items():
+        lik = load_likelihoods({"background": path}, width=4, height=1)
+        np.testing.assert_allclose(lik.prob[0, 0], np.clip(want, EPS, 1), atol=1e-6, err_msg=kind)
+
+
+def test_likelihood_images_that_cannot_be_read_right_are_refused(tmp_path):
+    bad = _save(tmp_path, "f2.tif", Image.fromarray(np.full((1, 4), 2.0, np.float32)), "TIFF")
+    with pytest.raises(PSMLError) as info:
+        load_likelihoods({"background": bad}, width=4, height=1)
+    assert info.value.file == str(bad) and "values outside 0..1" in info.value.message
+    lab = _save(tmp_path, "lab.tif", Image.new("LAB", (4, 1)), "TIFF")
+    with pytest.raises(PSMLError, match="unsupported image mode 'LAB'"):
+        load_likelihoods({"background": lab}, width=4, height=1)
+
+
+def _bomb(width: int, height: int) -> bytes:
+    """A real 1-bit PNG of ``width`` × ``height`` black pixels, a few hundred kB on disk."""
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
+
+    row = b"\0" * (1 + (width + 7) // 8)
+    z = zlib.compressobj(9)
+    body = b"".join(z.compress(row * 500) for _ in range(height // 500)) + z.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 1, 0, 0, 0, 0)
+    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", body) + chunk(b"IEND", b"")
+
+
+@pytest.mark.parametrize("side, message", [(9000, "more than the 67,108,864 allowed"),
+                                           (30000, "decompression bomb")])  # fmt: skip
+def test_a_decompression_bomb_is_refused_before_it_is_decoded(tmp_path, side, message):
+    data = _bomb(side, side)
+    assert len(data) < 2_000_000
+    with pytest.raises(InputError) as info:
+        read_upload("bomb.png", data, (480, 640), "RGBA")
+    assert info.value.args[0].startswith("`bomb.png`:") and message in str(info.value)
+    (tmp_path / "bomb.png").write_bytes(data)
+    with pytest.raises(PSMLError, match=message):
+        load_likelihoods({"background": tmp_path / "bomb.png"}, width=640, height=480)
+
+
+# -- scene, camera and label values -------------------------------------------------------------
+
+
+@pytest.mark.parametrize("entry, message", [
+    ("eye = [nan, 10.0, 24.0]", "[camera] eye must be three finite numbers"),
+    ("eye = [22.0, inf, 24.0]", "[camera] eye must be three finite numbers"),
+    ("yfov_deg = nan", "[camera] yfov_deg must be a finite number"),
+    ("width = 640.5", "width and height must be whole numbers"),
+])  # fmt: skip
+def test_camera_values_must_be_finite(tmp_path, entry, message):
+    d = scene_copy(tmp_path)
+    lines = (d / "scene.toml").read_text().splitlines()
+    key = entry.split(" =")[0]
+    lines = [entry if ln.startswith(key + " =") else ln for ln in lines]
+    (d / "scene.toml").write_text("\n".join(lines) + "\n")
+    with pytest.raises(PSMLError) as info:
+        load_scene(d)
+    assert message in info.value.message and info.value.file.endswith("scene.toml")
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "1e9", "-1", "true"])
+def test_blur_sigma_must_be_a_sane_number(tmp_path, value):
+    d = scene_copy(tmp_path)
+    toml = (d / "scene.toml").read_text()
+    (d / "scene.toml").write_text(toml.replace("blur_sigma = 3.0", f"blur_sigma = {value}"))
+    with pytest.raises(PSMLError, match=r"blur_sigma must be a number in \[0, 120\] pixels"):
+        load_scene(d)
+
+
+@pytest.mark.parametrize("old, new, message", [
+    ('east = "likelihood/east.png"', 'east = "likelihood/east.png"\nEast = "likelihood/east.png"',
+     "'east' and 'East' name the same label 'east'"),
+    ('background = "likelihood/background.png"',
+     'background = "likelihood/background.png"\nbg = "likelihood/background.png"',
+     "'background' and 'bg' name the same label 'background'"),
+])  # fmt: skip
+def test_label_keys_that_collide_are_an_error(tmp_path, old, new, message):
+    d = scene_copy(tmp_path)
+    toml = (d / "scene.toml").read_text()
+    assert old in toml
+    (d / "scene.toml").write_text(toml.replace(old, new))
+    with pytest.raises(PSMLError, match=message):
+        load_scene(d)
+
+
+# -- PSML text ----------------------------------------------------------------------------------
+
+BAD = program('Axiom::i("box", {1, 1, 1}){a};\n            a::t(1, 2){b};')
+
+
+def _where(text):
+    with pytest.raises(PSMLError) as info:
+        Grammar(text, "g.psml").derive()
+    return info.value.line, info.value.column, str(info.value)
+
+
+def test_bom_and_old_mac_line_endings_keep_positions():
+    line, col, text = _where(BAD)
+    assert (line, col) == (6, 16)  # the t( of a::t(1, 2)
+    for variant in ("\ufeff" + BAD, BAD.replace("\n", "\r"), BAD.replace("\n", "\r\n")):
+        got_line, got_col, got = _where(variant)
+        assert (got_line, got_col) == (line, col)
+        assert got.splitlines()[1:] == text.splitlines()[1:]  # the same source line and caret
+    assert Grammar("\ufeff" + program('Axiom::i("box", {1, 1, 1}){a};'), "g.psml").derive().labels == ("a",)
+
+
+def test_negative_split_sizes_yield_no_piece_and_take_no_room():
+    m = derive('Axiom::i("box", {10, 1, 1}) split("x", {flt(1), -5, 2}){a, b, c};')
+    sizes = {t.label: float(t.size[0]) for t in m.terminals}
+    assert sizes == {"a": 8.0, "c": 2.0}  # by hand: the -5 piece is empty and lends no length
+    m = derive('Axiom::i("box", {10, 1, 1}) split("x", {rel(-0.5), flt(1)}){a, b};')
+    assert {t.label: float(t.size[0]) for t in m.terminals} == {"b": 10.0}
+    g = Grammar(program('Axiom::i("box", {10, 1, 1}) split("x", {-1, flt(1)}){a, b}; b::{j3d.terminal};'), "g.psml")
+    assert [w.message for w in g.derivation().warnings] == ["split size -1 is negative: its piece yields no shape"]
+
+
+# -- properties ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("text, message, line", [
+    ("a = 1\nb = 2\na = 3\n", "key 'a' is defined twice (first at line 1)", 3),
+    ("a = 5\na.min = 0\na.max = 2\n", "a = 5 lies outside its own bounds [0, 2]", 1),
+    ("a = 1\na.fixed = maybe\n", "value of 'a.fixed' must be true or false, got 'maybe'", 2),
+    ("a = 1\na.step = -0.1\n", "a.step must be > 0, got -0.1", 2),
+])  # fmt: skip
+def test_properties_mistakes_are_positioned_errors(text, message, line):
+    with pytest.raises(PSMLError) as info:
+        props = parse_properties(text, "p.properties")
+        make_parameter("a", props.number("a"), props)
+    assert info.value.message == message and info.value.line == line and info.value.file == "p.properties"
+
+
+def test_a_scene_start_outside_its_bounds_names_its_file_and_line(tmp_path):
+    d = scene_copy(tmp_path)
+    init = (d / "init.properties").read_text()
+    assert "building.width = 8.5\n" in init
+    (d / "init.properties").write_text(init.replace("building.width = 8.5\n", "building.width = 99\n"))
+    with pytest.raises(PSMLError) as info:
+        load_scene(d)
+    e = info.value
+    assert e.file == str(d / "init.properties") and e.line == 2
+    assert e.message == "building.width = 99 lies outside its own bounds [6, 14]"
+
+
+def test_set_values_must_be_finite(capsys):
+    from workbench.cli import main
+
+    assert main(["render", str(DATASETS / "three_blocks"), "--set", "building.width=nan", "--out", "/nonexistent"]) == 1
+    assert "--set 'building.width=nan': expected NAME=NUMBER (a finite number)" in capsys.readouterr().err

@@ -1,0 +1,222 @@
+"""The browser server as an attacker meets it: other origins, other hosts, no token, and page
+values the real page never sends (spoken over viser's own protocol), on a real viser server."""
+
+import http.client
+import time
+
+import numpy as np
+import pytest
+from conftest import DATASETS, PageClient, free_port, wait_for
+from websockets.exceptions import InvalidStatus
+
+from workbench.viewer import Workbench
+from workbench.viewer.guard import Access
+
+
+@pytest.fixture(scope="module")
+def wb(tmp_path_factory):
+    root = tmp_path_factory.mktemp("root")
+    wb = Workbench(DATASETS / "three_blocks", port=free_port(), root=root)
+    yield wb
+    wb.close()
+
+
+def _get(port: int, path: str = "/", host: str | None = None) -> http.client.HTTPResponse:
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=10)
+    conn.request("GET", path, headers={"Host": host or f"127.0.0.1:{port}"})
+    return conn.getresponse()
+
+
+def test_a_foreign_origin_is_refused_before_any_message_and_the_own_origin_works(wb):
+    port = wb.server.get_port()
+    for origin in ("http://evil.example", f"http://evil.example:{port}", "null", ""):
+        with pytest.raises(InvalidStatus) as info:
+            PageClient(port, origin=origin)
+        assert info.value.response.status_code == 403
+        assert b"only the workbench's own page may connect" in info.value.response.body
+    for own in (f"http://127.0.0.1:{port}", f"http://localhost:{port}"):
+        page = PageClient(port, origin=own)
+        assert len(page.ws.recv(timeout=10)) > 0  # the server talks to its own page
+        page.close()
+
+
+def test_a_page_reaching_the_port_under_another_host_name_is_refused(wb):
+    port = wb.server.get_port()
+    # DNS rebinding: evil.example resolves to 127.0.0.1, so the browser sends that Host
+    bad = _get(port, host=f"evil.example:{port}")
+    assert bad.status == 403 and b"unknown Host" in bad.read()
+    good = _get(port)
+    assert good.status == 200 and b"<html" in good.read().lower()
+
+
+def test_a_non_loopback_server_wants_its_token_and_remembers_it_in_a_cookie():
+    wb = Workbench(DATASETS / "three_blocks", host="0.0.0.0", port=free_port())
+    try:
+        port, token = wb.server.get_port(), wb.access.token
+        assert token and len(token) >= 24 and wb.url.endswith(f"/?token={token}")
+        bare = _get(port)
+        assert bare.status == 403 and b"needs its token" in bare.read()
+        assert _get(port, "/?token=wrong").status == 403
+        ok = _get(port, f"/?token={token}")
+        assert ok.status == 200
+        cookie = ok.getheader("Set-Cookie")
+        assert cookie.startswith(f"workbench_token={token};") and "HttpOnly" in cookie
+        with pytest.raises(InvalidStatus):  # same origin but no token: refused
+            PageClient(port, origin=f"http://127.0.0.1:{port}")
+        page = PageClient(port, origin=f"http://127.0.0.1:{port}",
+                          additional_headers={"Cookie": f"workbench_token={token}"})  # fmt: skip
+        assert len(page.ws.recv(timeout=10)) > 0
+        page.close()
+    finally:
+        wb.close()
+
+
+def test_allow_origin_adds_exactly_that_origin():
+    from websockets.datastructures import Headers
+    from websockets.http11 import Request
+
+    access = Access.for_host("127.0.0.1", ("http://lab-pc:9000",))
+    assert access.token is None
+
+    def req(origin, host="127.0.0.1:8080"):
+        return Request("/", Headers({"Host": host, "Upgrade": "websocket", "Origin": origin}))
+
+    assert access.refusal(8080, req("http://lab-pc:9000", host="lab-pc:9000")) is None
+    assert access.refusal(8080, req("http://127.0.0.1:8080")) is None
+    assert "refused" in access.refusal(8080, req("http://lab-pc:9001"))
+    assert "refused" in access.refusal(8080, req("http://127.0.0.1:8081"))  # another port's page
+    with pytest.raises(ValueError, match="not an origin"):
+        Access.for_host("127.0.0.1", ("lab-pc:9000/path",))
+
+
+def test_a_busy_port_is_an_error_not_a_silent_move(wb):
+    with pytest.raises(OSError, match=f"port {wb.server.get_port()} is in use"):
+        Workbench(DATASETS / "three_blocks", port=wb.server.get_port())
+
+
+@pytest.fixture()
+def page(wb):
+    p = PageClient(wb.server.get_port())
+    p.ws.recv(timeout=10)
+    yield p
+    p.close()
+
+
+def _files(root):
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+
+
+def test_save_and_export_stay_inside_the_root(wb, page, tmp_path):
+    outside = tmp_path / "victim"
+    for escape in ("../victim", str(outside), "a/../../victim", "/etc"):
+        page.update(wb.panels._out, escape)
+        wait_for(lambda e=escape: wb.panels._out.value == e)
+        for button in ("Save parameters", "Export"):
+            wb.panels._fit_msg.content = ""
+            page.update(wb.panels.buttons[button], True)
+            msg = wait_for(lambda: wb.panels._fit_msg.content)
+            assert msg.startswith("**Refused**: output folder") and "is outside" in msg, msg
+    assert not outside.exists() and _files(wb.root) == []
+    page.update(wb.panels._out, "inside/here")
+    wait_for(lambda: wb.panels._out.value == "inside/here")
+    page.update(wb.panels.buttons["Save parameters"], True)
+    wait_for(lambda: (wb.root / "inside" / "here" / "params.properties").is_file())
+
+
+def test_open_accepts_only_an_offered_scene(wb, page):
+    before = wb.scene.path
+    for value in ("../../etc", str(DATASETS / "facade"), "facade/../../x"):
+        page.update(wb.panels._scene, value)
+        wait_for(lambda v=value: wb.panels._scene.value == v)
+        page.update(wb.panels.buttons["Open scene"], True)
+        msg = wait_for(lambda: wb.panels._scene_msg.content.startswith("**Refused**") and wb.panels._scene_msg.content)
+        assert "scene" in msg and "not one of the offered choices" in msg
+        assert wb.scene.path == before
+        wb.panels._scene_msg.content = ""
+
+
+def test_slider_and_number_values_must_be_finite_and_in_bounds(wb, page):
+    wb.reset()
+    wait_for(lambda: np.array_equal(wb.theta, wb.theta0))
+    hi = float(wb.objective.params.upper[0])
+    for bad in (float("nan"), float("inf"), hi * 10):
+        page.update(wb.panels._sliders[0], bad)
+        wait_for(lambda: "**Refused**" in wb.panels._energy.content)
+        assert np.array_equal(wb.theta, wb.theta0)
+        wb.reset()
+    page.update(wb.panels._method, "rm -rf")
+    wait_for(lambda: wb.panels._method.value == "rm -rf")
+    page.update(wb.panels.buttons["Run"], True)
+    msg = wait_for(lambda: wb.panels._fit_msg.content.startswith("**Refused**") and wb.panels._fit_msg.content)
+    assert "method" in msg and "not one of the offered choices" in msg
+    page.update(wb.panels._method, "gd")
+    page.update(wb.panels._gamma, float("nan"))
+    wait_for(lambda: wb.panels._gamma.value != wb.panels._gamma.value)  # NaN arrived
+    wb.panels._fit_msg.content = ""
+    page.update(wb.panels.buttons["Run"], True)
+    msg = wait_for(lambda: wb.panels._fit_msg.content)
+    assert msg.startswith("**Refused**: γ must be a finite number")
+    assert wb.fit_thread is None or not wb.fit_thread.is_alive()
+    page.update(wb.panels._gamma, 0.02)
+
+
+SLOW = """grammar Slow {
+    method main() {
+        rules {
+            Axiom::i("box", {400, 1, 1}) repeat("x", 1){a};
+            a : scope.sx > 99 : {b};
+""" + "".join(f"            a : scope.tx < {-k - 1} : {{b}};\n" for k in range(1000)) + """
+            a::i("box", {1, 1, 1}){south};
+        }
+    }
+}
+"""
+
+
+def test_apply_runs_off_the_render_worker_and_can_be_cancelled(wb):
+    wb.reset()
+    good = wait_for(lambda: wb.model)
+    wb.apply_grammar(SLOW)  # 400 shapes × 1000 conditions: ~1.2 M steps, over the budget
+    assert "applying…" in wb.panels._grammar_msg.content
+    # the last good model stays live: a render of a new θ happens while Apply works
+    done = wb.renders_done
+    wb.request(wb.theta0 * 1.01)
+    wait_for(lambda: wb.renders_done > done, timeout=10)
+    assert wb.apply_thread.is_alive()
+    wb.cancel_apply()
+    wb.apply_thread.join(timeout=10)
+    assert "cancelled; the last good model is kept" in wb.panels._grammar_msg.content
+    assert len(wb.model.terminals) == len(good.terminals)
+    wb.apply_grammar(SLOW)  # left alone, the step budget ends it with a positioned error
+    wb.apply_thread.join(timeout=30)
+    msg = wb.panels._grammar_msg.content
+    assert "**Error** (the last good model is kept)" in msg and "evaluation steps" in msg
+    assert len(wb.model.terminals) == len(good.terminals)
+
+
+def test_an_upload_during_apply_is_kept(wb):
+    wb.reset()
+    s = wb.scene
+    text = s.grammar.source.replace("rules {", "rules {\n" + "".join(
+        f"            zz{k} : scope.sx < 0 : {{zz}};\n" for k in range(5)), 1)  # same labels, new text
+    serial = wb.state.serial
+    layer = np.full(s.likelihood.shape, 0.25, np.float32)
+    wb.apply_grammar(text)
+    assert wb.set_likelihood_layer("east", layer, serial)
+    wb.apply_thread.join(timeout=30)
+    assert wb.panels._grammar_msg.content == "Applied."
+    assert wb.scene.grammar.source == text.replace("\r", "")
+    k = wb.scene.labels.index("east")
+    np.testing.assert_allclose(wb.scene.likelihood.prob[k], 0.25, atol=1e-6)  # the upload survived
+    np.testing.assert_allclose(wb.objective.likelihood.prob[k], 0.25, atol=1e-6)  # and is scored
+    wb.apply_grammar(s.grammar.source)
+    wb.apply_thread.join(timeout=30)
+
+
+def test_work_for_a_scene_that_was_closed_is_dropped(wb):
+    old = wb.state
+    wb.open_scene("three_blocks")
+    layer = np.zeros(old.scene.likelihood.shape, np.float32)
+    assert not wb.set_likelihood_layer("east", layer, old.serial)
+    assert wb.scene.likelihood.prob.max() > 0.5
+    time.sleep(0.2)
