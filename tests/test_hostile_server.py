@@ -220,3 +220,44 @@ def test_work_for_a_scene_that_was_closed_is_dropped(wb):
     assert not wb.set_likelihood_layer("east", layer, old.serial)
     assert wb.scene.likelihood.prob.max() > 0.5
     time.sleep(0.2)
+
+
+def _serve(*args):
+    """``workbench serve ARGS`` in its own process; returns it and the lines it printed up to its URL."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "workbench.cli", "serve", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)  # fmt: skip
+    lines = []
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        lines.append(line.strip())
+        if line.startswith("workbench: http") or not line:
+            return proc, lines
+    proc.kill()
+    raise AssertionError(lines)
+
+
+def test_serve_prints_a_plain_url_on_loopback_and_a_token_url_with_a_warning_elsewhere():
+    port = free_port()
+    proc, lines = _serve("--port", str(port))
+    try:
+        assert lines[-1] == f"workbench: http://127.0.0.1:{port}  (Ctrl-C to stop)"
+        assert not any(line.startswith("warning") for line in lines)
+        assert _get(port).status == 200
+    finally:
+        proc.terminate()
+        proc.wait(10)
+    port = free_port()
+    proc, lines = _serve("--host", "0.0.0.0", "--port", str(port))
+    try:
+        warning = next(line for line in lines if line.startswith("warning:"))
+        assert "serving on 0.0.0.0, not this machine only" in warning
+        url = lines[-1].split()[1]
+        assert url.startswith(f"http://127.0.0.1:{port}/?token=")
+        assert _get(port).status == 403 and _get(port, url[url.index("/?"):]).status == 200
+    finally:
+        proc.terminate()
+        proc.wait(10)

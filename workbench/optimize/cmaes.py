@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..objective import Objective
-from . import Iteration
+from .base import Iteration
 
 
 @dataclass

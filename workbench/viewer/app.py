@@ -89,10 +89,12 @@ class Workbench:
         self.scenes = scenes_available()
         start = Path(scene_path).resolve()
         start = start / "scene.toml" if start.is_dir() else start
-        if start not in self.scenes.values():
-            self.scenes = {start.parent.name: start, **self.scenes}
+        name = next((k for k, v in self.scenes.items() if v == start), start.parent.name)
+        if self.scenes.get(name) != start:  # a scene from elsewhere, perhaps named like a shipped one
+            name = name if name not in self.scenes else f"{name} ({start.parent})"
+            self.scenes = {name: start, **self.scenes}
         self.state: Session | None = None
-        self.open_scene(next(k for k, v in self.scenes.items() if v == start))
+        self.open_scene(name)
         self._worker = threading.Thread(target=self._work, name="workbench-render", daemon=True)
         self._worker.start()
 
@@ -461,6 +463,11 @@ def serve(scene: str | Path | None = None, *, host: str = "127.0.0.1", port: int
             print(f"warning: serving on {host}, not this machine only: anyone who can reach port "
                   f"{wb.server.get_port()} and has the token below can run grammars and write files under "
                   f"{wb.root}", flush=True)  # fmt: skip
+        if wb.access.token and host in ("0.0.0.0", "::"):
+            import socket
+
+            print(f"from another machine: http://{socket.gethostname()}:{wb.server.get_port()}/?token={wb.access.token}",
+                  flush=True)  # fmt: skip
         print(f"workbench: {wb.url}  (Ctrl-C to stop)", flush=True)
         try:
             while True:
