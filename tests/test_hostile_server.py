@@ -140,8 +140,10 @@ def test_slider_and_number_values_must_be_finite_and_in_bounds(wb, page):
     wait_for(lambda: np.array_equal(wb.theta, wb.theta0))
     hi = float(wb.objective.params.upper[0])
     for bad in (float("nan"), float("inf"), hi * 10):
+        wb.panels._param_msg.content = ""
         page.update(wb.panels._sliders[0], bad)
-        wait_for(lambda: "**Refused**" in wb.panels._energy.content)
+        msg = wait_for(lambda: wb.panels._param_msg.content)
+        assert msg == f"**Refused**: θ must be {len(wb.theta)} finite numbers within the parameters' bounds"
         assert np.array_equal(wb.theta, wb.theta0)
         wb.reset()
     page.update(wb.panels._method, "rm -rf")

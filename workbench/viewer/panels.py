@@ -42,6 +42,7 @@ class Panels:
         tabs = gui.add_tab_group()
         with tabs.add_tab("Parameters"):
             self._param_folder = gui.add_folder("θg", expand_by_default=True)
+            self._param_msg = gui.add_markdown("")
         with tabs.add_tab("Fit"):
             self._method = gui.add_dropdown("method", METHODS, initial_value="gd")
             self._seed = gui.add_number("seed (robust, cmaes)", 0, min=0, max=2**31 - 1, step=1)
@@ -149,7 +150,7 @@ class Panels:
         try:
             theta = vector([s.value for s in self._sliders], ps.lower, ps.upper)
         except InputError as e:
-            self._energy.content = f"**Refused**: {e}"
+            self._param_msg.content = f"**Refused**: {e}"
             self.set_slider_values(self.app.theta)
             return
         self.app.set_from_slider(np.where(ps.free, theta, self.app.theta))
