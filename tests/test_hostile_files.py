@@ -94,29 +94,46 @@ def test_a_scenes_own_folder_may_hold_attribute_files(tmp_path):
         load_grammar(gdir / "b.psml").derive()  # alone, the grammar may not reach it
 
 
+@pytest.fixture()
+def odd_files(tmp_path):
+    """A FIFO, a folder and files just past the size limits (sparse: no disk is used)."""
+    os.mkfifo(tmp_path / "fifo.psml")
+    for name, size in (("big.psml", (1 << 20) + 1), ("big.png", (64 << 20) + 1)):
+        with open(tmp_path / name, "wb") as f:
+            f.truncate(size)
+    return tmp_path
+
+
 @pytest.mark.parametrize("argv, message", [
-    (["check", "/dev/zero"], "/dev/zero: grammar file is larger than 1 MiB"),
-    (["check", str(GRAMMARS / "facade.psml"), "--properties", "/dev/zero"],
-     "/dev/zero: properties file is larger than 1 MiB"),
-    (["render", "/dev/zero", "--out", "OUT"], "/dev/zero: scene file is larger than 1 MiB"),
-    (["check", str(GRAMMARS)], "grammar path is a folder, not a file"),
+    (["check", "/dev/zero"], "/dev/zero: grammar path is a FIFO, device or socket, not a regular file"),
+    (["check", "DIR/fifo.psml"], "fifo.psml: grammar path is a FIFO, device or socket, not a regular file"),
+    (["check", "DIR/big.psml"], "big.psml: grammar file is larger than 1 MiB"),
+    (["check", str(GRAMMARS / "facade.psml"), "--properties", "DIR/big.psml"],
+     "big.psml: properties file is larger than 1 MiB"),
+    (["render", "DIR/fifo.psml", "--out", "DIR/o"], "fifo.psml: scene path is a FIFO, device or socket"),
+    (["synth", str(GRAMMARS / "house.psml"), "--truth", str(GRAMMARS / "house.properties"), "--camera",
+      "DIR/fifo.psml", "--out", "DIR/o"], "fifo.psml: camera path is a FIFO, device or socket"),
+    (["check", str(GRAMMARS)], "grammar path is a folder, not a regular file"),
 ])  # fmt: skip
-def test_endless_or_wrong_files_are_refused_with_their_name(argv, message, tmp_path, capsys):
-    argv = [a.replace("OUT", str(tmp_path / "o")) for a in argv]
-    assert main(argv) == 1
+def test_endless_or_wrong_files_are_refused_with_their_name(argv, message, odd_files, capsys):
+    argv = [a.replace("DIR", str(odd_files)) for a in argv]
+    assert main(argv) == 1  # and at once: a FIFO is never opened for a blocking read
     err = capsys.readouterr().err
-    assert message in err and "Traceback" not in err
+    assert message in err and "Traceback" not in err and not (odd_files / "o").exists()
 
 
-def test_an_endless_image_in_a_scene_is_refused(tmp_path, capsys):
+def test_endless_or_oversized_images_in_a_scene_are_refused(tmp_path, odd_files, capsys):
     d = scene_copy(tmp_path)
     toml = (d / "scene.toml").read_text()
-    (d / "scene.toml").write_text(toml.replace('image = "input.png"', 'image = "/dev/zero"'))
-    assert main(["render", str(d), "--out", str(tmp_path / "o")]) == 1
-    assert "/dev/zero: image file is larger than 64 MiB" in capsys.readouterr().err
-    (d / "scene.toml").write_text(toml.replace('"likelihood/east.png"', '"/dev/zero"'))
-    assert main(["render", str(d), "--out", str(tmp_path / "o")]) == 1
-    assert "/dev/zero: likelihood image file is larger than 64 MiB" in capsys.readouterr().err
+    for old, new, message in (
+        ('image = "input.png"', 'image = "/dev/zero"', "/dev/zero: image path is a FIFO, device or socket"),
+        ('image = "input.png"', f'image = "{odd_files / "big.png"}"', "big.png: image file is larger than 64 MiB"),
+        ('"likelihood/east.png"', f'"{odd_files / "fifo.psml"}"', "fifo.psml: likelihood image path is a FIFO"),
+        ('"likelihood/east.png"', f'"{odd_files / "big.png"}"', "big.png: likelihood image file is larger than 64 MiB"),
+    ):  # fmt: skip
+        (d / "scene.toml").write_text(toml.replace(old, new))
+        assert main(["render", str(d), "--out", str(tmp_path / "o")]) == 1
+        assert message in capsys.readouterr().err
 
 
 def _fit(scene, out, *extra):

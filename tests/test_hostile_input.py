@@ -269,3 +269,101 @@ def test_set_values_must_be_finite(capsys):
 
     assert main(["render", str(DATASETS / "three_blocks"), "--set", "building.width=nan", "--out", "/nonexistent"]) == 1
     assert "--set 'building.width=nan': expected NAME=NUMBER (a finite number)" in capsys.readouterr().err
+
+
+# -- what a red-team pass found ----------------------------------------------------------------
+
+
+def test_void_terminals_and_rule_tables_count_towards_the_bounds(tmp_path):
+    rc, _, err = _check_file(tmp_path, program(  # ~10⁵ × 10⁵ void tiles: shapes count, void or not
+        'Axiom::repeat("x", 0.0000101){T};\nT::void() repeat("y", 0.0000101){j3d.terminal};'))
+    assert rc == 1 and "derivation made more than 100,000 shapes" in err, err
+    rules = "".join(f"            r{k}::{{j3d.terminal}};\n" for k in range(5000))  # a method of 5,000 rules
+    text = ("grammar T {\n    method M() {\n        rules {\n            parent::{j3d.terminal};\n" + rules
+            + "        }\n    }\n    method main() {\n        rules {\n"
+            '            Axiom::i("box", {1000, 1, 1}) repeat("x", 1){m()};\n        }\n    }\n}\n')  # fmt: skip
+    rc, _, err = _check_file(tmp_path, text)  # called once per tile: every rule it lists costs a step
+    assert rc == 1 and "evaluation steps" in err, err
+
+
+def test_a_crafted_manifest_cannot_delete_files_outside_the_output(tmp_path):
+    victim, victim2 = tmp_path / "victim.txt", tmp_path / "victim2.txt"
+    victim.write_text("precious")
+    victim2.write_text("precious")
+    out = tmp_path / "m1"
+    out.mkdir()
+    (out / "mine.txt").write_text("keep")
+    (out / ".workbench-set.json").write_text(f'{{"files": ["{victim}", "../victim2.txt", "mine.txt"]}}')
+    rc, _, err = run_cli("render", DATASETS / "three_blocks", "--out", out)
+    assert rc == 0, err
+    assert victim.read_text() == victim2.read_text() == "precious"
+    assert (out / "mine.txt").read_text() == "keep" and (out / "labels.png").is_file()
+
+
+def _cli(argv, capsys) -> tuple[int, str]:
+    from workbench.cli import main
+
+    try:
+        rc = main([str(a) for a in argv])
+    except SystemExit as e:  # argparse's own usage errors
+        rc = e.code
+    return rc, capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, code, message", [
+    (["fit", "SCENE", "--method", "gd", "--gamma", "nan", "--out", "O"], 2, "--gamma: 'nan': must be a finite number > 0"),
+    (["fit", "SCENE", "--method", "gd", "--gamma", "-1", "--out", "O"], 2, "--gamma: '-1': must be a finite number > 0"),
+    (["fit", "SCENE", "--seed", "-1", "--out", "O"], 2, "--seed: '-1': must be a finite number ≥ 0"),
+    (["fit", "SCENE", "--method", "gd", "--max-iter", "0", "--out", "O"], 2, "--max-iter: '0': must be"),
+    (["fit", "SCENE", "--workers", "0", "--out", "O"], 2, "--workers: '0': must be"),
+    (["render", "SCENE", "--set", "building.width=1e308", "--out", "O"], 1,
+     "--set building.width=1e+308 lies outside its bounds [6, 14]"),
+    (["serve", "--port", "-1"], 2, "--port: '-1': must be a finite number ≥ 0 and ≤ 65535"),
+    (["serve", "--port", "99999"], 2, "--port: '99999'"),
+    (["serve", "--host", "203.0.113.5", "--port", "0"], 1, "203.0.113.5 is not an address of this machine"),
+    (["synth", "HOUSE", "--truth", "TRUTH", "--camera", "CAM", "--shift", "nan", "--out", "O"], 2, "--shift: 'nan'"),
+    (["synth", "HOUSE", "--truth", "TRUTH", "--camera", "CAM", "--morph", "-1", "--out", "O"], 2, "--morph: '-1'"),
+    (["synth", "HOUSE", "--truth", "TRUTH", "--camera", "CAM", "--blur", "nan", "--out", "O"], 2, "--blur: 'nan'"),
+    (["synth", "HOUSE", "--truth", "TRUTH", "--camera", "CAM", "--blur", "1e9", "--out", "O"], 1,
+     "blur_sigma 1e+09 is outside [0, 18]"),
+    (["synth", "HOUSE", "--truth", "TRUTH", "--camera", "LATIN1", "--out", "O"], 1, "latin1.toml: not UTF-8 text"),
+    (["render", "NUL", "--out", "O"], 1, "the scene path contains a NUL byte"),
+    (["classify", "IMG", "--scribbles", "IMG", "--labels", ",".join(f"l{k}" for k in range(300)), "--out", "O"], 1,
+     "--labels names 300 labels; at most 254"),
+])  # fmt: skip
+def test_odd_command_line_values_get_a_one_line_error(tmp_path, capsys, argv, code, message):
+    from conftest import GRAMMARS
+
+    (tmp_path / "cam.toml").write_text("[camera]\nwidth = 96\nheight = 72\neye = [20.0, 8.0, 22.0]\n"
+                                       "target = [5.0, 2.0, 4.0]\n")  # fmt: skip
+    (tmp_path / "latin1.toml").write_bytes("# caméra\n".encode("latin-1"))
+    subs = {"SCENE": DATASETS / "three_blocks", "O": tmp_path / "o", "HOUSE": GRAMMARS / "house.psml",
+            "TRUTH": GRAMMARS / "house.properties", "CAM": tmp_path / "cam.toml", "LATIN1": tmp_path / "latin1.toml",
+            "NUL": "scene\x00.toml", "IMG": DATASETS / "three_blocks" / "input.png"}  # fmt: skip
+    rc, err = _cli([subs.get(a, a) for a in argv], capsys)
+    assert (rc, "Traceback" in err) == (code, False), err
+    assert message in err, err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("b.w = 1e308\n", "b.w: bounds [5e+307, inf] are beyond ±1e12"),
+    ("b.w = 1\nb.w.min = -1e308\nb.w.max = 1e308\n", "b.w: bounds [-1e+308, 1e+308] are beyond ±1e12"),
+])  # fmt: skip
+def test_parameter_bounds_must_be_finite_and_sane(text, message):
+    props = parse_properties(text, "p.properties")
+    with pytest.raises(PSMLError) as info:
+        make_parameter("b.w", props.number("b.w"), props)
+    assert info.value.message == message and info.value.line == 1
+
+
+def test_huge_positions_and_long_symbols_are_positioned_errors():
+    with pytest.raises(PSMLError, match=r"t\(\) offset \[1e\+308, 0.0, 0.0\] is beyond ±1e\+12"):
+        derive("Axiom::t(1e308, 0, 0){a};")
+    long = "w" * 70
+    with pytest.raises(PSMLError, match="longer than 64 characters"):
+        derive(f"Axiom::{{{long}}};")
+    from workbench.camera import camera_from_dict
+
+    with pytest.raises(PSMLError, match="zfar"):
+        camera_from_dict({"width": 10, "height": 10, "eye": [0, 0, 5], "target": [0, 0, 0], "zfar": 1e308})

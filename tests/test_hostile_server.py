@@ -2,6 +2,7 @@
 values the real page never sends (spoken over viser's own protocol), on a real viser server."""
 
 import http.client
+import threading
 import time
 
 import numpy as np
@@ -184,13 +185,15 @@ def test_apply_runs_off_the_render_worker_and_can_be_cancelled(wb):
     done = wb.renders_done
     wb.request(wb.theta0 * 1.01)
     wait_for(lambda: wb.renders_done > done, timeout=10)
-    assert wb.apply_thread.is_alive()
+    assert not wb.apply_idle.is_set()
     wb.cancel_apply()
-    wb.apply_thread.join(timeout=10)
+    assert wb.apply_idle.wait(10)
     assert "cancelled; the last good model is kept" in wb.panels._grammar_msg.content
     assert len(wb.model.terminals) == len(good.terminals)
-    wb.apply_grammar(SLOW)  # left alone, the step budget ends it with a positioned error
-    wb.apply_thread.join(timeout=30)
+    for _ in range(5):  # clicks pile up no work: each cancels the one before, one thread does them
+        wb.apply_grammar(SLOW)
+    assert sum(t.name == "workbench-apply" for t in threading.enumerate()) == 1
+    assert wb.apply_idle.wait(30)  # left alone, the step budget ends the last with a positioned error
     msg = wb.panels._grammar_msg.content
     assert "**Error** (the last good model is kept)" in msg and "evaluation steps" in msg
     assert len(wb.model.terminals) == len(good.terminals)
@@ -205,14 +208,14 @@ def test_an_upload_during_apply_is_kept(wb):
     layer = np.full(s.likelihood.shape, 0.25, np.float32)
     wb.apply_grammar(text)
     assert wb.set_likelihood_layer("east", layer, serial)
-    wb.apply_thread.join(timeout=30)
+    assert wb.apply_idle.wait(30)
     assert wb.panels._grammar_msg.content == "Applied."
     assert wb.scene.grammar.source == text.replace("\r", "")
     k = wb.scene.labels.index("east")
     np.testing.assert_allclose(wb.scene.likelihood.prob[k], 0.25, atol=1e-6)  # the upload survived
     np.testing.assert_allclose(wb.objective.likelihood.prob[k], 0.25, atol=1e-6)  # and is scored
     wb.apply_grammar(s.grammar.source)
-    wb.apply_thread.join(timeout=30)
+    assert wb.apply_idle.wait(30)
 
 
 def test_work_for_a_scene_that_was_closed_is_dropped(wb):
@@ -263,3 +266,69 @@ def test_serve_prints_a_plain_url_on_loopback_and_a_token_url_with_a_warning_els
     finally:
         proc.terminate()
         proc.wait(10)
+
+
+def test_two_open_clicks_at_once_leave_one_working_page(wb):
+    threads = [threading.Thread(target=wb.open_scene, args=(n,)) for n in ("house", "mug", "house", "mug")]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    labels = wb.scene.labels
+    assert len(wb.panels._sliders) == len(wb.objective.params)  # the widgets of the scene on show
+    assert wb.panels._views[3:] == tuple(f"mask: {lab}" for lab in labels)
+    wb.open_scene("three_blocks")
+    assert len(wb.panels._sliders) == len(wb.objective.params) == 7
+
+
+def test_an_upload_for_a_scene_closed_meanwhile_is_dropped_quietly(wb):
+    serial = wb.state.serial
+    wb.open_scene("house")  # has no label "north"
+    try:
+        assert not wb.set_likelihood_layer("north", np.zeros((480, 640), np.float32), serial)
+        assert not wb.set_likelihood(np.zeros((4, 480, 640), np.float32), serial)
+    finally:
+        wb.open_scene("three_blocks")
+
+
+def test_unwritable_output_folders_give_a_message(wb, page):
+    (wb.root / "afile").write_text("x")
+    for folder, reason in (("a" * 300, "File name too long"), ("afile/sub", "Not a directory"),
+                           ("afile", "File exists")):  # fmt: skip
+        page.update(wb.panels._out, folder)
+        wait_for(lambda f=folder: wb.panels._out.value == f)
+        wb.panels._fit_msg.content = ""
+        page.update(wb.panels.buttons["Save parameters"], True)
+        msg = wait_for(lambda: wb.panels._fit_msg.content)
+        assert msg.startswith("**Could not write**") and reason in msg, msg
+    (wb.root / "afile").unlink()
+
+
+def test_export_stays_out_of_the_root_itself_and_out_of_linked_folders(wb, tmp_path):
+    from workbench.viewer.inputs import InputError
+
+    with pytest.raises(InputError, match="is outside"):
+        wb.export(".")
+    outside = tmp_path / "elsewhere"
+    outside.mkdir()
+    (wb.root / "res").mkdir()
+    (wb.root / "res" / "masks").symlink_to(outside)
+    from workbench.psml import PSMLError
+
+    with pytest.raises(PSMLError, match="through a symbolic link out of the output folder"):
+        wb.export("res")
+    assert list(outside.iterdir()) == []
+
+
+def test_an_oversized_upload_is_forgotten_before_it_is_buffered(wb, page):
+    states = wb.server.gui._current_file_upload_states
+    uuid = wb.panels._upload_buttons["scribbles"]._impl.uuid
+    page.send({"type": "FileTransferStartUpload", "source_component_uuid": uuid, "transfer_uuid": "big",
+               "filename": "big.png", "mime_type": "image/png", "part_count": 100000, "size_bytes": 10**11})
+    page.send({"type": "FileTransferStartUpload", "source_component_uuid": uuid, "transfer_uuid": "small",
+               "filename": "s.png", "mime_type": "image/png", "part_count": 2, "size_bytes": 10})
+    wait_for(lambda: "small" in states)
+    assert "big" not in states
+    page.send({"type": "FileTransferPart", "source_component_uuid": uuid, "transfer_uuid": "small",
+               "part_index": 0, "content": b"x" * 4096})
+    wait_for(lambda: "small" not in states)  # it sent more than it declared: forgotten

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from .commands import DEFAULT_SCENE
+from .commands import COUNT, DEFAULT_SCENE, FINITE, NONNEGATIVE, POSITIVE_COUNT
 
 DATASETS = DEFAULT_SCENE.parents[1]
 
@@ -84,29 +84,29 @@ def register(sub) -> None:
 
     c = bs.add_parser("speed", help="ms per derive / render / energy per scene, beside the paper's way")
     c.add_argument("scenes", nargs="*", help="scene files, folders or dataset names (default: datasets/*)")
-    c.add_argument("--repeat", type=int, default=30)
+    c.add_argument("--repeat", type=POSITIVE_COUNT, default=30)
     c.add_argument("--json", metavar="F")
     c.set_defaults(func=cmd_speed)
 
     c = bs.add_parser("suite", help="success rate, error, time and renders per fit from random starts")
     c.add_argument("scenes", nargs="*", help="scenes with truth (default: " + ", ".join(
         __import__("workbench.suite").suite.SUITE_SCENES) + ")")  # fmt: skip
-    c.add_argument("--trials", type=int, default=20, help="starts per scene (default 20)")
+    c.add_argument("--trials", type=POSITIVE_COUNT, default=20, help="starts per scene (default 20)")
     c.add_argument("--methods", default="robust,gd", help="first is reported under 'scenes', the rest "
                    "under 'baseline' (default robust,gd)")  # fmt: skip
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--workers", type=int, help="trials run side by side (default: cores, at most 4)")
-    c.add_argument("--repeat", type=int, default=20, help="calls per speed measurement")
+    c.add_argument("--seed", type=COUNT, default=0)
+    c.add_argument("--workers", type=POSITIVE_COUNT, help="trials run side by side (default: cores, at most 4)")
+    c.add_argument("--repeat", type=POSITIVE_COUNT, default=20, help="calls per speed measurement")
     c.add_argument("--fit-view", dest="fit_view", nargs="?", const="yaw,pitch", metavar="NAMES",
                    help="start each trial from a wrong camera and estimate these view parameters too")  # fmt: skip
-    c.add_argument("--view-offset", dest="view_offset", type=float, default=3.0, metavar="D",
+    c.add_argument("--view-offset", dest="view_offset", type=NONNEGATIVE, default=3.0, metavar="D",
                    help="with --fit-view: the wrong camera is up to D° (orbit, yfov) and D %% (distance) off")  # fmt: skip
     c.add_argument("--json", metavar="F")
     c.set_defaults(func=cmd_suite)
 
     c = bs.add_parser("scaling", help="cost vs image size (160×120…1280×960) and terminal count")
     c.add_argument("scene", nargs="?", default="facade", help="a facade-grammar scene (default: facade)")
-    c.add_argument("--repeat", type=int, default=10)
+    c.add_argument("--repeat", type=POSITIVE_COUNT, default=10)
     c.add_argument("--json", metavar="F")
     c.set_defaults(func=cmd_scaling)
 
@@ -115,10 +115,10 @@ def register(sub) -> None:
     c.add_argument("--data", metavar="DIR", help="the dataset (default: ../shared/datasets/artdeco)")
     c.add_argument("--split", choices=("test", "train"), default="test",
                    help="test: facades 50–79 (default); train: 1–49 (in-sample)")
-    c.add_argument("--limit", type=int, help="only the first N facades of the split")
-    c.add_argument("--workers", type=int, default=2, help="facades fitted side by side")
-    c.add_argument("--yaw", type=float, default=30.0, help="perspective variant: camera yaw (degrees)")
-    c.add_argument("--pitch", type=float, default=10.0, help="perspective variant: camera pitch (degrees)")
+    c.add_argument("--limit", type=POSITIVE_COUNT, help="only the first N facades of the split")
+    c.add_argument("--workers", type=POSITIVE_COUNT, default=2, help="facades fitted side by side")
+    c.add_argument("--yaw", type=FINITE, default=30.0, help="perspective variant: camera yaw (degrees)")
+    c.add_argument("--pitch", type=FINITE, default=10.0, help="perspective variant: camera pitch (degrees)")
     c.add_argument("--quick", action="store_true",
                    help="about a fifth of the fitting work (a smoke run; not for reported numbers)")
     c.add_argument("--out", default="artdeco_bench", metavar="DIR", help="side-by-side images")

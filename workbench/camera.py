@@ -14,6 +14,8 @@ import numpy as np
 
 from .psml.errors import PSMLError
 
+MAX_VALUE = 1e12  # camera numbers beyond this are a mistake (and overflow the projection)
+
 
 @dataclass(frozen=True, eq=False)
 class Camera:
@@ -113,8 +115,8 @@ def camera_from_dict(d: Mapping, file: str = "<camera>") -> Camera:
                 raise PSMLError(f"[camera] needs {key!r}", file=file)
             return default
         v = d[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise PSMLError(f"[camera] {key} must be a finite number, got {v!r}", file=file)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > MAX_VALUE:
+            raise PSMLError(f"[camera] {key} must be a finite number within ±{MAX_VALUE:.0e}, got {v!r}", file=file)
         return float(v)
 
     def vec(key, default=None):
@@ -123,7 +125,7 @@ def camera_from_dict(d: Mapping, file: str = "<camera>") -> Camera:
             raise PSMLError(f"[camera] needs {key!r} = [x, y, z]", file=file)
         if not (isinstance(v, (list, tuple)) and len(v) == 3 and
                 all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)
-                    for c in v)):  # fmt: skip
+                    and abs(c) <= MAX_VALUE for c in v)):  # fmt: skip
             raise PSMLError(f"[camera] {key} must be three finite numbers, got {v!r}", file=file)
         return v
 
@@ -133,8 +135,9 @@ def camera_from_dict(d: Mapping, file: str = "<camera>") -> Camera:
                         file=file)  # fmt: skip
     width, height = int(w), int(h)
     znear, zfar = num("znear", 0.05), num("zfar", 1000.0)
-    if not 0 < znear < zfar:
-        raise PSMLError(f"[camera] needs 0 < znear < zfar, got {znear}, {zfar}", file=file)
+    if not 0 < znear < zfar or zfar / znear > 1e7:
+        raise PSMLError(f"[camera] needs 0 < znear < zfar ≤ 10⁷ × znear (depth precision), got {znear}, {zfar}",
+                        file=file)  # fmt: skip
     try:
         pose = look_at_pose(vec("eye"), vec("target"), vec("up", [0.0, 1.0, 0.0]))
         if "fx" in d:

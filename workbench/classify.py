@@ -47,6 +47,9 @@ def scribble_targets(scribbles: np.ndarray, labels: tuple[str, ...], tol: float 
         rgb /= 257.0
     alpha = s[..., 3] > 0 if s.shape[-1] == 4 else np.ones(s.shape[:2], bool)
     pal = scribble_palette(labels).astype(np.float32)
+    if len({tuple(c) for c in pal}) < len(labels):
+        raise ValueError(f"{len(labels)} labels are more than the scribble colours can tell apart "
+                         f"(the legend repeats its colours past {len({tuple(c) for c in pal})})")  # fmt: skip
     d = np.linalg.norm(rgb[..., None, :] - pal, axis=-1)  # (H, W, L)
     k = d.argmin(-1)
     ok = alpha & (d.min(-1) <= tol) & (rgb.max(-1) > 8)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import sys
@@ -24,6 +25,38 @@ def _sets(pairs: list[str] | None) -> dict[str, float]:
             raise PSMLError(f"--set {item!r}: expected NAME=NUMBER (a finite number), e.g. building.width=10",
                             file="<command line>") from None  # fmt: skip
     return out
+
+
+def _number(kind: type, lo: float | None = None, *, above: bool = False, hi: float | None = None):
+    """An argparse ``type``: a finite number of ``kind`` ≥ ``lo`` (> ``lo`` with ``above``), ≤ ``hi``."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'a whole' if kind is int else 'a'} number") from None
+        bad = not math.isfinite(v) or (lo is not None and (v <= lo if above else v < lo)) or (hi is not None and v > hi)
+        if bad:
+            rng = "" if lo is None else (f" > {lo:g}" if above else f" ≥ {lo:g}")
+            rng += "" if hi is None else f" and ≤ {hi:g}"
+            raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number{rng}")
+        return v
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+POSITIVE, NONNEGATIVE, FINITE = _number(float, 0, above=True), _number(float, 0), _number(float)
+COUNT, POSITIVE_COUNT = _number(int, 0), _number(int, 1)
+PORT = _number(int, 0, hi=65535)
+
+
+def _check_bounds(values: dict[str, float], params, where: str) -> None:
+    """``--set`` values must lie in the parameters' own bounds, as properties values must."""
+    for k, v in values.items():
+        p = params[k]
+        if not p.min <= v <= p.max:
+            raise PSMLError(f"--set {k}={v:g} lies outside its bounds [{p.min:g}, {p.max:g}] in {where}",
+                            file="<command line>", hint=f"widen {k}.min / {k}.max in a properties file")  # fmt: skip
 
 
 def _check_names(values: dict[str, float], names, where: str) -> None:
@@ -58,6 +91,7 @@ def cmd_derive(args) -> int:
     g = load_grammar(args.grammar, args.properties)
     values = _sets(args.set)
     _check_names(values, g.parameters.names, args.grammar)
+    _check_bounds(values, g.parameters, args.grammar)
     model = g.derive(values)
     params = g.parameters.with_values(values) if values else g.parameters
     doc = {
@@ -71,7 +105,7 @@ def cmd_derive(args) -> int:
     if args.out:
         export(model, args.out)
     if not args.json:
-        print(json.dumps(doc, indent=2))
+        print(json.dumps(doc, indent=2, allow_nan=False))
     return 0
 
 
@@ -81,6 +115,7 @@ def _scene_and_theta(args):
     scene = load_scene(args.scene)
     values = _sets(args.set)
     _check_names(values, scene.parameters.names, str(scene.path))
+    _check_bounds(values, scene.parameters, str(scene.path))
     theta = scene.parameters.with_values(values).values
     return scene, theta
 
@@ -146,22 +181,14 @@ def cmd_fit(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    import sys as _sys
-
+    from .io import read_toml
     from .psml import read_properties
     from .synth import Noise, synthesize
 
-    if _sys.version_info >= (3, 11):
-        import tomllib
-    else:  # pragma: no cover
-        import tomli as tomllib
-    try:
-        cam_doc = tomllib.loads(Path(args.camera).read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise PSMLError("camera file not found", file=args.camera) from None
-    except tomllib.TOMLDecodeError as e:
-        raise PSMLError(f"bad TOML: {e}", file=args.camera) from None
+    cam_doc = read_toml(args.camera, "camera")
     table = cam_doc.get("camera", cam_doc)
+    if not isinstance(table, dict):
+        raise PSMLError("[camera] must be a table", file=args.camera)
     truth_p = read_properties(args.truth)
     from .psml import load_grammar
 
@@ -211,11 +238,11 @@ def register(sub) -> None:
         "search; cmaes: the same without restarts; gd: the paper's gradient descent",
     )
     c.add_argument("--set", action="append", metavar="K=V", help="override θ0")
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--gamma", type=float, help="gd step factor γ")
-    c.add_argument("--eps", type=float, help="gd stop when |ΔE| per pixel < ε")
-    c.add_argument("--max-iter", dest="max_iter", type=int, help="gd iteration limit")
-    c.add_argument("--workers", type=int, default=1,
+    c.add_argument("--seed", type=COUNT, default=0)
+    c.add_argument("--gamma", type=POSITIVE, help="gd step factor γ")
+    c.add_argument("--eps", type=NONNEGATIVE, help="gd stop when |ΔE| per pixel < ε")
+    c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd iteration limit")
+    c.add_argument("--workers", type=POSITIVE_COUNT, default=1,
                    help="processes evaluating gradient perturbations / CMA-ES generations side by side")
     c.add_argument("--fit-view", dest="fit_view", nargs="?", const="yaw,pitch", metavar="NAMES",
                    help="estimate the view θv too, near the scene's camera: the orbit yaw,pitch (the "
@@ -230,12 +257,12 @@ def register(sub) -> None:
     c.add_argument("--truth", required=True, metavar="P", help="properties file with the truth θg")
     c.add_argument("--camera", required=True, metavar="CAM.toml", help="a [camera] table")
     c.add_argument("--init", metavar="P", help="θ0 (default: the truth moved randomly)")
-    c.add_argument("--blur", type=float, default=3.0, help="blur_sigma written to the scene")
-    c.add_argument("--seed", type=int, default=0)
-    c.add_argument("--shift", type=float, default=3.0, help="labelling noise: max shift (px)")
-    c.add_argument("--morph", type=int, default=3, help="labelling noise: erode/dilate radius")
-    c.add_argument("--blobs", type=int, default=4, help="labelling noise: wrong blobs per label")
-    c.add_argument("--blob-radius", dest="blob_radius", type=float, default=10.0)
+    c.add_argument("--blur", type=NONNEGATIVE, default=3.0, help="blur_sigma written to the scene")
+    c.add_argument("--seed", type=COUNT, default=0)
+    c.add_argument("--shift", type=NONNEGATIVE, default=3.0, help="labelling noise: max shift (px)")
+    c.add_argument("--morph", type=COUNT, default=3, help="labelling noise: erode/dilate radius")
+    c.add_argument("--blobs", type=COUNT, default=4, help="labelling noise: wrong blobs per label")
+    c.add_argument("--blob-radius", dest="blob_radius", type=POSITIVE, default=10.0)
     c.add_argument("--out", required=True, metavar="DIR")
     c.set_defaults(func=cmd_synth)
 
@@ -248,13 +275,15 @@ __all__ = ["DEFAULT_SCENE", "register"]
 
 def _labels_option(text: str) -> tuple[str, ...]:
     """``--labels a,b,…`` → (background, a, b, …); each an identifier (labels name files)."""
-    from .model import BACKGROUND, label_error
+    from .model import BACKGROUND, MAX_LABELS, label_error
 
     names = [x.strip() for x in text.split(",") if x.strip()]
     for name in names:
         if err := label_error(name):
             raise PSMLError(f"--labels: {err}", file="<command line>")
     low = [BACKGROUND if n.lower() == "bg" else n.lower() for n in names]
+    if len(low) > MAX_LABELS:
+        raise PSMLError(f"--labels names {len(low)} labels; at most {MAX_LABELS}", file="<command line>")
     if len(set(low)) < len(low):
         raise PSMLError(f"--labels {text!r} names a label twice (labels compare case-insensitively)",
                         file="<command line>")  # fmt: skip
@@ -315,7 +344,7 @@ def register_serve(sub) -> None:
     c.add_argument("--host", default="127.0.0.1",
                    help="bind address (default 127.0.0.1, this machine only; any other address "
                         "requires the secret token printed in the URL)")  # fmt: skip
-    c.add_argument("--port", type=int, default=8080, help="port (default 8080; a busy port is an error)")
+    c.add_argument("--port", type=PORT, default=8080, help="port (default 8080; a busy port is an error)")
     c.add_argument("--root", metavar="DIR",
                    help="Save and Export write only inside this folder (default: the current folder)")
     c.add_argument("--allow-origin", dest="allow_origin", action="append", metavar="URL",

@@ -11,6 +11,7 @@ import json
 import os
 import re
 import shutil
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +22,7 @@ from PIL import Image
 MAX_TEXT_BYTES = 1 << 20  # a grammar, properties or scene file
 MAX_IMAGE_BYTES = 64 << 20  # an image file or upload
 MAX_IMAGE_PIXELS = 8192 * 8192  # the camera's own limit; larger images are refused before decoding
+IMAGE_FORMATS = ("PNG", "JPEG", "TIFF", "BMP", "GIF", "WEBP")  # no format that runs another program
 MANIFEST = ".workbench-set.json"  # written last into every result set: what belongs to it
 
 # the process umask, read once (os.umask can only be read by setting it); outputs get
@@ -37,21 +39,58 @@ def _error(message: str, path, hint: str | None = None):
 
 # -- reading -------------------------------------------------------------------------------------
 def read_bytes_limited(path: str | os.PathLike, limit: int, what: str) -> bytes:
-    """The bytes of a regular file of at most ``limit`` bytes; anything else is a PSMLError."""
+    """The bytes of a regular file of at most ``limit`` bytes; anything else is a PSMLError.
+
+    Opened without blocking and checked to be a regular file first, so a FIFO or a device
+    (``/dev/zero``) is refused at once instead of hanging or filling memory."""
     path = Path(path)
     try:
-        with open(path, "rb") as f:
-            data = f.read(limit + 1)
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except FileNotFoundError:
         raise _error(f"{what} file not found", path) from None
     except IsADirectoryError:
-        raise _error(f"{what} path is a folder, not a file", path) from None
+        raise _error(f"{what} path is a folder, not a regular file", path) from None
+    except ValueError:  # a NUL byte in the path
+        raise _error(f"{what} path contains a NUL byte", repr(str(path))) from None
     except OSError as e:
         raise _error(f"cannot read {what} file: {e.strerror or e}", path) from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            kind = "folder" if stat.S_ISDIR(os.fstat(fd).st_mode) else "FIFO, device or socket"
+            raise _error(f"{what} path is a {kind}, not a regular file", path)
+        with os.fdopen(fd, "rb") as f:
+            fd = -1
+            data = f.read(limit + 1)
+    except OSError as e:
+        raise _error(f"cannot read {what} file: {e.strerror or e}", path) from None
+    finally:
+        if fd >= 0:
+            os.close(fd)
     if len(data) > limit:
         raise _error(f"{what} file is larger than {limit >> 20} MiB", path,
                      hint=f"is this really a {what} file?")  # fmt: skip
     return data
+
+
+def read_toml(path: str | os.PathLike, what: str) -> dict:
+    """A TOML file (at most 1 MiB of UTF-8) as a dict; any problem names the file and line."""
+    import sys
+
+    if sys.version_info >= (3, 11):
+        import tomllib
+    else:  # pragma: no cover
+        import tomli as tomllib
+
+    data = read_bytes_limited(path, MAX_TEXT_BYTES, what)
+    try:
+        return tomllib.loads(data.decode("utf-8").removeprefix("\ufeff"))
+    except UnicodeDecodeError as e:
+        raise _error(f"not UTF-8 text (byte {e.start})", path) from None
+    except tomllib.TOMLDecodeError as e:
+        from .psml.errors import PSMLError
+
+        line, col = getattr(e, "lineno", None), getattr(e, "colno", None)
+        raise PSMLError(f"bad TOML: {e}", file=str(path), line=line, column=col) from None
 
 
 def open_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None) -> Image.Image:
@@ -62,7 +101,7 @@ def open_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None) 
     if len(data) > MAX_IMAGE_BYTES:
         raise _error(f"image is larger than {MAX_IMAGE_BYTES >> 20} MiB", name)
     try:
-        im = Image.open(_io.BytesIO(data))
+        im = Image.open(_io.BytesIO(data), formats=IMAGE_FORMATS)
         w, h = im.size
         if w * h > MAX_IMAGE_PIXELS:
             raise _error(f"image is {w}×{h} pixels, more than the {MAX_IMAGE_PIXELS:,} allowed", name)
@@ -76,7 +115,7 @@ def open_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None) 
     except PSMLError:
         raise
     except Exception as e:  # PIL raises many kinds for broken files
-        raise _error(f"cannot read image: {e}", name, hint="use PNG or JPEG") from None
+        raise _error(f"cannot read image: {e}", name, hint="use PNG, JPEG or TIFF") from None
 
 
 def read_image(path: str | os.PathLike, *, mode: str | None = None) -> np.ndarray:
@@ -143,7 +182,8 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
 
 
 def write_json_atomic(path: str | os.PathLike, obj) -> Path:
-    return _atomic(path, (json.dumps(obj, indent=2) + "\n").encode("utf-8"))
+    """Strict JSON: a NaN or infinity is a ValueError, never an unreadable file."""
+    return _atomic(path, (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode("utf-8"))
 
 
 def image_bytes(array: np.ndarray, fmt: str = "PNG") -> bytes:
@@ -175,20 +215,30 @@ def _files_under(folder: Path) -> set[str]:
     return {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file() or p.is_symlink()}
 
 
-def _manifest(folder: Path) -> set[str] | None:
+def _manifest(folder: Path) -> set[str]:
+    """The files an earlier set's manifest lists; empty unless every entry is a plain relative
+    path inside ``folder`` (a manifest that names anything else is not ours, and is ignored)."""
     try:
-        doc = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))
-        return set(doc["files"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
+        files = json.loads(read_bytes_limited(folder / MANIFEST, MAX_TEXT_BYTES, "manifest"))["files"]
+    except Exception:  # missing, unreadable or not our format: no earlier set
+        return set()
+    ok = isinstance(files, list) and all(
+        isinstance(f, str) and f and not f.startswith("/") and "\\" not in f and "\x00" not in f
+        and all(part not in ("", ".", "..") for part in f.split("/")) for f in files)  # fmt: skip
+    return set(files) if ok else set()
 
 
 def _owned(out: Path) -> bool:
-    """Whether ``out`` holds nothing but an earlier result set (so it may be replaced whole)."""
-    if out.is_symlink():
+    """Whether ``out`` holds an earlier result set and nothing else (so it may be replaced whole)."""
+    if out.is_symlink() or not (out / MANIFEST).is_file():
         return False
     present = _files_under(out) - {MANIFEST}
-    return not present or present <= (_manifest(out) or set())
+    return present <= _manifest(out)
+
+
+def _inside(out: Path, f: str) -> bool:
+    """``out/f`` is reached without following a symbolic link out of ``out``."""
+    return (out / f).parent.resolve().is_relative_to(out.resolve()) and not (out / f).is_symlink()
 
 
 @contextlib.contextmanager
@@ -196,10 +246,11 @@ def result_set(out: str | os.PathLike) -> Iterator[Path]:
     """Stage a command's output files in a hidden sibling folder; on success move them into
     ``out`` as one set, on failure (or Ctrl-C) leave ``out`` as it was.
 
-    ``out`` absent, empty or holding only an earlier result set: it is replaced whole (a rename),
-    so stale files (``camera.toml`` of an earlier ``--fit-view`` run) go too. ``out`` holding files
-    of the user's (a scene's ``likelihood/``): the new files are moved in one by one, files of the
-    earlier set that this one lacks are removed, and the manifest is written last.
+    ``out`` absent, or holding an earlier result set and nothing else: it is replaced whole (a
+    rename), so stale files (``camera.toml`` of an earlier ``--fit-view`` run) go too. Any other
+    folder (empty, or holding files of the user's, such as a scene's ``likelihood/``) is never
+    renamed: the new files are moved in one by one, files of the earlier set that this one lacks
+    are removed, and the manifest is written last.
     """
     out = Path(out)
     if out.exists() and not out.is_dir():
@@ -226,10 +277,15 @@ def _commit(stage: Path, out: Path) -> None:
         os.rename(stage, out)
         shutil.rmtree(old, ignore_errors=True)
     else:
-        before = _manifest(out) or set()
+        for f in files:  # never through a link (``out/masks -> /elsewhere``)
+            if not _inside(out, f):
+                raise _error(f"{f} would be written through a symbolic link out of the output folder", out,
+                             hint="remove the link, or choose another --out")  # fmt: skip
+        before = _manifest(out)
         (out / MANIFEST).unlink(missing_ok=True)  # the set is incomplete until the manifest is back
         for stale in before - set(files):
-            (out / stale).unlink(missing_ok=True)
+            if _inside(out, stale):
+                (out / stale).unlink(missing_ok=True)
         for f in files:
             (out / f).parent.mkdir(parents=True, exist_ok=True)
             os.replace(stage / f, out / f)

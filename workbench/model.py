@@ -20,6 +20,7 @@ BACKGROUND = "background"
 TRIANGLE_BOUND = {"box": 12, "wedge": 256, "cone": 1024, "cylinder": 1024, "halfcylinder": 2048,
                   "hemisphere": 4096, "sphere": 4096}  # fmt: skip
 _LABEL = re.compile(r"[A-Za-z_][A-Za-z0-9_.-]*")
+MAX_LABELS = 254  # besides background: label maps are 8-bit and 255 means unlabelled
 
 
 def label_error(name: object) -> str | None:

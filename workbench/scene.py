@@ -3,22 +3,16 @@
 from __future__ import annotations
 
 import os
-import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from .camera import Camera, camera_from_dict
-from .io import MAX_TEXT_BYTES, read_bytes_limited, read_image
+from .io import read_image, read_toml
 from .likelihood import Likelihood, load_likelihoods
-from .model import BACKGROUND, label_error
+from .model import BACKGROUND, MAX_LABELS, label_error
 from .psml import Grammar, ParameterSet, PSMLError, load_grammar, read_properties
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,7 +59,7 @@ class Scene:
 
 
 def _file(base: Path, value, key: str, scene: str) -> Path:
-    if not isinstance(value, str) or not value:
+    if not isinstance(value, str) or not value or "\x00" in value:
         raise PSMLError(f"{key} must be a path string, got {value!r}", file=scene)
     p = (base / value).resolve()
     if not p.exists():
@@ -91,11 +85,16 @@ def _likelihood_paths(table, base: Path, name: str) -> dict[str, Path]:
         paths[label] = _file(base, value, f"likelihoods.{key}", name)
     if BACKGROUND not in paths:
         raise PSMLError("[likelihoods] needs a 'background' image", file=name)
+    if len(paths) > MAX_LABELS + 1:
+        raise PSMLError(f"[likelihoods] has {len(paths) - 1} labels besides background; at most {MAX_LABELS}",
+                        file=name)  # fmt: skip
     return {BACKGROUND: paths.pop(BACKGROUND), **paths}
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
     """Read and validate a ``scene.toml``; every problem is a :class:`PSMLError` naming a file."""
+    if "\x00" in str(path):
+        raise PSMLError("the scene path contains a NUL byte", file=repr(str(path)))
     path = Path(path)
     if path.is_dir():
         path = path / "scene.toml"
@@ -103,14 +102,7 @@ def load_scene(path: str | os.PathLike) -> Scene:
     if not path.exists():
         raise PSMLError("scene file not found", file=name,
                         hint="pass a scene.toml or a folder holding one")  # fmt: skip
-    data = read_bytes_limited(path, MAX_TEXT_BYTES, "scene")
-    try:
-        doc = tomllib.loads(data.decode("utf-8").removeprefix("\ufeff"))
-    except tomllib.TOMLDecodeError as e:
-        line, col = getattr(e, "lineno", None), getattr(e, "colno", None)
-        raise PSMLError(f"bad TOML: {e}", file=name, line=line, column=col) from None
-    except UnicodeDecodeError as e:
-        raise PSMLError(f"not UTF-8 text (byte {e.start})", file=name) from None
+    doc = read_toml(path, "scene")
     base = path.resolve().parent
     for key in ("grammar", "camera", "likelihoods"):
         if key not in doc:

@@ -19,7 +19,7 @@ from .io import child, result_set, write_image_atomic, write_text_atomic
 from .model import BACKGROUND, Model
 from .overlay import label_image
 from .palette import label_colors
-from .psml import Grammar, ParameterSet, format_properties
+from .psml import Grammar, ParameterSet, PSMLError, format_properties
 from .render.pyrender_backend import _GL_LOCK, _import_pyrender
 
 
@@ -111,6 +111,9 @@ def synthesize(grammar_path: str | os.PathLike, truth: dict[str, float], camera_
     g = Grammar.from_file(grammar_path, grammar_properties)
     ps: ParameterSet = g.parameters
     camera = camera_from_dict(camera_table, str(final / "scene.toml"))
+    if not 0 <= blur_sigma <= min(camera.width, camera.height) / 4:  # what load_scene will accept
+        raise PSMLError(f"blur_sigma {blur_sigma:g} is outside [0, {min(camera.width, camera.height) / 4:g}] "
+                        "(a quarter of the image's shorter side)", file="<synth>")  # fmt: skip
     model = g.derive(truth)
     labels = (BACKGROUND, *model.labels)
     ids = {lab: k for k, lab in enumerate(labels)}

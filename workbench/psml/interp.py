@@ -29,6 +29,7 @@ from .errors import PSMLError, PSMLWarning
 from .properties import Properties, read_properties
 
 BIG = 1e9  # "unclipped" in normalised scope coordinates
+MAX_COORD = 1e12  # the largest size or offset a grammar may give (in its own units)
 _AXES = {"x": 0, "y": 1, "z": 2}
 _COMP_FACES = ("front", "back", "left", "right", "top", "bottom")
 
@@ -218,6 +219,8 @@ class _Run:
         self._deadline = (time.monotonic() + self.limits.max_seconds
                           if self.limits.max_seconds is not None else None)  # fmt: skip
         self._triangles = 0
+        self._shapes = 1  # every shape made, the terminals (void ones too) included
+        self._labels_ok: set[str] = set()
         self._warn: list[PSMLWarning] = []
         self._warned: set[tuple] = set()
         self._globals: dict = {}
@@ -236,6 +239,16 @@ class _Run:
         self._steps += 1
         if self._steps >= self._next_check:
             self._checkpoint(pos)
+
+    def _made(self, n: int) -> None:
+        """``n`` more shapes: each costs a step and counts towards ``max_shapes``."""
+        self._shapes += n
+        if self._shapes > self.limits.max_shapes:
+            self._raise(f"derivation made more than {self.limits.max_shapes:,} shapes", self._pos,
+                        hint="check repeat() sizes and recursive rules")  # fmt: skip
+        self._steps += n
+        if self._steps >= self._next_check:
+            self._checkpoint(self._pos)
 
     def _checkpoint(self, pos: ast.Pos) -> None:
         lim = self.limits
@@ -276,7 +289,6 @@ class _Run:
         trace: list[tuple[int, str, int]] = []
         applied: dict[tuple[int, int], int] = {}
         stack = [(axiom, frame, 0, -1)]
-        shapes = 1
         unruled: set[str] = set()
         while stack:
             shape, frame, depth, parent = stack.pop()
@@ -299,10 +311,6 @@ class _Run:
             trace.append((parent, shape.symbol, rule.pos[0]))
             applied[rule.pos] = applied.get(rule.pos, 0) + 1
             children = self._apply(rule, shape, frame, terminals)
-            shapes += len(children)
-            if shapes > self.limits.max_shapes:
-                self._raise(f"derivation made more than {self.limits.max_shapes} shapes",
-                            rule.pos, hint="check repeat() sizes and recursive rules")  # fmt: skip
             for child, child_frame in reversed(children):
                 stack.append((child, child_frame, depth + 1, node))
         model = Model(tuple(terminals), {k: v.value for k, v in self._params.items()})
@@ -324,7 +332,8 @@ class _Run:
         for stmt in body:
             self._tick(stmt.pos)
             if isinstance(stmt, ast.RulesBlock):
-                for r in stmt.rules:
+                for r in stmt.rules:  # a step each: a method of many rules called per shape costs that
+                    self._tick(r.pos)
                     frame.rules.setdefault(r.symbol, []).append(r)
             elif isinstance(stmt, ast.Assign):
                 self._assign(stmt, frame, shape)
@@ -349,12 +358,19 @@ class _Run:
 
     def _select(self, frame: _Frame, shape: _Shape) -> ast.Rule | None:
         for rule in frame.rules.get(shape.symbol, ()):
-            self._tick(rule.pos)
+            self._steps += 1  # _tick, inlined (a rule tried per shape)
+            if self._steps >= self._next_check:
+                self._checkpoint(rule.pos)
             if rule.condition is None or self._truth(rule.condition, frame, shape):
                 return rule
         return None
 
     def _terminal(self, shape: _Shape, symbol: str, pos: ast.Pos) -> Terminal:
+        label = (shape.label or symbol).lower()
+        if label not in self._labels_ok:  # a symbol is a label too: it names files as well
+            if err := label_error(label):
+                self._raise(err, pos, hint="rename the symbol, or give it a label(\"…\")")
+            self._labels_ok.add(label)
         if not shape.void:
             self._triangles += TRIANGLE_BOUND[shape.kind]
             if self._triangles > self.limits.max_triangles:
@@ -362,7 +378,7 @@ class _Run:
                             hint="fewer or simpler terminals (curved primitives cost up to "
                                  f"{max(TRIANGLE_BOUND.values())} triangles each)")  # fmt: skip
         return Terminal(
-            label=(shape.label or symbol).lower(), symbol=symbol, primitive=shape.kind,
+            label=label, symbol=symbol, primitive=shape.kind,
             origin=shape.origin, axes=shape.axes, size=shape.size, prim_lo=shape.plo,
             prim_hi=shape.phi, clip_lo=shape.clo, clip_hi=shape.chi, color=shape.color,
             void=shape.void, pos=pos,
@@ -393,6 +409,7 @@ class _Run:
             terminals.append(self._terminal(s, rule.symbol, rule.pos))
             return []
         if pieces is None:
+            self._made(len(succs) - 1)
             targets = [s.copy() if i else s for i in range(len(succs))]
         elif split_kind == "split":
             if len(pieces) != len(succs):
@@ -449,7 +466,15 @@ class _Run:
     def _vec3(self, v, what: str, pos: ast.Pos) -> np.ndarray:
         if not isinstance(v, list) or len(v) != 3:
             self._raise(f"{what} must be a list of 3 numbers like {{1, 2, 3}}", pos)
-        return np.array([self._num(x, what, pos) for x in v])
+        return self._coords(v, what, pos)
+
+    def _coords(self, values, what: str, pos: ast.Pos) -> np.ndarray:
+        """Sizes and offsets within ±MAX_COORD: positions, sums of a few of them, can then never
+        overflow (split pieces only shrink a scope, rotations keep lengths)."""
+        out = np.array([self._num(x, what, pos) for x in values])
+        if np.any(np.abs(out) > MAX_COORD):
+            self._raise(f"{what} {out.tolist()} is beyond ±{MAX_COORD:.0e}", pos)
+        return out
 
     def _axis(self, v, pos: ast.Pos) -> int:
         if not isinstance(v, str) or v.lower() not in _AXES:
@@ -472,11 +497,11 @@ class _Run:
         s.clo, s.chi = np.full(3, -BIG), np.full(3, BIG)
 
     def _op_t(self, call, s, frame):
-        d = np.array([self._num(v, "t() offset", call.pos) for v in self._args(call, frame, s, 3, 3)])
+        d = self._coords(self._args(call, frame, s, 3, 3), "t() offset", call.pos)
         s.origin = s.origin + d @ s.axes
 
     def _op_s(self, call, s, frame):
-        size = np.array([self._num(v, "s() size", call.pos) for v in self._args(call, frame, s, 3, 3)])
+        size = self._coords(self._args(call, frame, s, 3, 3), "s() size", call.pos)
         if np.any(size < 0):
             self._raise(f"s() size must not be negative, got {size.tolist()}", call.pos)
         s.size = size
@@ -554,6 +579,7 @@ class _Run:
 
         Batched: one set of numpy operations for all pieces, since splits make most shapes.
         """
+        self._made(len(lo))
         length = hi - lo
         safe = np.where(s.size > 0, s.size, 1.0)
         scale = np.where(length > 0, safe / np.where(length > 0, length, 1.0), 1.0)

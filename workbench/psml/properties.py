@@ -158,7 +158,15 @@ def read_properties(path: str | os.PathLike) -> Properties:
 
 
 def _escape_key(key: str) -> str:
-    return "".join("\\" + c if c in "=: \\#!" else c for c in key)
+    out = []
+    for c in key:
+        if c in "=: \\#!":
+            out.append("\\" + c)
+        elif c in "\t\n\r\f":  # a key may hold them (``\n`` in the file): write them back escaped
+            out.append({"\t": "\\t", "\n": "\\n", "\r": "\\r", "\f": "\\f"}[c])
+        else:
+            out.append(c)
+    return "".join(out)
 
 
 def format_number(v: float) -> str:
@@ -209,6 +217,10 @@ def make_parameter(name: str, value: float, *layers: Properties, anchor: float |
     if hi < lo:
         props, key = meta(".max") or meta(".min")
         raise props.error(key, f"{name}: max {hi} is below min {lo}")
+    if not np.isfinite(hi - lo) or max(abs(lo), abs(hi)) > 1e12:
+        msg = f"{name}: bounds [{format_number(lo)}, {format_number(hi)}] are beyond ±1e12"
+        src = next((p for p in layers if name in p), None)
+        raise src.error(name, msg) if src else PSMLError(msg)
     if not lo <= value <= hi:  # only explicit bounds can miss: default ones take the value in
         msg = (f"{name} = {format_number(value)} lies outside its own bounds "
                f"[{format_number(lo)}, {format_number(hi)}]")

@@ -20,7 +20,6 @@ import viser.transforms as vtf
 
 from ..fit import FitResult, fit, objective_for, write_fit
 from ..geometry import model_triangles, terminal_triangles
-from ..io import MAX_TEXT_BYTES
 from ..likelihood import from_probabilities
 from ..model import Model
 from ..objective import Objective
@@ -31,11 +30,12 @@ from ..psml import Limits, PSMLError, write_properties
 from ..psml.interp import DerivationCancelled
 from ..scene import Scene, load_scene
 from .guard import Access, guarded_server
-from .inputs import InputError, inside
+from .inputs import InputError, fenced, inside, limit_uploads
 from .panels import Panels
 
 DATASETS = Path(__file__).resolve().parents[2] / "datasets"
 APPLY_LIMITS = Limits(max_seconds=10.0)  # grammar text from the page: bounded in time too
+APPLY_MAX_BYTES = 256 << 10  # and in size: parsing (~1 s per 70 kB) cannot be interrupted
 
 
 @dataclass(frozen=True)
@@ -49,6 +49,31 @@ class Session:
     serial: int
 
 
+def _check_bindable(host: str, port: int) -> None:
+    """An OSError that says why ``host:port`` cannot be served, before viser tries (viser retries
+    the next port on any bind error, and waits forever when none works)."""
+    import errno
+    import socket
+
+    if not 0 <= port <= 65535:
+        raise OSError(f"port {port} is not in 0..65535")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise OSError(f"cannot serve on {host!r}: {getattr(e, 'strerror', None) or e}") from None
+    for family, kind, proto, _, addr in infos:
+        with socket.socket(family, kind, proto) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio's server does
+            try:
+                sock.bind(addr)
+            except OSError as e:
+                if e.errno == errno.EADDRINUSE:
+                    raise OSError(f"port {port} is in use; stop the other server or choose --port") from None
+                if e.errno == errno.EADDRNOTAVAIL:
+                    raise OSError(f"{host} is not an address of this machine; use --host 127.0.0.1 or 0.0.0.0") from None
+                raise OSError(f"cannot serve on {host}:{port}: {e.strerror}") from None
+
+
 def scenes_available() -> dict[str, Path]:
     """The scenes the page may open: name → scene file (the shipped datasets)."""
     return {p.parent.name: p for p in sorted(DATASETS.glob("*/scene.toml"))}
@@ -60,14 +85,16 @@ class Workbench:
     def __init__(self, scene_path: str | Path, *, host: str = "127.0.0.1", port: int = 8080,
                  root: str | Path | None = None, allow_origins: tuple[str, ...] = ()) -> None:  # fmt: skip
         self.access = Access.for_host(host, allow_origins)
+        _check_bindable(host, port)  # viser would hang on an address it cannot bind
         with guarded_server(self.access):
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
-        if port and self.server.get_port() != port:  # viser moves on to the next port silently
+        if port and self.server.get_port() != port:  # taken since the check: viser moved on silently
             got = self.server.get_port()
             self.server.stop()
             raise OSError(f"port {port} is in use (viser would have moved to {got}); stop the other server "
                           "or choose --port")  # fmt: skip
         self.server.scene.set_up_direction("+y")
+        limit_uploads(self.server)
         self.root = Path(root or Path.cwd()).resolve()
         self.out_dir = self.root / "workbench-out"
         self.lock = threading.RLock()
@@ -75,9 +102,13 @@ class Workbench:
         self._request: np.ndarray | None = None
         self._closing = False
         self._stop_fit = threading.Event()
+        self._ui_lock = threading.Lock()  # one rebuild of the page's widgets at a time
+        self._apply_request: tuple[str, threading.Event] | None = None
         self._apply_cancel: threading.Event | None = None
+        self._apply_wake = threading.Event()
+        self.apply_idle = threading.Event()  # set while no Apply is waiting or running
+        self.apply_idle.set()
         self.fit_thread: threading.Thread | None = None
-        self.apply_thread: threading.Thread | None = None
         self.last_fit: FitResult | None = None
         self.history: list[tuple[int, float]] = []
         self.view_mode = "labels"
@@ -97,6 +128,8 @@ class Workbench:
         self.open_scene(name)
         self._worker = threading.Thread(target=self._work, name="workbench-render", daemon=True)
         self._worker.start()
+        self._applier = threading.Thread(target=self._apply_worker, name="workbench-apply", daemon=True)
+        self._applier.start()
 
     # -- the session ----------------------------------------------------------------------------
     @property
@@ -125,42 +158,62 @@ class Workbench:
     def open_scene(self, name: str) -> None:
         """Open one of the offered scenes by name (names only: the page never gives a path)."""
         if name not in self.scenes:
-            raise InputError(f"no scene {str(name)[:40]!r} is offered here")
-        scene = load_scene(self.scenes[name])
-        with self.lock:
-            old = self.state
-            renderer = old.objective.renderer if old else None  # one GL context for the server
-            self.state = Session(scene, objective_for(scene, renderer), scene.parameters.values,
-                                 old.serial + 1 if old else 0)  # fmt: skip
-            self._stepper = None
-            self.theta = self.theta0.copy()
-            self.history = []
-            self.source = scene.grammar.source
-        self.panels = Panels(self, tuple(self.scenes), name)
-        self._draw_static()
+            raise InputError("no such scene is offered here")
+        with self._ui_lock:  # two Open clicks at once would build two sets of widgets
+            scene = load_scene(self.scenes[name])
+            with self.lock:
+                old = self.state
+                renderer = old.objective.renderer if old else None  # one GL context for the server
+                self.state = Session(scene, objective_for(scene, renderer), scene.parameters.values,
+                                     old.serial + 1 if old else 0)  # fmt: skip
+                self._stepper = None
+                self.theta = self.theta0.copy()
+                self.history = []
+                self.source = scene.grammar.source
+            self.panels = Panels(self, tuple(self.scenes), name)
+            self._draw_static()
         self.request(self.theta)
 
     def apply_grammar(self, text: str) -> None:
-        """Derive new PSML text off the render worker, within :data:`APPLY_LIMITS`; the last good
-        model stays live meanwhile. A newer Apply (or Cancel) cancels an older one."""
-        if not isinstance(text, str) or len(text.encode("utf-8", "replace")) > MAX_TEXT_BYTES:
-            self.panels.apply_done(f"the grammar text must be at most {MAX_TEXT_BYTES >> 20} MiB", ok=False)
+        """Derive new PSML text on the Apply thread, within :data:`APPLY_LIMITS`; the last good
+        model stays live meanwhile. A newer Apply cancels an older one; only the newest text
+        waiting is ever applied, so clicks cannot pile up work."""
+        if not isinstance(text, str) or len(text.encode("utf-8", "replace")) > APPLY_MAX_BYTES:
+            self.panels.apply_done(f"the grammar text must be at most {APPLY_MAX_BYTES >> 10} KiB", ok=False)
             return
-        cancel = threading.Event()
         with self.lock:
             if self._apply_cancel is not None:
                 self._apply_cancel.set()
-            self._apply_cancel = cancel
-            st = self.state
+            self._apply_request = (text, threading.Event())
+            self.apply_idle.clear()
         self.panels.applying()
-        self.apply_thread = threading.Thread(target=self._apply, args=(text, st, cancel),
-                                             name="workbench-apply", daemon=True)  # fmt: skip
-        self.apply_thread.start()
+        self._apply_wake.set()
 
     def cancel_apply(self) -> None:
         with self.lock:
+            self._apply_request = None
             if self._apply_cancel is not None:
                 self._apply_cancel.set()
+            else:
+                self.apply_idle.set()
+
+    def _apply_worker(self) -> None:
+        while not self._closing:
+            self._apply_wake.wait()
+            self._apply_wake.clear()
+            with self.lock:
+                request, self._apply_request = self._apply_request, None
+                if request is None:
+                    continue
+                text, cancel = request
+                self._apply_cancel, st = cancel, self.state
+            try:
+                self._apply(text, st, cancel)
+            finally:
+                with self.lock:
+                    self._apply_cancel = None
+                    if self._apply_request is None:
+                        self.apply_idle.set()
 
     def _apply(self, text: str, st: Session, cancel: threading.Event) -> None:
         try:
@@ -168,7 +221,8 @@ class Workbench:
             g.check(cancel=cancel)
             st.scene.with_grammar(g)  # its labels must be the scene's
         except DerivationCancelled:
-            self.panels.apply_done("cancelled; the last good model is kept", ok=False)
+            if self._apply_request is None:  # not superseded by a newer Apply, which reports itself
+                self.panels.apply_done("cancelled; the last good model is kept", ok=False)
             return
         except PSMLError as e:
             self.panels.apply_done(str(e), ok=False)
@@ -188,7 +242,8 @@ class Workbench:
                 self.theta = self.theta0.copy()
             self.source = g.source
             theta = self.theta
-        self.panels.apply_done("Applied.", ok=True, sliders=changed)
+        with self._ui_lock:
+            self.panels.apply_done("Applied.", ok=True, sliders=changed)
         self.request(theta)
 
     def set_image(self, image: np.ndarray) -> None:
@@ -202,20 +257,24 @@ class Workbench:
         """Replace one label's likelihood (probabilities in [0, 1], unblurred) in the current
         scene; False if another scene was opened since ``serial``."""
         with self.lock:
+            if self.state.serial != serial:
+                return False
             s = self.state.scene
             prob = s.likelihood.prob.copy()
             prob[s.labels.index(label)] = from_probabilities(layer[None], (label,), blur_sigma=s.blur_sigma).prob[0]
-            ok = self._commit(s.with_likelihood(from_probabilities(prob, s.labels)), serial)
+            self._commit(s.with_likelihood(from_probabilities(prob, s.labels)), serial)
         self.request(self.theta)
-        return ok
+        return True
 
     def set_likelihood(self, prob: np.ndarray, serial: int) -> bool:
         """Score against new probabilities (L, H, W) from now on; False if the scene changed."""
         with self.lock:
+            if self.state.serial != serial:
+                return False
             s = self.state.scene
-            ok = self._commit(s.with_likelihood(from_probabilities(prob, s.labels, blur_sigma=s.blur_sigma)), serial)
+            self._commit(s.with_likelihood(from_probabilities(prob, s.labels, blur_sigma=s.blur_sigma)), serial)
         self.request(self.theta)
-        return ok
+        return True
 
     # -- the render worker ----------------------------------------------------------------------
     def request(self, theta: np.ndarray) -> None:
@@ -345,15 +404,15 @@ class Workbench:
     def run(self) -> None:
         """Fit with the selected method and settings from the current θ, in a thread: the same
         :func:`~workbench.fit.fit` as ``workbench fit``, so the same θ."""
-        if self.fit_thread is not None and self.fit_thread.is_alive():
-            return
         method, settings = self.panels.fit_settings()
-        with self.lock:
+        with self.lock:  # a double click starts one fit
+            if self.fit_thread is not None and self.fit_thread.is_alive():
+                return
             st, theta = self.state, self.theta.copy()
-        self._stop_fit.clear()
-        self.fit_thread = threading.Thread(target=self._run, args=(st, theta, method, settings),
-                                           name="workbench-fit", daemon=True)  # fmt: skip
-        self.fit_thread.start()
+            self._stop_fit.clear()
+            self.fit_thread = threading.Thread(target=self._run, args=(st, theta, method, settings),
+                                               name="workbench-fit", daemon=True)  # fmt: skip
+            self.fit_thread.start()
 
     def _run(self, st: Session, theta: np.ndarray, method: str, settings: dict) -> None:
         obj = objective_for(st.scene, st.objective.renderer)  # its own counters and cache
@@ -372,7 +431,7 @@ class Workbench:
             res = fit(st.scene, method, theta0=theta, objective=obj, on_iteration=on_iteration,
                       should_stop=self._stop_fit.is_set, **settings)  # fmt: skip
         except Exception as e:
-            self.panels.show_fit_message(f"fit failed: {e}")
+            self.panels.show_fit_message(f"fit failed:\n{fenced(str(e))}")
             self.panels.progress(0.0, running=False)
             return
         self.last_fit = res
@@ -441,7 +500,8 @@ class Workbench:
         self.stop()
         self.cancel_apply()
         self._wake.set()
-        for t in (self._worker, self.fit_thread, self.apply_thread):
+        self._apply_wake.set()
+        for t in (self._worker, self.fit_thread, self._applier):
             if t is not None and t is not threading.current_thread():
                 t.join(timeout=30)
         self.server.stop()

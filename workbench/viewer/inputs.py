@@ -25,7 +25,7 @@ class InputError(ValueError):
 
 def choice(value: object, options: tuple[str, ...], what: str) -> str:
     if not isinstance(value, str) or value not in options:
-        raise InputError(f"{what}: {str(value)[:40]!r} is not one of the offered choices")
+        raise InputError(f"{what}: `{shown(value)}` is not one of the offered choices")
     return value
 
 
@@ -54,22 +54,45 @@ def vector(values, lower: np.ndarray, upper: np.ndarray, what: str = "θ") -> np
 def inside(root: Path, text: object, what: str = "folder") -> Path:
     """``text`` as a path inside ``root`` (relative to it, or absolute but within it)."""
     if not isinstance(text, str) or not text.strip() or "\x00" in text or len(text) > 1024:
-        raise InputError(f"{what}: give a folder name inside {root}")
+        raise InputError(f"{what}: give the name of a folder inside {shown(root)}")
     root = root.resolve()
     resolved = (root / text.strip()).resolve()  # an absolute path replaces root; symlinks are followed
-    if not resolved.is_relative_to(root):
-        raise InputError(f"{what} {text.strip()!r} is outside {root}: the workbench writes only inside it "
-                         "(start `workbench serve --root DIR` to change that)")  # fmt: skip
+    if not resolved.is_relative_to(root) or resolved == root:
+        raise InputError(f"{what} `{shown(text.strip())}` is outside {shown(root)}: the workbench writes only "
+                         "into folders inside it (start `workbench serve --root DIR` to change that)")  # fmt: skip
     return resolved
 
 
-_SAFE = re.compile(r"[^A-Za-z0-9._ ()+-]")
+def limit_uploads(server, max_bytes: int = MAX_UPLOAD_BYTES) -> None:
+    """Drop an upload as soon as it declares, or sends, more than ``max_bytes``.
+
+    viser buffers every part of an upload in memory before any callback sees it; these
+    handlers run right after viser's own for each upload message and forget the transfer, so
+    later parts are ignored (viser's internals: checked by the tests for the pinned version)."""
+    from viser import _messages
+
+    states = server.gui._current_file_upload_states
+
+    def start(_client, message) -> None:
+        if message.size_bytes > max_bytes or message.part_count > max_bytes // 1024 + 1:
+            states.pop(message.transfer_uuid, None)
+
+    def part(_client, message) -> None:
+        state = states.get(message.transfer_uuid)
+        if state is not None and state["transferred_bytes"] > min(max_bytes, state["total_bytes"]):
+            states.pop(message.transfer_uuid, None)
+
+    server._websock_server.register_handler(_messages.FileTransferStartUpload, start)
+    server._websock_server.register_handler(_messages.FileTransferPart, part)
 
 
-def shown(name: object) -> str:
-    """A name from the page, safe to put into markdown: plain characters only, at most 64."""
+_SAFE = re.compile(r"[^A-Za-z0-9._ ()+/:-]")
+
+
+def shown(name: object, limit: int = 120) -> str:
+    """A name (or path) safe inside markdown backticks: plain characters only, at most ``limit``."""
     text = _SAFE.sub("_", str(name))
-    return text[:64] + ("…" if len(text) > 64 else "")
+    return text[:limit] + ("…" if len(text) > limit else "")
 
 
 def fenced(text: str) -> str:

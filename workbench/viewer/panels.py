@@ -70,6 +70,7 @@ class Panels:
             up_lik = gui.add_upload_button("Upload likelihood (LABEL.png)", mime_type="image/*")
             self._classifier = gui.add_dropdown("classifier", CLASSIFIERS, initial_value="forest")
             up_scr = gui.add_upload_button("Upload scribbles (PNG, legend colours)", mime_type="image/*")
+            self._upload_buttons = {"image": up_img, "likelihood": up_lik, "scribbles": up_scr}
             gui.add_markdown("Scribbles: strokes in the legend's label colours (background: white) on a "
                              "transparent or black PNG of the photo's size; a classifier trained on them "
                              "replaces every likelihood.")  # fmt: skip
@@ -107,8 +108,15 @@ class Panels:
         def callback(event):
             try:
                 action(event)
-            except (InputError, PSMLError) as e:
-                report(f"**Refused**: {e}" if isinstance(e, InputError) else fenced(str(e)))
+            except InputError as e:
+                report(f"**Refused**: {e}")
+            except PSMLError as e:
+                report(fenced(str(e)))
+            except OSError as e:  # a folder that cannot be made or written
+                report(f"**Could not write**: {shown(e.strerror or type(e).__name__)} "
+                       f"(`{shown(e.filename or '')}`)")  # fmt: skip
+            except ValueError as e:
+                report(f"**Refused**:\n{fenced(str(e))}")
 
         return callback
 
