@@ -119,7 +119,11 @@ def test_descent_lowers_energy(three_blocks):
     res = fit(three_blocks, "gd", objective=obj, max_iter=5)
     es = [h.energy for h in res.history]
     assert es[-1] < es[0] * 0.9
-    assert res.renders > 0 and res.evaluations >= len(es)
+    # the paper's cost: one evaluation at θ0, then per iteration one per free parameter and one step
+    iters, free = len(es) - 1, int(obj.params.free.sum())
+    assert res.evaluations == 1 + iters * (free + 1)
+    # an unchanged model is not rendered again; the report of θ0 at the end is one render more
+    assert 0 < res.renders <= res.evaluations + 1
 
 
 def test_fit_command_recovers_three_blocks(tmp_path):

@@ -2,7 +2,7 @@
 
 from .errors import PSMLError, PSMLWarning
 from .grammar import Grammar, load_grammar
-from .interp import Derivation, Limits
+from .interp import Derivation, DerivationCancelled, Limits
 from .parser import parse
 from .properties import (
     Parameter,
@@ -15,7 +15,7 @@ from .properties import (
 )
 
 __all__ = [
-    "Derivation", "Grammar", "Limits", "PSMLError", "PSMLWarning", "Parameter", "ParameterSet",
+    "Derivation", "DerivationCancelled", "Grammar", "Limits", "PSMLError", "PSMLWarning", "Parameter", "ParameterSet",
     "Properties", "format_properties", "load_grammar", "parse", "parse_properties",
     "read_properties", "write_properties",
 ]  # fmt: skip

@@ -16,20 +16,16 @@ from pathlib import Path
 
 import numpy as np
 import viser
-import viser.transforms as vtf
 
 from ..fit import FitResult, fit, objective_for, write_fit
-from ..geometry import model_triangles, terminal_triangles
 from ..likelihood import from_probabilities
 from ..model import Model
 from ..objective import Objective
 from ..optimize import Iteration, make_optimizer
-from ..overlay import colorize, heat, mask_overlay, overlay
-from ..palette import label_colors
-from ..psml import Limits, PSMLError, write_properties
-from ..psml.interp import DerivationCancelled
+from ..psml import DerivationCancelled, Limits, PSMLError, write_properties
 from ..scene import Scene, load_scene
-from .guard import Access, guarded_server
+from .drawing import draw_frustum, draw_model, place_cameras, view_image
+from .guard import Access, check_bindable, guarded_server
 from .inputs import InputError, fenced, inside, limit_uploads
 from .panels import Panels
 
@@ -49,31 +45,6 @@ class Session:
     serial: int
 
 
-def _check_bindable(host: str, port: int) -> None:
-    """An OSError that says why ``host:port`` cannot be served, before viser tries (viser retries
-    the next port on any bind error, and waits forever when none works)."""
-    import errno
-    import socket
-
-    if not 0 <= port <= 65535:
-        raise OSError(f"port {port} is not in 0..65535")
-    try:
-        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
-    except (socket.gaierror, UnicodeError) as e:
-        raise OSError(f"cannot serve on {host!r}: {getattr(e, 'strerror', None) or e}") from None
-    for family, kind, proto, _, addr in infos:
-        with socket.socket(family, kind, proto) as sock:
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio's server does
-            try:
-                sock.bind(addr)
-            except OSError as e:
-                if e.errno == errno.EADDRINUSE:
-                    raise OSError(f"port {port} is in use; stop the other server or choose --port") from None
-                if e.errno == errno.EADDRNOTAVAIL:
-                    raise OSError(f"{host} is not an address of this machine; use --host 127.0.0.1 or 0.0.0.0") from None
-                raise OSError(f"cannot serve on {host}:{port}: {e.strerror}") from None
-
-
 def scenes_available() -> dict[str, Path]:
     """The scenes the page may open: name → scene file (the shipped datasets)."""
     return {p.parent.name: p for p in sorted(DATASETS.glob("*/scene.toml"))}
@@ -85,7 +56,7 @@ class Workbench:
     def __init__(self, scene_path: str | Path, *, host: str = "127.0.0.1", port: int = 8080,
                  root: str | Path | None = None, allow_origins: tuple[str, ...] = ()) -> None:  # fmt: skip
         self.access = Access.for_host(host, allow_origins)
-        _check_bindable(host, port)  # viser would hang on an address it cannot bind
+        check_bindable(host, port)  # viser would hang on an address it cannot bind
         with guarded_server(self.access):
             self.server = viser.ViserServer(host=host, port=port, verbose=False)
         if port and self.server.get_port() != port:  # taken since the check: viser moved on silently
@@ -125,7 +96,11 @@ class Workbench:
             name = name if name not in self.scenes else f"{name} ({start.parent})"
             self.scenes = {name: start, **self.scenes}
         self.state: Session | None = None
-        self.open_scene(name)
+        try:
+            self.open_scene(name)
+        except BaseException:
+            self.server.stop()  # a scene that does not load must not leave the port held
+            raise
         self._worker = threading.Thread(target=self._work, name="workbench-render", daemon=True)
         self._worker.start()
         self._applier = threading.Thread(target=self._apply_worker, name="workbench-apply", daemon=True)
@@ -313,70 +288,22 @@ class Workbench:
             self.model, self.label_map, self.last_energy = model, lm, rep.total
             self.renders_done += 1
         with self.server.atomic():
-            self._draw_model(st, model)
+            draw_model(self.server, model, st.scene.labels, st.objective.label_ids, self.panels.show_void)
             self._draw_images(st)
             self.panels.show_energy(rep, ms)
 
     # -- drawing --------------------------------------------------------------------------------
     def _draw_static(self) -> None:
-        cam = self.scene.camera
-        bounds = self.scene.grammar.derive().bounds()
-        centre = bounds.mean(0)
-        self.server.initial_camera.position = tuple(cam.eye + (cam.eye - centre) * 0.6 +
-                                                    np.array([0, 0.3, 0]) * np.linalg.norm(cam.eye - centre))  # fmt: skip
-        self.server.initial_camera.look_at = tuple((centre + cam.eye) / 2)
-        for client in self.server.get_clients().values():
-            client.camera.position = self.server.initial_camera.position
-            client.camera.look_at = self.server.initial_camera.look_at
-        self.frustum_scale = float(np.linalg.norm(cam.eye - centre) * 0.35)
-
-    def _draw_model(self, st: Session, model: Model) -> None:
-        labels = st.scene.labels
-        colors = label_colors(labels)
-        show_void = self.panels.show_void
-        # the renderer's batched arrays (boxes in one einsum), split by label id; void terminals,
-        # which the renderer never sees, are meshed one by one
-        all_tris, ids = model_triangles(model, st.objective.label_ids)
-        voids = [tri for t in model.terminals if t.void and len(tri := terminal_triangles(t))]
-        for k, lab in enumerate(labels[1:], start=1):
-            tris = all_tris[ids == k]
-            name = f"/model/{lab}"
-            if not len(tris):
-                self.server.scene.add_mesh_simple(name, np.zeros((3, 3)), np.array([[0, 1, 2]]), visible=False)
-                continue
-            v = tris.reshape(-1, 3).astype(np.float32)
-            self.server.scene.add_mesh_simple(name, v, np.arange(len(v)).reshape(-1, 3), color=tuple(colors[lab]),
-                                              flat_shading=True)  # fmt: skip
-        if voids:
-            v = np.concatenate(voids).reshape(-1, 3).astype(np.float32)
-            self.server.scene.add_mesh_simple("/void", v, np.arange(len(v)).reshape(-1, 3), wireframe=True,
-                                              color=(0.5, 0.5, 0.5), visible=show_void)  # fmt: skip
-        else:
-            self.server.scene.add_mesh_simple("/void", np.zeros((3, 3)), np.array([[0, 1, 2]]), visible=False)
+        self.frustum_scale = place_cameras(self.server, self.scene)
 
     def view_image(self, st: Session | None = None) -> np.ndarray:
         """The image the overlay shows now: labels, one label's mask, or the per-pixel cost."""
         st = st or self.state
-        s, lm = st.scene, self.label_map
-        if lm is None or lm.shape != s.image.shape[:2]:
-            return s.image
-        if self.view_mode == "cost":
-            return heat(st.objective.energy_fn.cost_image(lm), vmax=7.0)
-        if self.view_mode.startswith("mask: ") and self.view_mode[6:] in s.labels:
-            return mask_overlay(s.image, lm == s.labels.index(self.view_mode[6:]))
-        if self.view_mode == "label map":
-            return colorize(lm, s.labels)
-        return overlay(s.image, lm, s.labels)
+        return view_image(st.scene, st.objective.energy_fn, self.label_map, self.view_mode)
 
     def _draw_images(self, st: Session) -> None:
-        img = self.view_image(st)
-        self.current_view = img
-        cam = st.scene.camera
-        R = cam.pose[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # OpenGL camera → viser's OpenCV frame
-        small = img[:: max(1, cam.width // 320), :: max(1, cam.width // 320)]
-        self.server.scene.add_camera_frustum(
-            "/camera", fov=cam.yfov, aspect=cam.width / cam.height, scale=self.frustum_scale,
-            image=small, wxyz=vtf.SO3.from_matrix(R).wxyz, position=cam.eye, color=(230, 60, 60))  # fmt: skip
+        self.current_view = img = self.view_image(st)
+        draw_frustum(self.server, st.scene.camera, img, self.frustum_scale)
         self.panels.show_image(img)
 
     # -- fitting --------------------------------------------------------------------------------

@@ -143,3 +143,28 @@ def guarded_server(access: Access) -> Iterator[None]:
         raise RuntimeError("the installed viser did not start its server through websockets.asyncio.server.serve: "
                            "the origin check could not be installed, so the workbench will not serve "
                            "(pin viser to the range in pyproject.toml)")
+
+
+def check_bindable(host: str, port: int) -> None:
+    """An OSError that says why ``host:port`` cannot be served, before viser tries (viser retries
+    the next port on any bind error, and waits forever when none works)."""
+    import errno
+    import socket
+
+    if not 0 <= port <= 65535:
+        raise OSError(f"port {port} is not in 0..65535")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except (socket.gaierror, UnicodeError) as e:
+        raise OSError(f"cannot serve on {host!r}: {getattr(e, 'strerror', None) or e}") from None
+    for family, kind, proto, _, addr in infos:
+        with socket.socket(family, kind, proto) as sock:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as asyncio's server does
+            try:
+                sock.bind(addr)
+            except OSError as e:
+                if e.errno == errno.EADDRINUSE:
+                    raise OSError(f"port {port} is in use; stop the other server or choose --port") from None
+                if e.errno == errno.EADDRNOTAVAIL:
+                    raise OSError(f"{host} is not an address of this machine; use --host 127.0.0.1 or 0.0.0.0") from None
+                raise OSError(f"cannot serve on {host}:{port}: {e.strerror}") from None
