@@ -332,3 +332,18 @@ def test_an_oversized_upload_is_forgotten_before_it_is_buffered(wb, page):
     page.send({"type": "FileTransferPart", "source_component_uuid": uuid, "transfer_uuid": "small",
                "part_index": 0, "content": b"x" * 4096})
     wait_for(lambda: "small" not in states)  # it sent more than it declared: forgotten
+
+
+def test_a_scene_that_does_not_load_releases_the_port(tmp_path):
+    from conftest import scene_copy
+
+    from workbench.psml import PSMLError
+
+    d = scene_copy(tmp_path)
+    (d / "scene.toml").write_text((d / "scene.toml").read_text().replace("blur_sigma = 3.0", "blur_sigma = nan"))
+    port = free_port()
+    with pytest.raises(PSMLError, match="blur_sigma"):
+        Workbench(d, port=port)
+    wb = Workbench(DATASETS / "three_blocks", port=port)  # the port is free again
+    assert wb.server.get_port() == port
+    wb.close()

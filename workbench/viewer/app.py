@@ -45,6 +45,55 @@ class Session:
     serial: int
 
 
+class Newest:
+    """A thread that runs ``work`` on the newest item posted: an item still waiting when a newer
+    one comes is dropped (slider moves, Apply clicks), so requests never pile up."""
+
+    def __init__(self, work, name: str) -> None:
+        self._work, self._item, self._closing = work, None, False
+        self._lock, self._wake = threading.Lock(), threading.Event()
+        self.idle = threading.Event()  # set while nothing waits or runs
+        self.idle.set()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    @property
+    def waiting(self) -> bool:
+        return self._item is not None
+
+    def post(self, item) -> None:
+        with self._lock:
+            self._item = item
+            self.idle.clear()
+        self._wake.set()
+
+    def drop(self) -> None:
+        """Forget the item waiting (not the one running)."""
+        with self._lock:
+            self._item = None
+        self._wake.set()  # so that ``idle`` is set again if nothing runs
+
+    def _run(self) -> None:
+        while not self._closing:
+            self._wake.wait()
+            self._wake.clear()
+            with self._lock:
+                item, self._item = self._item, None
+            try:
+                if item is not None:
+                    self._work(item)
+            finally:
+                with self._lock:
+                    if self._item is None:
+                        self.idle.set()
+
+    def close(self) -> None:
+        self._closing = True
+        self._wake.set()
+        if self._thread is not threading.current_thread():
+            self._thread.join(timeout=30)
+
+
 def scenes_available() -> dict[str, Path]:
     """The scenes the page may open: name → scene file (the shipped datasets)."""
     return {p.parent.name: p for p in sorted(DATASETS.glob("*/scene.toml"))}
@@ -69,16 +118,9 @@ class Workbench:
         self.root = Path(root or Path.cwd()).resolve()
         self.out_dir = self.root / "workbench-out"
         self.lock = threading.RLock()
-        self._wake = threading.Event()
-        self._request: np.ndarray | None = None
-        self._closing = False
         self._stop_fit = threading.Event()
         self._ui_lock = threading.Lock()  # one rebuild of the page's widgets at a time
-        self._apply_request: tuple[str, threading.Event] | None = None
-        self._apply_cancel: threading.Event | None = None
-        self._apply_wake = threading.Event()
-        self.apply_idle = threading.Event()  # set while no Apply is waiting or running
-        self.apply_idle.set()
+        self._apply_cancel: threading.Event | None = None  # of the Apply running now
         self.fit_thread: threading.Thread | None = None
         self.last_fit: FitResult | None = None
         self.history: list[tuple[int, float]] = []
@@ -95,16 +137,15 @@ class Workbench:
         if self.scenes.get(name) != start:  # a scene from elsewhere, perhaps named like a shipped one
             name = name if name not in self.scenes else f"{name} ({start.parent})"
             self.scenes = {name: start, **self.scenes}
+        self._renderer = Newest(self._render_safely, "workbench-render")
+        self._applier = Newest(self._apply, "workbench-apply")
+        self.apply_idle = self._applier.idle  # set while no Apply is waiting or running
         self.state: Session | None = None
         try:
             self.open_scene(name)
         except BaseException:
-            self.server.stop()  # a scene that does not load must not leave the port held
+            self.close()  # a scene that does not load must not leave the port held
             raise
-        self._worker = threading.Thread(target=self._work, name="workbench-render", daemon=True)
-        self._worker.start()
-        self._applier = threading.Thread(target=self._apply_worker, name="workbench-apply", daemon=True)
-        self._applier.start()
 
     # -- the session ----------------------------------------------------------------------------
     @property
@@ -156,47 +197,33 @@ class Workbench:
         if not isinstance(text, str) or len(text.encode("utf-8", "replace")) > APPLY_MAX_BYTES:
             self.panels.apply_done(f"the grammar text must be at most {APPLY_MAX_BYTES >> 10} KiB", ok=False)
             return
-        with self.lock:
-            if self._apply_cancel is not None:
-                self._apply_cancel.set()
-            self._apply_request = (text, threading.Event())
-            self.apply_idle.clear()
+        self.cancel_apply()  # the one running now, if any; a waiting one is replaced by this
         self.panels.applying()
-        self._apply_wake.set()
+        self._applier.post(text)
 
     def cancel_apply(self) -> None:
+        self._applier.drop()
         with self.lock:
-            self._apply_request = None
             if self._apply_cancel is not None:
                 self._apply_cancel.set()
-            else:
-                self.apply_idle.set()
 
-    def _apply_worker(self) -> None:
-        while not self._closing:
-            self._apply_wake.wait()
-            self._apply_wake.clear()
+    def _apply(self, text: str) -> None:
+        cancel = threading.Event()
+        with self.lock:
+            self._apply_cancel, st = cancel, self.state
+        try:
+            self._apply_checked(text, st, cancel)
+        finally:
             with self.lock:
-                request, self._apply_request = self._apply_request, None
-                if request is None:
-                    continue
-                text, cancel = request
-                self._apply_cancel, st = cancel, self.state
-            try:
-                self._apply(text, st, cancel)
-            finally:
-                with self.lock:
-                    self._apply_cancel = None
-                    if self._apply_request is None:
-                        self.apply_idle.set()
+                self._apply_cancel = None
 
-    def _apply(self, text: str, st: Session, cancel: threading.Event) -> None:
+    def _apply_checked(self, text: str, st: Session, cancel: threading.Event) -> None:
         try:
             g = st.scene.grammar.with_source(text, limits=APPLY_LIMITS)
             g.check(cancel=cancel)
             st.scene.with_grammar(g)  # its labels must be the scene's
         except DerivationCancelled:
-            if self._apply_request is None:  # not superseded by a newer Apply, which reports itself
+            if not self._applier.waiting:  # not superseded by a newer Apply, which reports itself
                 self.panels.apply_done("cancelled; the last good model is kept", ok=False)
             return
         except PSMLError as e:
@@ -256,21 +283,13 @@ class Workbench:
         """Ask for a render of θ; only the latest request is ever rendered."""
         with self.lock:
             self.theta = np.array(theta, float)
-            self._request = self.theta.copy()
-        self._wake.set()
+            self._renderer.post(self.theta.copy())
 
-    def _work(self) -> None:
-        while not self._closing:
-            self._wake.wait()
-            self._wake.clear()
-            with self.lock:
-                theta, self._request = self._request, None
-            if theta is None:
-                continue
-            try:
-                self.refresh(theta)
-            except Exception as e:  # keep the worker alive; show what went wrong
-                self.panels.show_error(f"render failed: {e}")
+    def _render_safely(self, theta: np.ndarray) -> None:
+        try:
+            self.refresh(theta)
+        except Exception as e:  # keep the worker alive; show what went wrong
+            self.panels.show_error(f"render failed: {e}")
 
     def refresh(self, theta: np.ndarray) -> None:
         """Derive, render, score θ and publish it to every client."""
@@ -423,14 +442,12 @@ class Workbench:
 
     def close(self) -> None:
         """Stop the threads (nothing is drawn after this), then the server."""
-        self._closing = True
         self.stop()
         self.cancel_apply()
-        self._wake.set()
-        self._apply_wake.set()
-        for t in (self._worker, self.fit_thread, self._applier):
-            if t is not None and t is not threading.current_thread():
-                t.join(timeout=30)
+        self._renderer.close()
+        self._applier.close()
+        if self.fit_thread is not None and self.fit_thread is not threading.current_thread():
+            self.fit_thread.join(timeout=30)
         self.server.stop()
 
     @property
