@@ -66,6 +66,9 @@ def test_classifier_needs_two_labels(three_blocks):
         classify_scribbles(scene.image, scr[:-1], scene.labels)
     with pytest.raises(ValueError, match="unknown classifier"):
         make_classifier("svm", scene.labels)
+    many = ("background", *(f"part{k}" for k in range(11)))  # ten cycled colours, eleven labels
+    with pytest.raises(ValueError, match="more than the scribble colours can tell apart"):
+        scribble_targets(scr, many)
 
 
 def test_classify_cli_writes_a_scene_likelihood_folder(three_blocks, tmp_path, capsys):
