@@ -40,15 +40,15 @@ def test_pool_energies_equal_sequential_and_gd_is_unchanged():
         half.pool = pool
         np.testing.assert_allclose(half.energies(thetas), [obj.scaled(0.5).energy(t) for t in thetas], rtol=1e-12)
         half.pool = None
-    one = fit(scene, "gd", max_iter=3)
-    two = fit(scene, "gd", max_iter=3, workers=2)
+    one = fit(scene, "gd", max_iter=3, gradient="fd")  # the paper's stencil runs in the pool
+    two = fit(scene, "gd", max_iter=3, workers=2, gradient="fd")
     np.testing.assert_allclose(one.theta, two.theta, rtol=1e-12)
     assert two.evaluations == one.evaluations
 
 
 def test_bench_suite_cli_writes_the_documented_json(tmp_path, capsys):
     out = tmp_path / "suite.json"
-    rc = main(["bench", "suite", "silo", "--trials", "2", "--methods", "robust,gd", "--workers", "2",
+    rc = main(["bench", "suite", "silo", "--trials", "2", "--methods", "robust,gd,gd-fd", "--workers", "2",
                "--repeat", "2", "--json", str(out)])  # fmt: skip
     assert rc == 0
     doc = json.loads(out.read_text())
@@ -56,13 +56,17 @@ def test_bench_suite_cli_writes_the_documented_json(tmp_path, capsys):
     assert set(row) >= {"success_rate", "median_error_pct", "median_seconds", "median_renders"}
     assert row["success_rate"] == 1.0 and row["median_error_pct"] < 1.0  # the default searcher works
     assert "silo" in doc["baseline"]["gd"]
+    assert doc["baseline"]["gd-fd"]["silo"]["trials"] == 2  # gd on the paper's one-sided differences
     sp = doc["speed"]["silo"]
+    assert sp["gradient_speedup"] == pytest.approx(sp["ms_per_fd_gradient"] / sp["ms_per_gradient"])
     assert sp["terminals"] == len(load_scene(DATASETS / "silo").grammar.derive().visible)
     assert sp["evals_per_s"] == pytest.approx(1e3 / sp["ms_per_eval"])
     assert doc["machine"]["cores"] == os.cpu_count()
     capsys.readouterr()
     assert main(["bench", "suite", "nowhere"]) == 1
     assert "nowhere: no such scene" in capsys.readouterr().err
+    assert main(["bench", "suite", "silo", "--methods", "robust,gdx"]) == 1
+    assert "unknown method 'gdx'" in capsys.readouterr().err
 
 
 def test_scaling_grids_have_the_terminal_counts_worked_out_by_hand():

@@ -116,7 +116,7 @@ def three_blocks():
 
 def test_descent_lowers_energy(three_blocks):
     obj = objective_for(three_blocks)
-    res = fit(three_blocks, "gd", objective=obj, max_iter=5)
+    res = fit(three_blocks, "gd", objective=obj, max_iter=5, gradient="fd")
     es = [h.energy for h in res.history]
     assert es[-1] < es[0] * 0.9
     # the paper's cost: one evaluation at θ0, then per iteration one per free parameter and one step
@@ -124,6 +124,35 @@ def test_descent_lowers_energy(three_blocks):
     assert res.evaluations == 1 + iters * (free + 1)
     # an unchanged model is not rendered again; the report of θ0 at the end is one render more
     assert 0 < res.renders <= res.evaluations + 1
+
+
+def test_exact_descent_takes_one_render_a_step(three_blocks):
+    obj = objective_for(three_blocks)
+    res = fit(three_blocks, "gd", objective=obj, max_iter=5)
+    es = [h.energy for h in res.history]
+    assert es[-1] < es[0] * 0.9
+    # θ0 has a repeat-free grammar: no step needs the finite-difference fallback
+    assert res.evaluations == len(es) and res.renders <= len(es) + 1
+
+
+def test_lbfgs_recovers_three_blocks(three_blocks):
+    res = fit(three_blocks, "lbfgs")
+    got = three_blocks.parameters.as_dict(res.theta)
+    for k, v in three_blocks.truth_params.items():
+        assert got[k] == pytest.approx(v, rel=0.02), k
+    assert res.renders < 300
+
+
+def test_closing_lbfgs_stops_its_thread(three_blocks):
+    import threading
+
+    from workbench.optimize import make_optimizer
+
+    obj = objective_for(three_blocks)
+    steps = make_optimizer("lbfgs").iterate(obj, obj.params.values)
+    next(steps), next(steps)
+    steps.close()
+    assert not any(t.name == "lbfgs" for t in threading.enumerate())
 
 
 def test_fit_command_recovers_three_blocks(tmp_path):

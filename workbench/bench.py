@@ -93,6 +93,13 @@ def speed(scene_path, n: int = 30) -> dict:
     r.delete()
     out["paper_way_ms_per_eval"] = paper_ms
     out["speedup_vs_paper_way"] = paper_ms / out["ms_per_eval"]
+    # θ0 often sits on a repeat-count jump (17.5 / 3.5 floors) that a proportional jitter keeps:
+    # move each parameter its own way, so no gradient needs the finite-difference fallback
+    m, span = max(3, n // 3), obj.params.upper - obj.params.lower
+    off = lambda i: theta + 0.003 * span * np.sin(i + 1 + np.arange(len(theta)))  # noqa: E731
+    out["ms_per_gradient"] = _per_call(lambda i: obj.energy_and_gradient(off(i)), m)
+    out["ms_per_fd_gradient"] = _per_call(lambda i: obj.fd_gradient(off(i)), m)
+    out["gradient_speedup"] = out["ms_per_fd_gradient"] / out["ms_per_gradient"]
     return out
 
 
@@ -158,5 +165,6 @@ def scaling_tables(doc: dict) -> str:
 
 def table(doc: dict) -> str:
     cols = ["terminals", "ms_per_derive", "ms_per_triangles", "ms_per_render", "ms_per_energy", "ms_per_eval",
-            "evals_per_s", "paper_way_ms_per_eval", "speedup_vs_paper_way"]  # fmt: skip
+            "evals_per_s", "paper_way_ms_per_eval", "speedup_vs_paper_way", "ms_per_gradient",
+            "ms_per_fd_gradient", "gradient_speedup"]  # fmt: skip
     return _table(doc["speed"], cols, "scene")

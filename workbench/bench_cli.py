@@ -92,8 +92,9 @@ def register(sub) -> None:
     c.add_argument("scenes", nargs="*", help="scenes with truth (default: " + ", ".join(
         __import__("workbench.suite").suite.SUITE_SCENES) + ")")  # fmt: skip
     c.add_argument("--trials", type=POSITIVE_COUNT, default=20, help="starts per scene (default 20)")
-    c.add_argument("--methods", default="robust,gd", help="first is reported under 'scenes', the rest "
-                   "under 'baseline' (default robust,gd)")  # fmt: skip
+    c.add_argument("--methods", default="robust,gd,gd-fd", help="first is reported under 'scenes', the rest "
+                   "under 'baseline' (default robust,gd,gd-fd: gd on the exact gradient, gd-fd on the "
+                   "paper's one-sided differences; lbfgs and cmaes too)")  # fmt: skip
     c.add_argument("--seed", type=COUNT, default=0)
     c.add_argument("--workers", type=POSITIVE_COUNT, help="trials run side by side (default: cores, at most 4)")
     c.add_argument("--repeat", type=POSITIVE_COUNT, default=20, help="calls per speed measurement")

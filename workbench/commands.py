@@ -139,11 +139,12 @@ def cmd_fit(args) -> int:
         obj = objective_for(scene, fit_view=args.fit_view and args.fit_view.split(","))
     except ValueError as e:
         raise PSMLError(f"--fit-view: {e}", file="<command line>") from None
-    settings = {"seed": args.seed} if args.method != "gd" else {}
-    for key in ("gamma", "eps", "max_iter"):
+    settings = {"seed": args.seed} if args.method in ("robust", "cmaes") else {}
+    for key, methods in (("gamma", ("gd",)), ("eps", ("gd",)), ("gradient", ("gd",)),
+                         ("max_iter", ("gd", "lbfgs"))):  # fmt: skip
         if getattr(args, key) is not None:
-            if args.method != "gd":
-                raise PSMLError(f"--{key.replace('_', '-')} applies to --method gd only",
+            if args.method not in methods:
+                raise PSMLError(f"--{key.replace('_', '-')} applies to --method {' or '.join(methods)} only",
                                 file="<command line>")  # fmt: skip
             settings[key] = getattr(args, key)
     bar = None
@@ -208,6 +209,7 @@ def cmd_synth(args) -> int:
 def register(sub) -> None:
     """Add the pipeline's sub-commands to ``sub`` (an argparse sub-parser group)."""
     from .optimize import METHODS
+    from .optimize.gd import GRADIENTS
 
     c = sub.add_parser("check", help="parse and derive a grammar once; print diagnostics")
     c.add_argument("grammar")
@@ -235,13 +237,17 @@ def register(sub) -> None:
         default="robust",
         choices=METHODS,
         help="robust (default): coarse-to-fine CMA-ES with restarts and a local pattern "
-        "search; cmaes: the same without restarts; gd: the paper's gradient descent",
+        "search; cmaes: the same without restarts; gd: the paper's gradient descent (on the "
+        "exact gradient); lbfgs: L-BFGS-B on the exact gradient (local)",
     )
     c.add_argument("--set", action="append", metavar="K=V", help="override θ0")
     c.add_argument("--seed", type=COUNT, default=0)
     c.add_argument("--gamma", type=POSITIVE, help="gd step factor γ")
     c.add_argument("--eps", type=NONNEGATIVE, help="gd stop when |ΔE| per pixel < ε")
-    c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd iteration limit")
+    c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd / lbfgs iteration limit")
+    c.add_argument("--gradient", choices=GRADIENTS,
+                   help="gd's gradient: exact (default; the boundary integral, one render a step) or "
+                   "fd (the paper's one-sided differences, M + 1 renders a step)")  # fmt: skip
     c.add_argument("--workers", type=POSITIVE_COUNT, default=1,
                    help="processes evaluating gradient perturbations / CMA-ES generations side by side")
     c.add_argument("--fit-view", dest="fit_view", nargs="?", const="yaw,pitch", metavar="NAMES",

@@ -130,30 +130,44 @@ def model_triangles(model: Model, label_ids: dict[str, int] | None = None) -> tu
         ``label_ids[label]`` per triangle (default: index in ``model.labels`` plus one; 0 for a
         label missing from ``label_ids``).
     """
+    tris, ids, _ = indexed_triangles(model, label_ids)
+    return tris, ids
+
+
+def indexed_triangles(model: Model, label_ids: dict[str, int] | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """:func:`model_triangles` and, per triangle, the index of its terminal in
+    ``model.terminals`` (int32): what the exact gradient needs to know which terminal a pixel
+    shows."""
     if label_ids is None:
         label_ids = {lab: i + 1 for i, lab in enumerate(model.labels)}
-    vis = [t for t in model.terminals if not t.void]
+    index = [k for k, t in enumerate(model.terminals) if not t.void]
+    vis = [model.terminals[k] for k in index]
     if not vis:
-        return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32)
+        return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
     O, A, S = (np.stack([getattr(t, k) for t in vis]) for k in ("origin", "axes", "size"))
     lo = np.maximum(np.stack([t.prim_lo for t in vis]), np.stack([t.clip_lo for t in vis]))
     hi = np.minimum(np.stack([t.prim_hi for t in vis]), np.stack([t.clip_hi for t in vis]))
     keep = (hi - lo > 1e-12).all(1) & (S > 0).all(1)  # Terminal.is_empty, for all at once
     box = keep & np.array([t.is_box for t in vis])
     lab = np.array([label_ids.get(t.label, 0) for t in vis])
-    parts, ids = [], []
+    index = np.array(index)
+    parts, ids, terms = [], [], []
     if box.any():
         u = lo[box, None, None] + _BOX[None] * (hi - lo)[box, None, None]  # (b, 12, 3, 3)
         w = O[box, None, None] + np.einsum("btvk,bkj->btvj", u * S[box, None, None], A[box])
         parts.append(w.reshape(-1, 3, 3))
         ids.append(np.repeat(lab[box], 12))
+        terms.append(np.repeat(index[box], 12))
     for i in np.flatnonzero(keep & ~box):
         tri = terminal_triangles(vis[i])
         parts.append(tri)
         ids.append(np.full(len(tri), lab[i]))
+        terms.append(np.full(len(tri), index[i]))
     if not parts:
-        return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32)
-    return np.concatenate(parts).astype(np.float32), np.concatenate(ids).astype(np.int32)
+        return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
+    return (np.concatenate(parts).astype(np.float32), np.concatenate(ids).astype(np.int32),
+            np.concatenate(terms).astype(np.int32))  # fmt: skip
 
 
 def terminal_mesh(t: Terminal, color=None) -> trimesh.Trimesh:

@@ -9,6 +9,7 @@ import threading
 
 import numpy as np
 
+from . import gradient
 from .camera import Camera
 from .energy import EnergyFunction, EnergyReport
 from .likelihood import Likelihood
@@ -88,7 +89,7 @@ class Objective:
     def label_map(self, theta: np.ndarray, model: Model | None = None) -> np.ndarray:
         model = model or self.model(theta)
         camera = self.camera_at(theta)
-        key = model.fingerprint + camera.pose.tobytes() + np.float64(camera.fy).tobytes()
+        key = self._key(model, camera)
         with self._lock:
             if self._last is not None and self._last[0] == key:
                 return self._last[1]
@@ -97,10 +98,69 @@ class Objective:
             self._last = (key, lm)
         return lm
 
+    @staticmethod
+    def _key(model: Model, camera: Camera) -> bytes:
+        return model.fingerprint + camera.pose.tobytes() + np.float64(camera.fy).tobytes()
+
     def energy(self, theta: np.ndarray) -> float:
         """Mean −log p per pixel at θ."""
         self._counts.add(evaluations=1)
         return self.energy_fn.total(self.label_map(theta)) / self.npix
+
+    def energy_and_gradient(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        """E(θ) and dE/dθ (mean cost per pixel, per unit of each parameter) from one render.
+
+        The boundary integral of :mod:`workbench.gradient`: the render shows each boundary's
+        owner and depth, one derivation per parameter (no render) shows how each terminal moves.
+        A parameter whose step changes the derivation's terminals (a repeat count jumps within
+        the step) gets the one-sided finite difference of E instead, renders and all.
+        """
+        theta = np.asarray(theta, dtype=np.float64)
+        if not hasattr(self.renderer, "render_ids"):  # a renderer without terminal ids
+            return self.energy(theta), self.fd_gradient(theta)
+        model, camera = self.model(theta), self.camera_at(theta)
+        lm, terms, depth = self.renderer.render_ids(model, camera, self.label_ids)
+        self._counts.add(evaluations=1, renders=1)
+        with self._lock:  # label_map(θ) of the same θ need not render again
+            self._last = (self._key(model, camera), lm)
+        e = self.energy_fn.total(lm) / self.npix
+        bd = gradient.find_boundary(lm, terms, depth, self.likelihood.cost, camera)
+        inward = self._steps(theta)
+        steps = inward.copy()
+        grad = np.zeros(len(theta))
+        m = self.n_model
+        moved = [self.model(_moved(theta, j, steps[j])) for j in range(m)]
+        for j in range(m):  # on a jump (θ0 often is one: 17.5 / 3.5 floors), the other side
+            if not gradient.same_terminals(model, moved[j]):
+                steps[j] = -steps[j]
+                moved[j] = self.model(_moved(theta, j, steps[j]))
+        dO, dS, dA, ok = gradient.terminal_rates(model, moved, steps[:m])
+        if len(bd):
+            grad[:m] = gradient.boundary_sum(bd, gradient.boundary_velocity(camera, model, bd, dO, dS, dA))
+        for j in range(m, len(theta)):  # θv: the image of a fixed point moves
+            if len(bd):
+                a = self.camera_at(_moved(theta, j, steps[j])).project(bd.owner_point)[0]
+                b = self.camera_at(_moved(theta, j, -steps[j])).project(bd.owner_point)[0]
+                grad[j] = gradient.boundary_sum(bd, ((a - b) / (2 * steps[j]))[:, None])[0]
+        grad /= self.npix
+        for j in np.flatnonzero(~ok):  # the paper's one-sided difference, inwards at a bound
+            h = inward[j] * 1e3
+            grad[j] = (self.energy(_moved(theta, j, h)) - e) / h
+        return e, grad
+
+    def fd_gradient(self, theta: np.ndarray, h: float = 0.005) -> np.ndarray:
+        """The paper's gradient: one-sided differences of E, ``h`` of each range (M renders)."""
+        theta = np.asarray(theta, dtype=np.float64)
+        e = self.energy(theta)
+        span = self.params.upper - self.params.lower
+        return np.array([(self.energy(_moved(theta, j, h * span[j])) - e) / (h * span[j])
+                         for j in range(len(theta))])  # fmt: skip
+
+    def _steps(self, theta: np.ndarray) -> np.ndarray:
+        """Derivation steps for the gradient: a millionth of each range, inwards at a bound."""
+        lo, hi = self.params.lower, self.params.upper
+        h = 1e-6 * np.maximum(hi - lo, 1e-9)
+        return np.where(theta + h <= hi, h, -h)
 
     def energies(self, thetas: list[np.ndarray]) -> np.ndarray:
         """E at many θ: in the worker pool when there is one, else one after another."""
@@ -131,3 +191,9 @@ class Objective:
                         self._counts, view)  # fmt: skip
         out.factor, out.pool = self.factor * factor, self.pool
         return out
+
+
+def _moved(theta: np.ndarray, j: int, step: float) -> np.ndarray:
+    out = theta.copy()
+    out[j] += step
+    return out

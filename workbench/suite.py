@@ -45,6 +45,21 @@ def view_offsets(names: tuple[str, ...], trials: int, offset: float, seed: int) 
     return d * np.array([n[5:] in names for n in VIEW_NAMES])
 
 
+# a suite method is a searcher's name, or one of these: a searcher with settings
+VARIANTS = {"gd-fd": ("gd", {"gradient": "fd"})}  # the paper's descent, one-sided differences
+
+
+def method_spec(name: str) -> tuple[str, dict]:
+    """(searcher, settings) of a suite method name."""
+    from .optimize import METHODS
+
+    if name in VARIANTS:
+        return VARIANTS[name]
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}: choose from {', '.join([*METHODS, *VARIANTS])}")
+    return name, {}
+
+
 def _trial(job: tuple) -> dict:
     from dataclasses import replace
 
@@ -64,7 +79,8 @@ def _trial(job: tuple) -> dict:
         truth_cam, scene = scene.camera, replace(scene, camera=wrong)
         obj = objective_for(scene, obj.renderer, fit_view=view)
     t = time.perf_counter()
-    res = fit(scene, method, theta0=np.asarray(theta0), objective=obj)
+    searcher, settings = method_spec(method)
+    res = fit(scene, searcher, theta0=np.asarray(theta0), objective=obj, **settings)
     err = worst_error_pct(obj.model_params, res.theta[: obj.n_model], scene.truth_params)
     if view:
         out = {"view_" + k: v for k, v in view_error(obj.camera_at(res.theta), truth_cam).items()}
@@ -85,13 +101,15 @@ def summarize(trials: list[dict]) -> dict:
     }
 
 
-def run(scene_paths: dict[str, Path], *, trials: int = 20, methods=("robust", "gd"), seed: int = 0,
+def run(scene_paths: dict[str, Path], *, trials: int = 20, methods=("robust", "gd", "gd-fd"), seed: int = 0,
         workers: int | None = None, speed_repeat: int = 20, fit_view: tuple[str, ...] = (),
         view_offset: float = 3.0, log=print) -> dict:  # fmt: skip
     """The suite document: ``scenes`` (first method), ``baseline`` (the others), ``speed``, ``machine``."""
     from . import bench
     from .scene import load_scene
 
+    for m in methods:
+        method_spec(m)  # an unknown name fails here, not in a worker
     jobs, keys = [], []
     for name, path in scene_paths.items():
         scene = load_scene(path)

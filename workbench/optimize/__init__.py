@@ -9,12 +9,13 @@ from .base import Iteration, Optimizer
 
 def make_optimizer(method: str, **settings) -> Optimizer:
     """An optimizer by name: ``gd`` (the paper's gradient descent), ``cmaes`` (global CMA-ES,
-    coarse to fine, then a local pattern search) or ``robust`` (the default: ``cmaes`` with
-    restarts)."""
+    coarse to fine, then a local pattern search), ``robust`` (the default: ``cmaes`` with
+    restarts) or ``lbfgs`` (quasi-Newton on the exact gradient, local)."""
     from .cmaes import CoarseToFineCMA
     from .gd import GradientDescent
+    from .lbfgs import LBFGS
 
-    methods = {"gd": GradientDescent, "cmaes": CoarseToFineCMA,
+    methods = {"gd": GradientDescent, "cmaes": CoarseToFineCMA, "lbfgs": LBFGS,
                "robust": lambda **kw: CoarseToFineCMA(**{"restarts": 1, **kw})}  # fmt: skip
     if method not in methods:
         raise ValueError(f"unknown method {method!r}: choose from {', '.join(methods)}")
@@ -23,5 +24,5 @@ def make_optimizer(method: str, **settings) -> Optimizer:
     return opt
 
 
-METHODS = ("robust", "cmaes", "gd")
+METHODS = ("robust", "cmaes", "gd", "lbfgs")
 __all__ = ["METHODS", "Iteration", "Optimizer", "make_optimizer"]

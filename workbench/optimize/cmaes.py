@@ -40,6 +40,7 @@ class CoarseToFineCMA:
     fine_rounds: int = 2  # compass search, then a narrow full-resolution CMA-ES, while it helps
     fine_evals: int = 300
     fine_sigma: float = 0.01
+    polish: str = "pattern"  # or "lbfgs": L-BFGS-B on the exact gradient before each compass search
     max_iter: int = 10_000
     seed: int = 0
     name: str = "cmaes"
@@ -127,6 +128,14 @@ class CoarseToFineCMA:
             u_best, e_best = u_mid, e
         yield rec
         for polish in range(self.fine_rounds + 1):
+            if self.polish == "lbfgs":
+                from .lbfgs import LBFGS
+
+                for step in LBFGS(max_iter=100).iterate(objective, ps.from_unit(u_best)):
+                    if step.energy < e_best - 1e-12:
+                        u_best, e_best = ps.to_unit(step.theta), step.energy
+                        rec, _ = emit(u_best, e_best)
+                        yield rec
             for rec in self._pattern(objective, u_best, e_best, free, emit):
                 yield rec
             u_best, e_best = ps.to_unit(rec.theta), rec.energy

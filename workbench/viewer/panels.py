@@ -10,6 +10,7 @@ import numpy as np
 import viser.uplot as uplot
 
 from ..optimize import METHODS
+from ..optimize.gd import GRADIENTS
 from ..palette import label_colors
 from .inputs import InputError, choice, fenced, number, read_upload, shown, upload_image, vector
 
@@ -47,8 +48,9 @@ class Panels:
             self._method = gui.add_dropdown("method", METHODS, initial_value="gd")
             self._seed = gui.add_number("seed (robust, cmaes)", 0, min=0, max=2**31 - 1, step=1)
             self._gamma = gui.add_number("γ (gd)", 0.02, min=1e-5, max=10.0, step=1e-3)
-            self._eps = gui.add_number("ε (gd)", 1e-6, min=0.0, max=1.0, step=1e-7)
-            self._max_iter = gui.add_number("max iterations (gd)", 200, min=1, max=100000, step=1)
+            self._eps = gui.add_number("ε (gd)", 1e-7, min=0.0, max=1.0, step=1e-7)
+            self._gradient = gui.add_dropdown("gradient (gd)", GRADIENTS, initial_value="exact")
+            self._max_iter = gui.add_number("max iterations (gd)", 300, min=1, max=100000, step=1)
             b_step, b_run, b_stop, b_reset = (self._button(n) for n in ("Step", "Run", "Stop", "Reset"))
             self._progress = gui.add_progress_bar(0.0, animated=False)
             self._plot = gui.add_uplot(
@@ -126,12 +128,15 @@ class Panels:
     # -- typed, validated properties the app reads ---------------------------------------------
     def fit_settings(self) -> tuple[str, dict]:
         """The method and its settings as ``workbench fit`` takes them (seed for the CMA-ES
-        methods; γ, ε and the iteration limit for gd)."""
+        methods; γ, ε, the gradient and the iteration limit for gd; the limit for lbfgs)."""
         method = choice(self._method.value, METHODS, "method")
-        if method != "gd":
+        if method in ("robust", "cmaes"):
             return method, {"seed": int(number(self._seed.value, 0, 2**31 - 1, "seed"))}
+        if method == "lbfgs":
+            return method, {"max_iter": int(number(self._max_iter.value, 1, 100000, "max iterations"))}
         return method, {"gamma": number(self._gamma.value, 1e-5, 10.0, "γ"),
                         "eps": number(self._eps.value, 0.0, 1.0, "ε"),
+                        "gradient": choice(self._gradient.value, GRADIENTS, "gradient"),
                         "max_iter": int(number(self._max_iter.value, 1, 100000, "max iterations"))}  # fmt: skip
 
     @property
