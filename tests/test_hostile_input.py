@@ -67,9 +67,10 @@ except PSMLError as e:
     import subprocess
 
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
-    # at the rule being applied when memory ran out: the repeat (line 5) or the split (line 6)
+    # at the rule being applied when memory ran out: the repeat (line 5, indented by program())
+    # or the split (line 6, column 1)
     assert p.stdout.strip() in ("m.psml:5:13 derivation ran out of memory",
-                                "m.psml:6:13 derivation ran out of memory"), (p.stdout, p.stderr[-500:])
+                                "m.psml:6:1 derivation ran out of memory"), (p.stdout, p.stderr[-500:])
 
 
 def test_a_time_budget_and_a_cancel_flag_stop_a_derivation():

@@ -100,6 +100,22 @@ def speed(scene_path, n: int = 30) -> dict:
     out["ms_per_gradient"] = _per_call(lambda i: obj.energy_and_gradient(off(i)), m)
     out["ms_per_fd_gradient"] = _per_call(lambda i: obj.fd_gradient(off(i)), m)
     out["gradient_speedup"] = out["ms_per_fd_gradient"] / out["ms_per_gradient"]
+    out.update(_batched(obj, off, m))
+    out["speedup_vs_paper_way_k32"] = paper_ms * out["evals_per_s_k32"] / 1e3
+    quarter = obj.scaled(0.25)
+    out["quarter"] = {"ms_per_eval": _per_call(lambda i: quarter.energy(off(i)), n),
+                      **_batched(quarter, off, m)}  # fmt: skip
+    out["quarter"]["evals_per_s"] = 1e3 / out["quarter"]["ms_per_eval"]
+    return out
+
+
+def _batched(obj: Objective, off, n: int) -> dict:
+    """Energy evaluations per second when K θ come at once (a CMA-ES generation, a gradient's
+    stencil): one batched derivation (Grammar.derive_many), then a render and a gather each."""
+    out = {}
+    for k in (8, 32):
+        ms = _per_call(lambda i, k=k: obj.energies([off(k * i + j) for j in range(k)]), max(2, n // 2)) / k
+        out[f"evals_per_s_k{k}"] = 1e3 / ms
     return out
 
 
@@ -165,6 +181,6 @@ def scaling_tables(doc: dict) -> str:
 
 def table(doc: dict) -> str:
     cols = ["terminals", "ms_per_derive", "ms_per_triangles", "ms_per_render", "ms_per_energy", "ms_per_eval",
-            "evals_per_s", "paper_way_ms_per_eval", "speedup_vs_paper_way", "ms_per_gradient",
-            "ms_per_fd_gradient", "gradient_speedup"]  # fmt: skip
+            "evals_per_s", "evals_per_s_k8", "evals_per_s_k32", "paper_way_ms_per_eval", "speedup_vs_paper_way",
+            "speedup_vs_paper_way_k32", "ms_per_gradient", "ms_per_fd_gradient", "gradient_speedup"]  # fmt: skip
     return _table(doc["speed"], cols, "scene")

@@ -80,6 +80,10 @@ class Objective:
     def model(self, theta: np.ndarray) -> Model:
         return self.grammar.derive(self.model_params.as_dict(np.asarray(theta)[: self.n_model]))
 
+    def models(self, thetas) -> list[Model]:
+        """The models at many θ, derived as one batch (:meth:`Grammar.derive_many`)."""
+        return self.grammar.derive_many([self.model_params.as_dict(np.asarray(t)[: self.n_model]) for t in thetas])
+
     def camera_at(self, theta: np.ndarray) -> Camera:
         """The view at θ: the scene's own unless θv is being estimated."""
         if self.view is None:
@@ -104,8 +108,11 @@ class Objective:
 
     def energy(self, theta: np.ndarray) -> float:
         """Mean −log p per pixel at θ."""
+        return self._energy_of(theta, None)
+
+    def _energy_of(self, theta: np.ndarray, model: Model | None) -> float:
         self._counts.add(evaluations=1)
-        return self.energy_fn.total(self.label_map(theta)) / self.npix
+        return self.energy_fn.total(self.label_map(theta, model)) / self.npix
 
     def energy_and_gradient(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         """E(θ) and dE/dθ (mean cost per pixel, per unit of each parameter) from one render.
@@ -129,7 +136,7 @@ class Objective:
         steps = inward.copy()
         grad = np.zeros(len(theta))
         m = self.n_model
-        moved = [self.model(_moved(theta, j, steps[j])) for j in range(m)]
+        moved = self.models([_moved(theta, j, steps[j]) for j in range(m)])  # one batch, no render
         for j in range(m):  # on a jump (θ0 often is one: 17.5 / 3.5 floors), the other side
             if not gradient.same_terminals(model, moved[j]):
                 steps[j] = -steps[j]
@@ -165,7 +172,8 @@ class Objective:
     def energies(self, thetas: list[np.ndarray]) -> np.ndarray:
         """E at many θ: in the worker pool when there is one, else one after another."""
         if self.pool is None or len(thetas) < 2:
-            return np.array([self.energy(t) for t in thetas])
+            models = self.models(thetas) if len(thetas) > 1 else [None] * len(thetas)
+            return np.array([self._energy_of(t, m) for t, m in zip(thetas, models)])
         out = self.pool.energies(self.factor, thetas)
         self._counts.add(len(out), sum(r for _, r in out))
         return np.array([e for e, _ in out])

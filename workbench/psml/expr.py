@@ -129,9 +129,9 @@ class Expressions:
         if low.startswith("scope.") and shape is not None:
             attr = low[6:]
             if attr in ("sx", "sy", "sz"):
-                return float(shape.size["xyz".index(attr[1])])
+                return self._coord(shape.size, "xyz".index(attr[1]))
             if attr in ("tx", "ty", "tz"):
-                return float(shape.origin["xyz".index(attr[1])])
+                return self._coord(shape.origin, "xyz".index(attr[1]))
         if low in _CONSTANTS:
             return _CONSTANTS[low]
         known = [*(frame.vars if frame else ()), *self._globals,
@@ -165,11 +165,12 @@ class Expressions:
             use = ParamUse(src.number(full), layers, anchor)
             self._params[full] = use
         v = self._values.get(full)
-        return use.value if v is None else float(v)
+        return use.value if v is None else self._real(v)
 
     def _call(self, e: ast.Call, frame, shape):
-        low = e.name.lower()
-        args = [self._eval(a, frame, shape) for a in e.args]
+        return self._call_with(e, e.name.lower(), [self._eval(a, frame, shape) for a in e.args])
+
+    def _call_with(self, e: ast.Call, low: str, args: list):
         if low in ("rel", "flt"):
             if len(args) != 1:
                 self._raise(f"{e.name}() takes 1 argument, got {len(args)}", e.pos)

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import os
 import threading
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
+
+import numpy as np
 
 from ..io import MAX_TEXT_BYTES, read_bytes_limited
 from ..model import Model
@@ -77,6 +79,21 @@ class Grammar:
     def derive(self, values: Mapping[str, float] | None = None) -> Model:
         """θg (full name → value; missing names keep their properties value) → Model."""
         return self.derivation(values).model
+
+    def derive_many(self, values: np.ndarray | Sequence[Mapping[str, float]]) -> list[Model]:
+        """Many θg at once: a (K, M) array in :attr:`parameters` order, or K mappings → K models,
+        each bit-for-bit what :meth:`derive` gives. θ whose discrete choices (repeat counts,
+        conditions, vanishing pieces) agree share one walk of the grammar
+        (:mod:`workbench.psml.batch`), the rest are walked per group."""
+        from .batch import derive_many
+
+        if isinstance(values, np.ndarray) or (len(values) and not isinstance(values[0], Mapping)):
+            arr = np.atleast_2d(np.asarray(values, dtype=np.float64))
+            values = [self.parameters.as_dict(row) for row in arr]
+        try:
+            return [d.model for d in derive_many(self.interpreter, values, self.overlay)]
+        except RecursionError:
+            raise PSMLError("derivation nested too deeply", file=self.file) from None
 
     def check(self, *, cancel: threading.Event | None = None) -> Derivation:
         """Derive at the properties' values and read θg's bounds (any error surfaces here, at

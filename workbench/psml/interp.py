@@ -83,16 +83,46 @@ class _Shape:
         return s
 
 
-def _axis_rotation(axis: np.ndarray, deg: float) -> np.ndarray:
-    """Right-hand rotation matrix about unit ``axis`` (acts on column vectors)."""
-    a = math.radians(deg)
-    x, y, z = axis
-    c, s, C = math.cos(a), math.sin(a), 1 - math.cos(a)
-    return np.array([
+def _axis_rotation(axis: np.ndarray, deg) -> np.ndarray:
+    """Right-hand rotation matrix about unit ``axis`` (acts on column vectors); ``axis`` (..., 3)
+    and ``deg`` (...) batch, each lane computed as the scalar case is (``math`` per lane)."""
+    if np.ndim(deg) == 0 and axis.ndim == 1:  # one derivation: plain floats, no numpy calls
+        a = math.radians(deg)
+        x, y, z = axis
+        c, s, C = math.cos(a), math.sin(a), 1 - math.cos(a)
+        return np.array([
+            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
+            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
+            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
+        ])  # fmt: skip
+    a = np.asarray(deg, dtype=np.float64) * (math.pi / 180.0)  # math.radians, exactly
+    cos = np.vectorize(math.cos, otypes=[np.float64])(a)
+    sin = np.vectorize(math.sin, otypes=[np.float64])(a)
+    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
+    c, s, C = cos, sin, 1 - cos
+    rows = [
         [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
         [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
         [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
-    ])  # fmt: skip
+    ]  # fmt: skip
+    return np.stack([np.stack(np.broadcast_arrays(*r), axis=-1) for r in rows], axis=-2)
+
+
+def _max0(v):
+    """max(0.0, v), also for a batch's lanes (0.0 where v is ±0, as ``max`` gives)."""
+    return np.maximum(0.0, v) if isinstance(v, np.ndarray) else max(0.0, v)
+
+
+def _vecmat(v: np.ndarray, m: np.ndarray) -> np.ndarray:
+    """v @ m for (..., 3) by (..., 3, 3), summed in a fixed order: elementwise, so a batch of
+    derivations gives each lane exactly the bits its own derivation gives (BLAS might not)."""
+    return v[..., 0:1] * m[..., 0, :] + v[..., 1:2] * m[..., 1, :] + v[..., 2:3] * m[..., 2, :]
+
+
+def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for (..., 3, 3) matrices, in the fixed order of :func:`_vecmat`."""
+    return (a[..., :, 0:1] * b[..., 0:1, :] + a[..., :, 1:2] * b[..., 1:2, :]
+            + a[..., :, 2:3] * b[..., 2:3, :])  # fmt: skip
 
 
 def _error(program: ast.Program, msg: str, pos: ast.Pos, hint: str | None = None,
@@ -277,11 +307,39 @@ class _Run(Expressions):
             children = self._apply(rule, shape, frame, terminals)
             for child, child_frame in reversed(children):
                 stack.append((child, child_frame, depth + 1, node))
+        return self._finish(terminals, trace, applied)
+
+    def _finish(self, terminals: list[Terminal], trace: list, applied: dict) -> Derivation:
         model = Model(tuple(terminals), {k: v.value for k, v in self._params.items()})
         for k in model.parameters:
             if k in self._values:
                 model.parameters[k] = float(self._values[k])
         return Derivation(model, self._params, self._warn, trace, applied)
+
+    # -- decisions on numbers: one derivation takes them as they come; a batch (psml/batch.py)
+    # needs every lane to agree, and splits when they do not -----------------------------------
+    def _flag(self, cond) -> bool:
+        return bool(cond)
+
+    def _piece_end(self, start: float, size: float, L: float) -> tuple[float, bool]:
+        """Where a split piece ends, and whether it vanishes (no room, or no size)."""
+        end = min(start + size, L)
+        return end, size <= 0 or start >= L - 1e-12 or end - start <= 1e-12
+
+    def _count(self, x) -> int:
+        return int(math.floor(x))
+
+    def _coord(self, v: np.ndarray, i: int):
+        return float(v[i])
+
+    def _real(self, v):
+        return float(v)
+
+    def _one(self, v, pos: ast.Pos) -> float:
+        return v
+
+    def _vector(self, values: list) -> np.ndarray:
+        return np.array(values)
 
     # -- methods and rules ----------------------------------------------------------------------
     def _enter(self, method: ast.Method, args: tuple, shape: _Shape, pos: ast.Pos) -> _Frame:
@@ -428,7 +486,7 @@ class _Run(Expressions):
     def _coords(self, values, what: str, pos: ast.Pos) -> np.ndarray:
         """Sizes and offsets within ±MAX_COORD: positions, sums of a few of them, can then never
         overflow (split pieces only shrink a scope, rotations keep lengths)."""
-        out = np.array([self._num(x, what, pos) for x in values])
+        out = self._vector([self._num(x, what, pos) for x in values])
         if np.any(np.abs(out) > MAX_COORD):
             self._raise(f"{what} {out.tolist()} is beyond ±{MAX_COORD:.0e}", pos)
         return out
@@ -455,7 +513,7 @@ class _Run(Expressions):
 
     def _op_t(self, call, s, frame):
         d = self._coords(self._args(call, frame, s, 3, 3), "t() offset", call.pos)
-        s.origin = s.origin + d @ s.axes
+        s.origin = s.origin + _vecmat(d, s.axes)
 
     def _op_s(self, call, s, frame):
         size = self._coords(self._args(call, frame, s, 3, 3), "s() size", call.pos)
@@ -467,10 +525,10 @@ class _Run(Expressions):
         axis_name, deg = self._args(call, frame, s, 2, 2)
         k = self._axis(axis_name, call.args[0].pos)
         deg = self._num(deg, "r() angle", call.args[1].pos)
-        centre = s.origin + (s.size / 2) @ s.axes
-        rot = _axis_rotation(s.axes[k], deg)
-        s.axes = s.axes @ rot.T
-        s.origin = centre - (s.size / 2) @ s.axes
+        centre = s.origin + _vecmat(s.size / 2, s.axes)
+        rot = _axis_rotation(s.axes[..., k, :], deg)
+        s.axes = _matmul(s.axes, np.swapaxes(rot, -1, -2))
+        s.origin = centre - _vecmat(s.size / 2, s.axes)
 
     def _op_void(self, call, s, frame):
         self._args(call, frame, s, 0, 0)
@@ -495,7 +553,7 @@ class _Run(Expressions):
             if rgb is None:
                 self._raise(f'bad colour {args[0]!r}: use "#rrggbb" or color(r, g, b)', call.pos)
         elif len(args) == 3:
-            rgb = tuple(min(1.0, max(0.0, self._num(v, "color()", call.pos))) for v in args)
+            rgb = tuple(min(1.0, max(0.0, self._one(self._num(v, "color()", call.pos), call.pos))) for v in args)
         else:
             self._raise('color() takes (r, g, b) in 0..1 or a "#rrggbb" string', call.pos)
         s.color = rgb
@@ -514,21 +572,21 @@ class _Run(Expressions):
         fixed, weights = 0.0, 0.0
         for it in items:
             value = it.value if isinstance(it, Size) else self._num(it, "split size", pos)
-            if value < 0:
+            if self._flag(value < 0):
                 self._warn_once(("negative", pos), f"split size {_fmt(value)} is negative: its piece "
                                 "yields no shape", pos)  # fmt: skip
             if isinstance(it, Size) and it.kind == "flt":
-                weights += max(0.0, value)
+                weights += _max0(value)
             else:
-                fixed += max(0.0, value * L if isinstance(it, Size) else value)
-        rest = max(0.0, L - fixed)
+                fixed += _max0(value * L if isinstance(it, Size) else value)
+        rest = _max0(L - fixed)
         out = []
         for it in items:
             if isinstance(it, Size):
-                out.append(rest * max(0.0, it.value) / weights if it.kind == "flt" and weights > 0
+                out.append(rest * _max0(it.value) / weights if it.kind == "flt" and self._flag(weights > 0)
                            else 0.0 if it.kind == "flt" else it.value * L)  # fmt: skip
             else:
-                out.append(float(it))
+                out.append(self._real(it))
         return out
 
     def _pieces(self, s: _Shape, lo: np.ndarray, hi: np.ndarray) -> list[_Shape]:
@@ -541,7 +599,7 @@ class _Run(Expressions):
         safe = np.where(s.size > 0, s.size, 1.0)
         scale = np.where(length > 0, safe / np.where(length > 0, length, 1.0), 1.0)
         shift = lo / safe
-        origin = s.origin + lo @ s.axes
+        origin = s.origin + _vecmat(lo, s.axes)
         plo, phi = (s.plo - shift) * scale, (s.phi - shift) * scale
         clo, chi = np.maximum((s.clo - shift) * scale, 0.0), np.minimum((s.chi - shift) * scale, 1.0)
         out = []
@@ -563,15 +621,15 @@ class _Run(Expressions):
     def _op_split(self, call, s, frame):
         axis_v, sizes_v = self._args(call, frame, s, 2, 2)
         k = self._axis(axis_v, call.args[0].pos)
-        L = float(s.size[k])
+        L = self._coord(s.size, k)
         sizes = self._split_sizes(sizes_v, L, call.args[1].pos)
         keep: list[int] = []
         bounds: list[tuple[float, float]] = []
         start = 0.0
         for i, size in enumerate(sizes):
-            end = min(start + size, L)
-            if size <= 0 or start >= L - 1e-12 or end - start <= 1e-12:
-                start += max(size, 0.0)
+            end, gone = self._piece_end(start, size, L)
+            if gone:
+                start += _max0(size)
                 continue
             keep.append(i)
             bounds.append((start, end))
@@ -585,15 +643,15 @@ class _Run(Expressions):
         axis_v, size_v = self._args(call, frame, s, 2, 2)
         k = self._axis(axis_v, call.args[0].pos)
         size = self._num(size_v, "repeat size", call.args[1].pos)
-        if size <= 0:
+        if self._flag(size <= 0):
             self._raise(f"repeat size must be > 0, got {size}", call.args[1].pos)
-        L = float(s.size[k])
+        L = self._coord(s.size, k)
         n_f = L / size
-        if n_f > self.limits.max_shapes:
+        if self._flag(n_f > self.limits.max_shapes):
             self._raise(f"repeat would make {n_f:.0f} tiles (limit {self.limits.max_shapes})",
                         call.pos)  # fmt: skip
-        n = max(1, int(math.floor(n_f + 0.5)))
-        if L <= 0:
+        n = max(1, self._count(n_f + 0.5))
+        if self._flag(L <= 0):
             return []
         edges = np.linspace(0.0, L, n + 1)
         return self._slabs(s, k, list(itertools.pairwise(edges)))
@@ -603,18 +661,18 @@ class _Run(Expressions):
         if not isinstance(mode, str) or mode.lower() not in ("faces", "f"):
             self._raise(f'comp() supports "faces", got {mode!r}', call.pos)
         t = self._num(t, "comp thickness", call.args[1].pos)
-        if t <= 0:
+        if self._flag(t <= 0):
             self._raise(f"comp thickness must be > 0, got {t}", call.args[1].pos)
         S = s.size
         th = np.minimum(t, S)
         faces = []
         for axis, side in ((2, 1), (2, 0), (0, 0), (0, 1), (1, 1), (1, 0)):
-            lo, hi = np.zeros(3), S.copy()
+            lo, hi = np.zeros_like(th), np.array(np.broadcast_to(S, th.shape))
             if side:
-                lo[axis] = S[axis] - th[axis]
+                lo[..., axis] = S[..., axis] - th[..., axis]
             else:
-                hi[axis] = th[axis]
-            faces.append(self._pieces(s, lo[None], hi[None])[0] if th[axis] > 0 else None)
+                hi[..., axis] = th[..., axis]
+            faces.append(self._pieces(s, lo[None], hi[None])[0] if self._flag(th[..., axis] > 0) else None)
         return faces
 
     # -- expressions ----------------------------------------------------------------------------

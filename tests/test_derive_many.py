@@ -1,0 +1,71 @@
+"""Grammar.derive_many against Grammar.derive, bit for bit, on every grammar the project ships.
+
+θ are drawn both far apart (repeat counts and conditions differ: the batch splits into groups)
+and close together (one group): each lane's terminals must equal its own derivation's exactly.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import DATASETS, GRAMMARS
+
+from workbench import load_grammar
+from workbench.psml import PSMLError
+from workbench.scene import load_scene
+
+FIELDS = ("origin", "axes", "size", "prim_lo", "prim_hi", "clip_lo", "clip_hi")
+
+
+def _bits(model):
+    return [(t.label, t.symbol, t.primitive, t.void, t.color, *(getattr(t, f).tobytes() for f in FIELDS))
+            for t in model.terminals], model.parameters  # fmt: skip
+
+
+def _grammars():
+    out = [(n, load_scene(DATASETS / n).grammar) for n in ("three_blocks", "facade", "house", "mug", "silo")]
+    return out + [(n, load_grammar(GRAMMARS / f"{n}.psml")) for n in ("artdeco", "building_mass")]
+
+
+@pytest.mark.parametrize("name,grammar", _grammars(), ids=lambda x: x if isinstance(x, str) else "")
+def test_derive_many_is_derive_bit_for_bit(name, grammar):
+    ps = grammar.parameters
+    rng = np.random.default_rng(5)
+    far = [ps.from_unit(rng.uniform(0, 1, len(ps))) for _ in range(24)]
+    close = [ps.clip(ps.values + 2e-3 * (ps.upper - ps.lower) * rng.standard_normal(len(ps))) for _ in range(24)]
+    for thetas in (far, close):
+        many = grammar.derive_many(np.array(thetas))
+        assert len(many) == len(thetas)
+        for theta, m in zip(thetas, many):
+            assert _bits(m) == _bits(grammar.derive(ps.as_dict(theta)))
+
+
+def test_lanes_that_disagree_are_split():
+    """house's chimney appears only when the roof is tall enough: one batch, two structures."""
+    g = load_scene(DATASETS / "house").grammar
+    low = g.parameters.as_dict(g.parameters.values) | {"house.roofheight": 1.0}
+    high = low | {"house.roofheight": 3.0}
+    a, b, c = g.derive_many([low, high, low])
+    assert len(b.terminals) > len(a.terminals)  # the chimney's stack
+    assert _bits(a) == _bits(c) == _bits(g.derive(low)) and _bits(b) == _bits(g.derive(high))
+
+
+def test_a_failing_lane_raises_its_own_error(tmp_path):
+    from workbench.psml import Grammar
+
+    (tmp_path / "t.properties").write_text("t.w = 4\n")
+    text = """grammar T { method main() { rules {
+        Axiom::I("box", {1, 1, 1}){a};
+        a::useattributes("t.properties", "t") s(@w, 1, 1){b};
+        b::repeat("x", 1 / (@w - 2)){c};
+        c::{j3d.terminal};
+    } } }"""
+    grammar = Grammar(text, str(tmp_path / "t.psml"))
+    with pytest.raises(PSMLError) as one:
+        grammar.derive({"t.w": 2.0})
+    with pytest.raises(PSMLError) as many:
+        grammar.derive_many([{"t.w": 4.0}, {"t.w": 2.0}, {"t.w": 5.0}])
+    assert str(many.value) == str(one.value)
+    assert "division by zero" in str(one.value)
+    ok = grammar.derive_many([{"t.w": 4.0}, {"t.w": 5.0}])  # tiles of 1/2 over 4, of 1/3 over 5
+    assert [len(m.terminals) for m in ok] == [8, 15]

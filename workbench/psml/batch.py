@@ -1,0 +1,224 @@
+"""Many derivations in one pass: every number a vector of K lanes (one per θ).
+
+A :class:`_BatchRun` walks the grammar once for a group of θ whose discrete choices agree: every
+decision the interpreter takes on a number (a condition, a repeat count, a split piece that
+vanishes) goes through a hook that asks whether all lanes agree. When they do not, the run stops
+with :class:`_Split` naming the lanes that went one way, and :func:`derive_many` derives the two
+halves again, separately. A run that meets an error falls back to deriving each lane alone, so
+the error is the one that lane's own derivation raises.
+
+Lanes are bit-for-bit the derivations :meth:`Interpreter.derive` gives (tested on every grammar):
+the geometry is computed elementwise in the same order for one lane or many, and functions of
+``math`` are applied per lane, as the scalar run applies them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from ..model import Model, Terminal
+from . import ast
+from .errors import PSMLError
+from .expr import _MATH, Size, _kind
+from .interp import Derivation, Interpreter, _Run
+
+
+class _Split(Exception):
+    """The lanes disagree on a decision; ``mask`` marks the ones that went the first lane's way."""
+
+    def __init__(self, mask: np.ndarray) -> None:
+        self.mask = mask
+
+
+def _lanes(v) -> bool:
+    return isinstance(v, np.ndarray) and v.ndim >= 1
+
+
+class _BatchRun(_Run):
+    def __init__(self, interp: Interpreter, values: dict[str, np.ndarray], k: int, overlay) -> None:
+        super().__init__(interp, values, overlay, None)
+        self.k = k
+
+    # -- decisions all lanes must share -----------------------------------------------------------
+    def _flag(self, cond) -> bool:
+        if not _lanes(cond):
+            return bool(cond)
+        first = bool(cond.flat[0])
+        same = cond == first
+        if not same.all():
+            raise _Split(same)
+        return first
+
+    def _piece_end(self, start, size, L):
+        end = np.minimum(start + size, L)
+        return end, self._flag((size <= 0) | (start >= L - 1e-12) | (end - start <= 1e-12))
+
+    def _slabs(self, s, k: int, bounds: list) -> list:
+        if not bounds:
+            return []
+        ends = np.broadcast_arrays(*(np.asarray(b, dtype=np.float64) for pair in bounds for b in pair),
+                                   s.size[..., k])[:-1]  # fmt: skip
+        lane = ends[0].shape  # () while no lane differs, (K,) once one does
+        lo = np.zeros((len(bounds), *lane, 3))
+        hi = np.array(np.broadcast_to(s.size, (len(bounds), *lane, 3)))
+        lo[..., k], hi[..., k] = np.stack(ends[0::2]), np.stack(ends[1::2])
+        return self._pieces(s, lo, hi)
+
+    def _count(self, x) -> int:
+        n = np.floor(x)
+        if _lanes(n):
+            same = n == n.flat[0]
+            if not same.all():
+                raise _Split(same)
+            n = n.flat[0]
+        return int(n)
+
+    def _uniform(self, v):
+        """One value for all lanes (a colour, a number inside a string), or a split."""
+        if not _lanes(v):
+            return v
+        same = v == v.flat[0]
+        if not same.all():
+            raise _Split(same)
+        return float(v.flat[0])
+
+    def _one(self, v, pos: ast.Pos) -> float:
+        return self._uniform(v)
+
+    def _coord(self, v: np.ndarray, i: int):
+        x = v[..., i]
+        return float(x) if x.ndim == 0 else x
+
+    def _real(self, v):
+        return v if _lanes(v) else float(v)
+
+    def _vector(self, values: list) -> np.ndarray:
+        if not any(_lanes(v) for v in values):
+            return np.array(values)
+        return np.stack(np.broadcast_arrays(*(np.asarray(v, dtype=np.float64) for v in values)), axis=-1)
+
+    # -- numbers ----------------------------------------------------------------------------------
+    def _num(self, v, what: str, pos: ast.Pos):
+        if _lanes(v):
+            if v.dtype.kind != "f":
+                self._raise(f"{what} must be a number, got {_kind(bool(v.flat[0]))}", pos)
+            if not np.isfinite(v).all():
+                self._raise(f"{what} is not finite", pos)
+            return v
+        return super()._num(v, what, pos)
+
+    def _truth(self, expr: ast.Expr, frame, shape) -> bool:
+        v = self._eval(expr, frame, shape)
+        if _lanes(v) and v.dtype == bool:
+            return self._flag(v)
+        if isinstance(v, np.bool_):
+            return bool(v)
+        if not isinstance(v, bool):
+            self._raise(f"condition must be true or false, got {_kind(v)}", expr.pos)
+        return v
+
+    def _call_with(self, e: ast.Call, low: str, args: list):
+        if low not in _MATH or not any(_lanes(a) for a in args):
+            return super()._call_with(e, low, args)
+        nums = [self._num(a, f"{e.name}() argument", e.pos) for a in args]
+        cols = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in nums))
+        fn = _MATH[low]
+        try:  # per lane, with the very function one derivation uses
+            out = np.array([float(fn(*(float(c[i]) for c in cols))) for i in range(self.k)])
+        except (ValueError, OverflowError, ZeroDivisionError, TypeError) as err:
+            self._raise(f"{e.name}: {err}", e.pos)
+        if not np.isfinite(out).all():
+            self._raise(f"{e.name}() is not finite", e.pos)
+        return out
+
+    def _arith(self, op: str, a, b, pos: ast.Pos):
+        if not (_lanes(a) or _lanes(b)):
+            return super()._arith(op, a, b, pos)
+        if op == "+" and (isinstance(a, str) or isinstance(b, str)):
+            return super()._arith(op, self._uniform(a) if not isinstance(a, str) else a,
+                                  self._uniform(b) if not isinstance(b, str) else b, pos)  # fmt: skip
+        if op in ("==", "!="):
+            if isinstance(a, (str, list, Size)) or isinstance(b, (str, list, Size)):
+                self._raise(f"cannot compare {_kind(a)} with {_kind(b)}", pos)
+            return (a == b) if op == "==" else (a != b)
+        a = self._num(a, f"left operand of {op}", pos)
+        b = self._num(b, f"right operand of {op}", pos)
+        if op in ("/", "%") and np.any(np.asarray(b) == 0):
+            self._raise(f"division by zero in {op}", pos)
+        with np.errstate(all="ignore"):
+            r = np.fmod(a, b) if op == "%" else _OPS[op](a, b)
+        if r.dtype.kind == "f" and not np.isfinite(r).all():
+            self._raise(f"result of {op} is not finite", pos)
+        return r
+
+    # -- the K models -----------------------------------------------------------------------------
+    def _finish(self, terminals: list[Terminal], trace: list, applied: dict) -> list[Derivation]:
+        k = self.k
+        fields = ("origin", "axes", "size", "prim_lo", "prim_hi", "clip_lo", "clip_hi")
+        # a field no lane changes is shared by all lanes' terminals (arrays are never written into)
+        per = [[(f, getattr(t, f), getattr(t, f).ndim > (2 if f == "axes" else 1)) for f in fields]
+               for t in terminals]  # fmt: skip
+        base = {n: u.value for n, u in self._params.items()}
+        out = []
+        for i in range(k):
+            ts = tuple(Terminal(label=t.label, symbol=t.symbol, primitive=t.primitive, color=t.color, void=t.void,
+                                pos=t.pos, **{f: a[i] if lane else a for f, a, lane in p})
+                       for t, p in zip(terminals, per))  # fmt: skip
+            params = dict(base)
+            for name in params:
+                if name in self._values:
+                    params[name] = float(np.broadcast_to(self._values[name], (k,))[i])
+            out.append(Derivation(Model(ts, params), self._params, list(self._warn), trace, applied))
+        return out
+
+
+_OPS = {
+    "+": np.add, "-": np.subtract, "*": np.multiply, "/": np.divide,
+    "<": np.less, "<=": np.less_equal, ">": np.greater, ">=": np.greater_equal,
+}  # fmt: skip
+
+
+def derive_many(interp: Interpreter, values: Sequence[Mapping[str, float]], overlay=None) -> list[Derivation]:
+    """One :class:`Derivation` per mapping in ``values``, each identical to ``interp.derive``'s.
+
+    Lanes that agree on every discrete choice share one walk of the grammar; the others are
+    split off and walked again (a group of one is an ordinary derivation).
+    """
+    values = [dict(v) for v in values]
+    names = sorted(set().union(*values)) if values else []
+    out: list[Derivation | None] = [None] * len(values)
+    groups = [np.arange(len(values))]
+    while groups:
+        idx = groups.pop()
+        if len(idx) == 0:
+            continue
+        if len(idx) == 1:
+            out[idx[0]] = interp.derive(values[idx[0]], overlay)
+            continue
+        lanes = {}
+        for n in names:
+            col = np.array([values[i].get(n, math.nan) for i in idx], dtype=np.float64)
+            if np.isnan(col).any():  # a name only some θ set: derive those alone
+                lanes = None
+                break
+            lanes[n] = col[0] if (col == col[0]).all() else col
+        try:
+            if lanes is None:
+                raise PSMLError("mixed names")
+            ders = _BatchRun(interp, lanes, len(idx), overlay).derive()
+        except _Split as split:
+            groups += [idx[~split.mask], idx[split.mask]]
+            continue
+        except PSMLError:
+            for i in idx:  # raises the error the first failing lane's own derivation raises
+                out[i] = interp.derive(values[i], overlay)
+            continue
+        for i, d in zip(idx, ders):
+            out[i] = d
+    return out  # type: ignore[return-value]
+
+
+__all__ = ["derive_many"]
