@@ -69,3 +69,38 @@ def test_a_failing_lane_raises_its_own_error(tmp_path):
     assert "division by zero" in str(one.value)
     ok = grammar.derive_many([{"t.w": 4.0}, {"t.w": 5.0}])  # tiles of 1/2 over 4, of 1/3 over 5
     assert [len(m.terminals) for m in ok] == [8, 15]
+
+
+@pytest.mark.parametrize("rules,values", [
+    # a comp() thickness that differs per lane (the lane axis must not meet x, y, z)
+    ('a::comp("faces", @th){f1, f2, f3, f4, f5, f6};', [{"t.th": 0.1}, {"t.th": 0.2}]),
+    ('a::comp("faces", @th){f1, f2, f3, f4, f5, f6};', [{"t.th": 0.1}, {"t.th": 0.2}, {"t.th": 0.3}]),
+    # what one derivation refuses, a batch refuses with the same words
+    ('a : (@w > 100) == 0 : {b}; a::{c};', [{"t.w": 4.0}, {"t.w": 5.0}]),
+    ('a::repeat("x", 1e-5){c};', [{"t.w": 4.0}, {"t.w": 5.0}]),
+    # numbers, booleans and lists printed into labels read as one derivation prints them
+    ('a::label("w" + (@w > 1)){j3d.terminal};', [{"t.w": 4.0}, {"t.w": 5.0}]),
+    ('a::label("w" + {@w, 1}){j3d.terminal};', [{"t.w": 4.0}, {"t.w": 5.0}]),
+    # lanes 1 and 2 fail on different lines: the error is lane 1's, as deriving in order gives
+    ('a : @w > 10 : split("x", {1 / (@w - 20), flt(1)}){b, c}; a::split("x", {1 / (@w - 5), flt(1)}){b, c};',
+     [{"t.w": 5.0}, {"t.w": 20.0}, {"t.w": 2.0}, {"t.w": 30.0}]),
+])  # fmt: skip
+def test_a_batch_does_what_each_derivation_does(tmp_path, rules, values):
+    from workbench.psml import Grammar
+
+    (tmp_path / "t.properties").write_text("t.w = 4\nt.th = 0.1\n")
+    g = Grammar('grammar T { method main() { rules {\n Axiom::useattributes("t.properties", "t") s(@w, 1, 1){a};\n'
+                + rules + "\n} } }", str(tmp_path / "t.psml"))  # fmt: skip
+    alone = []
+    for v in values:
+        try:
+            alone.append(_bits(g.derive(v)))
+        except PSMLError as err:
+            alone.append(str(err))
+    first_error = next((a for a in alone if isinstance(a, str)), None)
+    if first_error is None:
+        assert [_bits(m) for m in g.derive_many(values)] == alone
+    else:
+        with pytest.raises(PSMLError) as err:
+            g.derive_many(values)
+        assert str(err.value) == first_error

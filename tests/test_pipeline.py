@@ -144,15 +144,25 @@ def test_lbfgs_recovers_three_blocks(three_blocks):
 
 
 def test_closing_lbfgs_stops_its_thread(three_blocks):
+    """Closed after the first step, or one or two steps before SciPy ends (when the worker is
+    handing over its last iterate or its end), the searcher returns and leaves no thread."""
     import threading
+    import time
 
     from workbench.optimize import make_optimizer
 
-    obj = objective_for(three_blocks)
-    steps = make_optimizer("lbfgs").iterate(obj, obj.params.values)
-    next(steps), next(steps)
-    steps.close()
-    assert not any(t.name == "lbfgs" for t in threading.enumerate())
+    obj = objective_for(three_blocks).scaled(0.25)  # a quick problem; the thread logic is the same
+    n = len(list(make_optimizer("lbfgs").iterate(obj, obj.params.values)))
+    for keep in sorted({2, n - 2, n - 1}):
+        steps = make_optimizer("lbfgs").iterate(obj, obj.params.values)
+        for _ in range(keep):
+            next(steps)
+        time.sleep(0.5)  # the worker runs ahead and waits to hand over the next iterate
+        closer = threading.Thread(target=steps.close)
+        closer.start()
+        closer.join(timeout=20)
+        assert not closer.is_alive(), f"close after {keep} of {n} iterations hangs"
+        assert not any(t.name == "lbfgs" for t in threading.enumerate())
 
 
 def test_fit_command_recovers_three_blocks(tmp_path):

@@ -14,7 +14,7 @@ from .camera import Camera
 from .energy import EnergyFunction, EnergyReport
 from .likelihood import Likelihood
 from .model import Model
-from .psml import Grammar, ParameterSet
+from .psml import Grammar, ParameterSet, PSMLError
 from .render import LabelRenderer, default_renderer
 from .view import OrbitView
 
@@ -136,11 +136,14 @@ class Objective:
         steps = inward.copy()
         grad = np.zeros(len(theta))
         m = self.n_model
-        moved = self.models([_moved(theta, j, steps[j]) for j in range(m)])  # one batch, no render
+        try:
+            moved = self.models([_moved(theta, j, steps[j]) for j in range(m)])  # one batch, no render
+        except PSMLError:  # a step the grammar refuses: find which, one by one
+            moved = [self._model_or_none(_moved(theta, j, steps[j])) for j in range(m)]
         for j in range(m):  # on a jump (θ0 often is one: 17.5 / 3.5 floors), the other side
-            if not gradient.same_terminals(model, moved[j]):
+            if moved[j] is None or not gradient.same_terminals(model, moved[j]):
                 steps[j] = -steps[j]
-                moved[j] = self.model(_moved(theta, j, steps[j]))
+                moved[j] = self._model_or_none(_moved(theta, j, steps[j]))
         dO, dS, dA, ok = gradient.terminal_rates(model, moved, steps[:m])
         if len(bd):
             grad[:m] = gradient.boundary_sum(bd, gradient.boundary_velocity(camera, model, bd, dO, dS, dA))
@@ -156,12 +159,23 @@ class Objective:
         return e, grad
 
     def fd_gradient(self, theta: np.ndarray, h: float = 0.005) -> np.ndarray:
-        """The paper's gradient: one-sided differences of E, ``h`` of each range (M renders)."""
+        """The paper's gradient: one-sided differences of E, ``h`` of each range, inwards at the
+        upper bound (one render per free parameter; fixed ones and empty ranges get 0)."""
         theta = np.asarray(theta, dtype=np.float64)
-        e = self.energy(theta)
-        span = self.params.upper - self.params.lower
-        return np.array([(self.energy(_moved(theta, j, h * span[j])) - e) / (h * span[j])
-                         for j in range(len(theta))])  # fmt: skip
+        ps = self.params
+        span = ps.upper - ps.lower
+        step = np.where(theta + h * span <= ps.upper, h * span, -h * span)
+        free = np.flatnonzero(ps.free & (span > 0))
+        es = self.energies([theta, *(_moved(theta, j, step[j]) for j in free)])
+        out = np.zeros(len(theta))
+        out[free] = (es[1:] - es[0]) / step[free]
+        return out
+
+    def _model_or_none(self, theta: np.ndarray) -> Model | None:
+        try:
+            return self.model(theta)
+        except PSMLError:
+            return None
 
     def _steps(self, theta: np.ndarray) -> np.ndarray:
         """Derivation steps for the gradient: a millionth of each range, inwards at a bound."""

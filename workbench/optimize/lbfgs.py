@@ -54,21 +54,35 @@ class LBFGS:
             cache[x.tobytes()] = (e, g)
             return e, g[free] * span
 
+        def hand_over(item):  # blocks until taken, unless the generator was closed meanwhile
+            while not stop.is_set():
+                try:
+                    out.put(item, timeout=0.05)
+                    return
+                except queue.Full:
+                    pass
+            raise _Stopped
+
         def callback(intermediate_result):
+            if stop.is_set():
+                raise _Stopped
             x = intermediate_result.x
             e = cache[x.tobytes()][0] if x.tobytes() in cache else objective.energy(theta(x))
-            out.put(("it", theta(x), e))
+            hand_over(("it", theta(x), e))
 
         def run():
             try:
                 minimize(fun, u0[free], jac=True, method="L-BFGS-B", bounds=[(0.0, 1.0)] * len(free),
                          callback=callback, options={"maxiter": self.max_iter, "ftol": self.ftol,
                                                      "gtol": self.gtol})  # fmt: skip
-                out.put(("done", None, None))
+                hand_over(("done", None, None))
             except _Stopped:
                 pass
             except BaseException as err:  # re-raised in the caller's thread
-                out.put(("error", err, None))
+                try:
+                    hand_over(("error", err, None))
+                except _Stopped:
+                    pass
 
         e0 = objective.energy(theta(u0[free]))
         yield Iteration(0, theta(u0[free]), e0, objective.evaluations, objective.renders)
@@ -85,9 +99,5 @@ class LBFGS:
                 index += 1
                 yield Iteration(index, a, b, objective.evaluations, objective.renders)
         finally:
-            stop.set()
-            try:  # let a blocked callback finish so the thread sees the flag
-                out.get_nowait()
-            except queue.Empty:
-                pass
-            worker.join(timeout=10)
+            stop.set()  # the worker stops at its next evaluation, callback or hand-over
+            worker.join()

@@ -22,8 +22,13 @@ import numpy as np
 from ..model import Model, Terminal
 from . import ast
 from .errors import PSMLError
-from .expr import _MATH, Size, _kind
+from .expr import _MATH, _MATH_ARITY, Size, _kind
 from .interp import Derivation, Interpreter, _Run
+
+
+class _Alone(Exception):
+    """Something the batch does not do lane by lane (a lane inside a list printed into a string):
+    derive these lanes one by one."""
 
 
 class _Split(Exception):
@@ -35,6 +40,20 @@ class _Split(Exception):
 
 def _lanes(v) -> bool:
     return isinstance(v, np.ndarray) and v.ndim >= 1
+
+
+def _has_lanes(v) -> bool:
+    if isinstance(v, list):
+        return any(_has_lanes(x) for x in v)
+    return _lanes(v.value if isinstance(v, Size) else v)
+
+
+def _lane_kind(v) -> str:
+    if isinstance(v, (bool, np.bool_)) or (_lanes(v) and v.dtype == bool):
+        return "bool"
+    if _lanes(v) or (isinstance(v, (int, float)) and not isinstance(v, bool)):
+        return "number"
+    return "other"
 
 
 class _BatchRun(_Run):
@@ -78,12 +97,14 @@ class _BatchRun(_Run):
 
     def _uniform(self, v):
         """One value for all lanes (a colour, a number inside a string), or a split."""
+        if isinstance(v, (list, Size)) and _has_lanes(v):
+            raise _Alone
         if not _lanes(v):
             return v
         same = v == v.flat[0]
         if not same.all():
             raise _Split(same)
-        return float(v.flat[0])
+        return bool(v.flat[0]) if v.dtype == bool else float(v.flat[0])
 
     def _one(self, v, pos: ast.Pos) -> float:
         return self._uniform(v)
@@ -121,8 +142,9 @@ class _BatchRun(_Run):
         return v
 
     def _call_with(self, e: ast.Call, low: str, args: list):
-        if low not in _MATH or not any(_lanes(a) for a in args):
-            return super()._call_with(e, low, args)
+        lo, hi = _MATH_ARITY.get(low, (1, 1))
+        if low not in _MATH or not any(_lanes(a) for a in args) or not lo <= len(args) <= hi:
+            return super()._call_with(e, low, args)  # its own checks and messages
         nums = [self._num(a, f"{e.name}() argument", e.pos) for a in args]
         cols = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in nums))
         fn = _MATH[low]
@@ -135,14 +157,15 @@ class _BatchRun(_Run):
         return out
 
     def _arith(self, op: str, a, b, pos: ast.Pos):
-        if not (_lanes(a) or _lanes(b)):
+        if not (_has_lanes(a) or _has_lanes(b)):
             return super()._arith(op, a, b, pos)
         if op == "+" and (isinstance(a, str) or isinstance(b, str)):
             return super()._arith(op, self._uniform(a) if not isinstance(a, str) else a,
                                   self._uniform(b) if not isinstance(b, str) else b, pos)  # fmt: skip
         if op in ("==", "!="):
-            if isinstance(a, (str, list, Size)) or isinstance(b, (str, list, Size)):
-                self._raise(f"cannot compare {_kind(a)} with {_kind(b)}", pos)
+            kinds = {_lane_kind(a), _lane_kind(b)}
+            if len(kinds) > 1 or kinds & {"other"}:  # the scalar rule: like with like, numbers or booleans
+                self._raise(f"cannot compare {_kind(self._uniform(a))} with {_kind(self._uniform(b))}", pos)
             return (a == b) if op == "==" else (a != b)
         a = self._num(a, f"left operand of {op}", pos)
         b = self._num(b, f"right operand of {op}", pos)
@@ -171,7 +194,8 @@ class _BatchRun(_Run):
             for name in params:
                 if name in self._values:
                     params[name] = float(np.broadcast_to(self._values[name], (k,))[i])
-            out.append(Derivation(Model(ts, params), self._params, list(self._warn), trace, applied))
+            out.append(Derivation(Model(ts, params), dict(self._params), list(self._warn), list(trace),
+                                  dict(applied)))  # fmt: skip
         return out
 
 
@@ -190,34 +214,45 @@ def derive_many(interp: Interpreter, values: Sequence[Mapping[str, float]], over
     values = [dict(v) for v in values]
     names = sorted(set().union(*values)) if values else []
     out: list[Derivation | None] = [None] * len(values)
+    errors: dict[int, PSMLError] = {}
+
+    def alone(i):
+        try:
+            out[i] = interp.derive(values[i], overlay)
+        except PSMLError as err:
+            errors[i] = err
+
     groups = [np.arange(len(values))]
     while groups:
         idx = groups.pop()
-        if len(idx) == 0:
+        if len(idx) <= 1:
+            for i in idx:
+                alone(i)
             continue
-        if len(idx) == 1:
-            out[idx[0]] = interp.derive(values[idx[0]], overlay)
-            continue
-        lanes = {}
+        lanes: dict | None = {}
         for n in names:
             col = np.array([values[i].get(n, math.nan) for i in idx], dtype=np.float64)
             if np.isnan(col).any():  # a name only some θ set: derive those alone
                 lanes = None
                 break
             lanes[n] = col[0] if (col == col[0]).all() else col
+        if lanes is None:
+            for i in idx:
+                alone(i)
+            continue
         try:
-            if lanes is None:
-                raise PSMLError("mixed names")
             ders = _BatchRun(interp, lanes, len(idx), overlay).derive()
         except _Split as split:
             groups += [idx[~split.mask], idx[split.mask]]
             continue
-        except PSMLError:
-            for i in idx:  # raises the error the first failing lane's own derivation raises
-                out[i] = interp.derive(values[i], overlay)
+        except Exception:  # an error, or what the batch does not do: each lane's own derivation
+            for i in idx:
+                alone(i)
             continue
         for i, d in zip(idx, ders):
             out[i] = d
+    if errors:  # the error deriving them in order would have raised first
+        raise errors[min(errors)]
     return out  # type: ignore[return-value]
 
 

@@ -28,6 +28,7 @@ from . import ast
 from .errors import PSMLError, PSMLWarning
 from .expr import Expressions, ParamUse, Size, _fmt, _Frame
 from .properties import Properties, read_properties
+from .vec import _axis_rotation, _matmul, _max0, _vecmat
 
 BIG = 1e9  # "unclipped" in normalised scope coordinates
 MAX_COORD = 1e12  # the largest size or offset a grammar may give (in its own units)
@@ -81,48 +82,6 @@ class _Shape:
          s.void) = (self.attrs, self.axes, self.chi, self.clo, self.color, self.kind, self.label, self.origin,
                     self.phi, self.plo, self.size, self.symbol, self.void)  # fmt: skip
         return s
-
-
-def _axis_rotation(axis: np.ndarray, deg) -> np.ndarray:
-    """Right-hand rotation matrix about unit ``axis`` (acts on column vectors); ``axis`` (..., 3)
-    and ``deg`` (...) batch, each lane computed as the scalar case is (``math`` per lane)."""
-    if np.ndim(deg) == 0 and axis.ndim == 1:  # one derivation: plain floats, no numpy calls
-        a = math.radians(deg)
-        x, y, z = axis
-        c, s, C = math.cos(a), math.sin(a), 1 - math.cos(a)
-        return np.array([
-            [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
-            [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
-            [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
-        ])  # fmt: skip
-    a = np.asarray(deg, dtype=np.float64) * (math.pi / 180.0)  # math.radians, exactly
-    cos = np.vectorize(math.cos, otypes=[np.float64])(a)
-    sin = np.vectorize(math.sin, otypes=[np.float64])(a)
-    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
-    c, s, C = cos, sin, 1 - cos
-    rows = [
-        [c + x * x * C, x * y * C - z * s, x * z * C + y * s],
-        [y * x * C + z * s, c + y * y * C, y * z * C - x * s],
-        [z * x * C - y * s, z * y * C + x * s, c + z * z * C],
-    ]  # fmt: skip
-    return np.stack([np.stack(np.broadcast_arrays(*r), axis=-1) for r in rows], axis=-2)
-
-
-def _max0(v):
-    """max(0.0, v), also for a batch's lanes (0.0 where v is ±0, as ``max`` gives)."""
-    return np.maximum(0.0, v) if isinstance(v, np.ndarray) else max(0.0, v)
-
-
-def _vecmat(v: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """v @ m for (..., 3) by (..., 3, 3), summed in a fixed order: elementwise, so a batch of
-    derivations gives each lane exactly the bits its own derivation gives (BLAS might not)."""
-    return v[..., 0:1] * m[..., 0, :] + v[..., 1:2] * m[..., 1, :] + v[..., 2:3] * m[..., 2, :]
-
-
-def _matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a @ b for (..., 3, 3) matrices, in the fixed order of :func:`_vecmat`."""
-    return (a[..., :, 0:1] * b[..., 0:1, :] + a[..., :, 1:2] * b[..., 1:2, :]
-            + a[..., :, 2:3] * b[..., 2:3, :])  # fmt: skip
 
 
 def _error(program: ast.Program, msg: str, pos: ast.Pos, hint: str | None = None,
@@ -573,8 +532,8 @@ class _Run(Expressions):
         for it in items:
             value = it.value if isinstance(it, Size) else self._num(it, "split size", pos)
             if self._flag(value < 0):
-                self._warn_once(("negative", pos), f"split size {_fmt(value)} is negative: its piece "
-                                "yields no shape", pos)  # fmt: skip
+                self._warn_once(("negative", pos), f"split size {_fmt(self._one(value, pos))} is negative: "
+                                "its piece yields no shape", pos)  # fmt: skip
             if isinstance(it, Size) and it.kind == "flt":
                 weights += _max0(value)
             else:
@@ -664,7 +623,7 @@ class _Run(Expressions):
         if self._flag(t <= 0):
             self._raise(f"comp thickness must be > 0, got {t}", call.args[1].pos)
         S = s.size
-        th = np.minimum(t, S)
+        th = np.minimum(np.asarray(t)[..., None], S)  # a batch's lanes run down the first axis
         faces = []
         for axis, side in ((2, 1), (2, 0), (0, 0), (0, 1), (1, 1), (1, 0)):
             lo, hi = np.zeros_like(th), np.array(np.broadcast_to(S, th.shape))

@@ -168,7 +168,7 @@ class GLLabelRenderer:
             z = np.frombuffer(z, np.float32) if isinstance(z, bytes) else np.asarray(z, np.float32)
             z = z.reshape(h, w)
             rgba = np.array(self._buffer)
-            return rgba[..., 0], rgba, z.copy()
+            return np.ascontiguousarray(rgba[..., 0]), rgba, z.copy()
 
     def close(self) -> None:
         """Free the GL context (also on garbage collection, from whichever thread runs it)."""
