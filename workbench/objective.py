@@ -125,21 +125,22 @@ class Objective:
         theta = np.asarray(theta, dtype=np.float64)
         if not hasattr(self.renderer, "render_ids"):  # a renderer without terminal ids
             return self.energy(theta), self.fd_gradient(theta)
-        model, camera = self.model(theta), self.camera_at(theta)
+        inward = self._steps(theta)
+        steps = inward.copy()
+        m = self.n_model
+        try:  # θ and its M steps as one batch; the steps need no render
+            model, *moved = self.models([theta, *(_moved(theta, j, steps[j]) for j in range(m))])
+        except PSMLError:  # θ itself is refused (raise), or a step is: find which, one by one
+            model = self.model(theta)
+            moved = [self._model_or_none(_moved(theta, j, steps[j])) for j in range(m)]
+        camera = self.camera_at(theta)
         lm, terms, depth = self.renderer.render_ids(model, camera, self.label_ids)
         self._counts.add(evaluations=1, renders=1)
         with self._lock:  # label_map(θ) of the same θ need not render again
             self._last = (self._key(model, camera), lm)
         e = self.energy_fn.total(lm) / self.npix
         bd = gradient.find_boundary(lm, terms, depth, self.likelihood.cost, camera)
-        inward = self._steps(theta)
-        steps = inward.copy()
         grad = np.zeros(len(theta))
-        m = self.n_model
-        try:
-            moved = self.models([_moved(theta, j, steps[j]) for j in range(m)])  # one batch, no render
-        except PSMLError:  # a step the grammar refuses: find which, one by one
-            moved = [self._model_or_none(_moved(theta, j, steps[j])) for j in range(m)]
         for j in range(m):  # on a jump (θ0 often is one: 17.5 / 3.5 floors), the other side
             if moved[j] is None or not gradient.same_terminals(model, moved[j]):
                 steps[j] = -steps[j]

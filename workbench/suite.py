@@ -46,7 +46,8 @@ def view_offsets(names: tuple[str, ...], trials: int, offset: float, seed: int) 
 
 
 # a suite method is a searcher's name, or one of these: a searcher with settings
-VARIANTS = {"gd-fd": ("gd", {"gradient": "fd"})}  # the paper's descent, one-sided differences
+VARIANTS = {"gd-fd": ("gd", {"gradient": "fd"}),  # the paper's descent, one-sided differences
+            "robust-lbfgs": ("robust", {"polish": "lbfgs"})}  # L-BFGS-B before each compass search
 
 
 def method_spec(name: str) -> tuple[str, dict]:
