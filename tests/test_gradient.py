@@ -127,3 +127,18 @@ def test_a_jump_falls_back_to_a_difference_of_e():
         step = theta.copy()
         step[j] += h
         assert g[j] == pytest.approx((plain.energy(step) - plain.energy(theta)) / h, rel=1e-9)
+
+
+def test_the_papers_gradient_steps_inwards_and_skips_fixed_parameters():
+    sc = load_scene(DATASETS / "three_blocks")
+    obj = Objective(sc.grammar, sc.camera, sc.likelihood, sc.parameters).scaled(0.5)
+    ps = obj.params
+    theta = ps.values.copy()
+    theta[0] = ps.upper[0]  # at the upper bound the step goes down
+    g = obj.fd_gradient(theta, h=0.01)
+    h = 0.01 * (ps.upper[0] - ps.lower[0])
+    down = theta.copy()
+    down[0] -= h
+    plain = Objective(sc.grammar, sc.camera, sc.likelihood, sc.parameters).scaled(0.5)
+    assert g[0] == pytest.approx((plain.energy(down) - plain.energy(theta)) / -h, rel=1e-12)
+    assert np.isfinite(g).all() and np.count_nonzero(g[~ps.free]) == 0
