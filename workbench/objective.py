@@ -185,7 +185,8 @@ class Objective:
         return np.where(theta + h <= hi, h, -h)
 
     def energies(self, thetas: list[np.ndarray]) -> np.ndarray:
-        """E at many θ: in the worker pool when there is one, else one after another."""
+        """E at many θ: in the worker pool when there is one, else derived as one batch
+        (:meth:`models`) and rendered one after another."""
         if self.pool is None or len(thetas) < 2:
             models = self.models(thetas) if len(thetas) > 1 else [None] * len(thetas)
             return np.array([self._energy_of(t, m) for t, m in zip(thetas, models)])
