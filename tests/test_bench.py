@@ -116,3 +116,24 @@ def test_bench_suite_fit_view_starts_from_a_wrong_camera_and_reports_the_view_er
     assert row["success_rate"] == 1.0, row
     assert row["median_view_start_axis_deg"] > 1.5 and row["median_view_axis_deg"] < 0.5, row
     assert row["median_view_yfov_deg"] < 1e-9  # not estimated, not moved
+
+
+def test_bench_paint_paints_inside_the_truth_and_reports_the_json(tmp_path, capsys):
+    import json
+
+    from workbench.cli import main
+    from workbench.paint_bench import strokes_from_truth
+    from workbench.scene import load_scene
+
+    truth = load_scene(DATASETS / "three_blocks" / "scene.toml").truth_labels
+    masks = strokes_from_truth(truth, 8, radius=3.0)
+    labels = np.unique(truth)
+    for k, m in enumerate(masks):  # a disc of radius 3: 29 pixels, each stroke on its cycle's label
+        assert m.sum() <= 29 and (truth[m] == labels[k % len(labels)]).mean() > 0.5
+    out = tmp_path / "paint.json"
+    assert main(["bench", "paint", "three_blocks", "--strokes", "5", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())["paint"]["three_blocks"]
+    assert doc["image"] == "640×480" and doc["strokes"] == 5
+    assert 0 < doc["median_stroke_ms"] <= doc["max_stroke_ms"]
+    assert f"| three_blocks | 640×480 | forest | {doc['first_stroke_ms']:.2f} |" in capsys.readouterr().out
+    assert main(["bench", "paint", "nowhere"]) == 1

@@ -1,18 +1,12 @@
 """The browser workbench on a real viser server, driven by a real headless Chromium."""
 
 import re
-import shutil
 import time
 
 import pytest
 from conftest import DATASETS, free_port, scribbles_from, wait_for
 
 pytestmark = pytest.mark.browser
-playwright = pytest.importorskip("playwright.sync_api")
-
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-        "--disable-component-update", "--disable-sync", "--no-first-run"]  # fmt: skip
 ENERGY = re.compile(r"Energy ([\d.]+)")
 
 
@@ -23,14 +17,6 @@ def workbench():
     wb = serve(DATASETS / "three_blocks", port=free_port(), block=False)
     yield wb
     wb.close()
-
-
-@pytest.fixture(scope="module")
-def browser():
-    with playwright.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
-        yield b
-        b.close()
 
 
 def open_page(browser, wb):
@@ -65,7 +51,7 @@ def test_page_has_a_slider_per_parameter_and_energy(browser, workbench):
 def test_moving_a_slider_changes_energy_and_overlay(browser, workbench):
     page = open_page(browser, workbench)
     before = energy_of(page)
-    img = page.locator("img:not([src^='data:image/svg'])").first  # the overlay panel
+    img = page.locator("img:not([src^='data:image/svg']):not([src^='data:image/gif'])").first  # the overlay
     src_before = img.get_attribute("src")
     slider = page.locator("[role=slider]").first
     slider.focus()
@@ -112,6 +98,8 @@ def test_broken_grammar_shows_error_and_keeps_model(browser, workbench):
     n_terminals = len(workbench.model.terminals)
     page.get_by_role("tab", name="Grammar").click()
     box = page.locator("textarea").first
+    assert "monospace" in box.evaluate("e => getComputedStyle(e).fontFamily")
+    assert box.bounding_box()["height"] > 300  # a tall editor, not a 104 px box
     box.fill('grammar Broken {\n  method main() { rules { Axiom::i("box" {a}; } }\n}\n')
     box.blur()
     time.sleep(0.5)
@@ -157,7 +145,7 @@ def test_a_browser_fit_gives_the_clis_theta_every_time(browser, workbench, tmp_p
     page.get_by_role("button", name="Open scene").click()
     wait_for(lambda: workbench.state.serial > serial)
     page.get_by_role("tab", name="Fit").click()
-    box = page.get_by_label("max iterations (gd)")
+    box = page.get_by_label("max iterations", exact=True)
     box.fill("12")
     box.press("Enter")
     wait_for(lambda: workbench.panels.fit_settings()[1]["max_iter"] == 12)
@@ -165,11 +153,21 @@ def test_a_browser_fit_gives_the_clis_theta_every_time(browser, workbench, tmp_p
     for _ in range(2):
         page.get_by_role("button", name="Reset").click()
         wait_for(lambda: not workbench.history and (workbench.theta == workbench.theta0).all())
-        workbench.last_fit = None
+        workbench.fitter.last = None
         page.get_by_role("button", name="Run").click()
         wait_for(lambda: workbench.last_fit is not None, timeout=60)
         got.append(workbench.objective.params.as_dict(workbench.last_fit.theta))
         # while the fit ran, the render worker drew every step: it must not have disturbed it
         assert workbench.renders_done > 0
     assert got[0] == got[1] == cli  # exactly, not approximately
+    page.close()
+
+
+def test_the_cost_view_shows_its_colour_scale(browser, workbench):
+    page = open_page(browser, workbench)
+    assert not page.get_by_text("cost, nats per pixel").is_visible()
+    page.get_by_label("view", exact=True).click()
+    page.get_by_role("option", name="cost", exact=True).click()
+    wait_for(lambda: workbench.view_mode == "cost")
+    page.get_by_text("cost, nats per pixel").wait_for(timeout=10_000)
     page.close()

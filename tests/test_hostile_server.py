@@ -113,9 +113,9 @@ def test_save_and_export_stay_inside_the_root(wb, page, tmp_path):
         page.update(wb.panels._out, escape)
         wait_for(lambda e=escape: wb.panels._out.value == e)
         for button in ("Save parameters", "Export"):
-            wb.panels._fit_msg.content = ""
+            wb.panels._files_msg.content = ""
             page.update(wb.panels.buttons[button], True)
-            msg = wait_for(lambda: wb.panels._fit_msg.content)
+            msg = wait_for(lambda: wb.panels._files_msg.content)
             assert msg.startswith("**Refused**: output folder") and "is outside" in msg, msg
     assert not outside.exists() and _files(wb.root) == []
     page.update(wb.panels._out, "inside/here")
@@ -150,14 +150,14 @@ def test_slider_and_number_values_must_be_finite_and_in_bounds(wb, page):
     page.update(wb.panels._method, "rm -rf")
     wait_for(lambda: wb.panels._method.value == "rm -rf")
     page.update(wb.panels.buttons["Run"], True)
-    msg = wait_for(lambda: wb.panels._fit_msg.content.startswith("**Refused**") and wb.panels._fit_msg.content)
+    msg = wait_for(lambda: wb.panels._status.content.startswith("**Refused**") and wb.panels._status.content)
     assert "method" in msg and "not one of the offered choices" in msg
     page.update(wb.panels._method, "gd")
     page.update(wb.panels._gamma, float("nan"))
     wait_for(lambda: wb.panels._gamma.value != wb.panels._gamma.value)  # NaN arrived
-    wb.panels._fit_msg.content = ""
+    wb.panels._status.content = ""
     page.update(wb.panels.buttons["Run"], True)
-    msg = wait_for(lambda: wb.panels._fit_msg.content)
+    msg = wait_for(lambda: wb.panels._status.content)
     assert msg.startswith("**Refused**: γ must be a finite number")
     assert wb.fit_thread is None or not wb.fit_thread.is_alive()
     page.update(wb.panels._gamma, 0.02)
@@ -276,7 +276,7 @@ def test_two_open_clicks_at_once_leave_one_working_page(wb):
         t.join()
     labels = wb.scene.labels
     assert len(wb.panels._sliders) == len(wb.objective.params)  # the widgets of the scene on show
-    assert wb.panels._views[3:] == tuple(f"mask: {lab}" for lab in labels)
+    assert wb.panels._views[5:] == tuple(f"mask: {lab}" for lab in labels)
     wb.open_scene("three_blocks")
     assert len(wb.panels._sliders) == len(wb.objective.params) == 7
 
@@ -297,9 +297,9 @@ def test_unwritable_output_folders_give_a_message(wb, page):
                            ("afile", "File exists")):  # fmt: skip
         page.update(wb.panels._out, folder)
         wait_for(lambda f=folder: wb.panels._out.value == f)
-        wb.panels._fit_msg.content = ""
+        wb.panels._files_msg.content = ""
         page.update(wb.panels.buttons["Save parameters"], True)
-        msg = wait_for(lambda: wb.panels._fit_msg.content)
+        msg = wait_for(lambda: wb.panels._files_msg.content)
         assert msg.startswith("**Could not write**") and reason in msg, msg
     (wb.root / "afile").unlink()
 

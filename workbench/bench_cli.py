@@ -1,4 +1,4 @@
-"""``workbench bench [speed|suite|scaling|artdeco]``: the benchmark commands (tables printed, JSON on request)."""
+"""``workbench bench [speed|suite|scaling|paint|artdeco]``: the benchmark commands (tables printed, JSON on request)."""
 
 from __future__ import annotations
 
@@ -62,6 +62,15 @@ def cmd_scaling(args) -> int:
     return 0
 
 
+def cmd_paint(args) -> int:
+    from . import paint_bench
+
+    doc = paint_bench.run(_scene_files(args.scenes, [DATASETS / "facade" / "scene.toml"]), args.strokes, args.classifier)
+    print(paint_bench.table(doc))
+    _write(doc, args.json)
+    return 0
+
+
 def cmd_artdeco(args) -> int:
     from . import artdeco, artdeco_bench
 
@@ -78,9 +87,9 @@ def cmd_artdeco(args) -> int:
 
 def register(sub) -> None:
     """Add ``workbench bench`` and its sub-commands to ``sub``."""
-    b = sub.add_parser("bench", help="benchmarks: speed (default), suite, scaling, artdeco")
+    b = sub.add_parser("bench", help="benchmarks: speed (default), suite, scaling, paint, artdeco")
     b.set_defaults(func=cmd_speed, scenes=[], repeat=30, json=None)
-    bs = b.add_subparsers(dest="bench_command", metavar="{speed,suite,scaling,artdeco}")
+    bs = b.add_subparsers(dest="bench_command", metavar="{speed,suite,scaling,paint,artdeco}")
 
     c = bs.add_parser("speed", help="ms per derive / render / energy per scene, beside the paper's way")
     c.add_argument("scenes", nargs="*", help="scene files, folders or dataset names (default: datasets/*)")
@@ -111,6 +120,13 @@ def register(sub) -> None:
     c.add_argument("--json", metavar="F")
     c.set_defaults(func=cmd_scaling)
 
+
+    c = bs.add_parser("paint", help="ms from a painted stroke to the new energy (the Paint tab's loop)")
+    c.add_argument("scenes", nargs="*", help="scenes with truth labels (default: facade, 640×480)")
+    c.add_argument("--strokes", type=POSITIVE_COUNT, default=12)
+    c.add_argument("--classifier", choices=("forest", "gmm"), default="forest")
+    c.add_argument("--json", metavar="F")
+    c.set_defaults(func=cmd_paint)
 
     c = bs.add_parser("artdeco", help="classifier and grammar fits on the real Art-deco facades vs truth")
     c.add_argument("--data", metavar="DIR", help="the dataset (default: ../shared/datasets/artdeco)")

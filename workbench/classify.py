@@ -88,15 +88,17 @@ class PixelClassifier:
     def features(self, image: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
-    def fit(self, images: list[np.ndarray], targets: list[np.ndarray]) -> PixelClassifier:
-        """Train on pixels with a target ≥ 0 (label index in ``labels``); −1 is left out."""
+    def fit(self, images: list[np.ndarray], targets: list[np.ndarray],
+            features: list[np.ndarray] | None = None) -> PixelClassifier:  # fmt: skip
+        """Train on pixels with a target ≥ 0 (label index in ``labels``); −1 is left out.
+        ``features``: each image's :meth:`features`, when the caller already has them."""
         rng = np.random.default_rng(self.seed)
         X, y = [], []
-        for img, t in zip(images, targets):
+        for i, (img, t) in enumerate(zip(images, targets)):
             if img.shape[:2] != t.shape:
                 raise ValueError(f"image {img.shape[:2]} and targets {t.shape} differ in size")
             idx = _sample(t, self.per_class, rng, self.balanced)
-            f = self.features(img)
+            f = self.features(img) if features is None else features[i]
             X.append(f.reshape(-1, f.shape[-1])[idx])
             y.append(t.ravel()[idx])
         X, y = np.concatenate(X), np.concatenate(y)
@@ -116,12 +118,20 @@ class PixelClassifier:
             self.temperature = _fit_temperature(self._proba(X[cal]), y[cal])
         return self
 
-    def predict_proba(self, image: np.ndarray) -> np.ndarray:
-        """Calibrated probabilities (L, H, W) float32, summing to 1 over labels."""
+    def predict_proba(self, image: np.ndarray, features: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
+        """Calibrated probabilities (L, H, W) float32, summing to 1 over labels. With ``stride``
+        > 1 only every stride-th pixel is classified and the rest interpolated (bilinear): for
+        immediate feedback while painting, as the energy blurs likelihoods anyway."""
         H, W = image.shape[:2]
-        f = self.features(image)
-        p = self._proba(f.reshape(H * W, -1))
-        return _temper(p, self.temperature).T.reshape(len(self.labels), H, W).astype(np.float32)
+        f = (self.features(image) if features is None else features)[::stride, ::stride]
+        h, w = f.shape[:2]
+        p = _temper(self._proba(f.reshape(h * w, -1)), self.temperature).T.reshape(len(self.labels), h, w)
+        if stride > 1:
+            from skimage.transform import resize
+
+            p = resize(p, (len(self.labels), H, W), order=1, mode="edge", anti_aliasing=False)
+            p /= p.sum(0, keepdims=True)
+        return p.astype(np.float32)
 
     def _fit(self, X: np.ndarray, y: np.ndarray) -> None:
         raise NotImplementedError
@@ -226,6 +236,22 @@ def classify_scribbles(image: np.ndarray, scribbles: np.ndarray, labels: tuple[s
     t = scribble_targets(scribbles, labels)
     clf = make_classifier(kind, labels, **settings).fit([image], [t])
     return clf.predict_proba(image), clf
+
+
+# For immediate feedback while painting: fewer trees than ``workbench classify`` and every 2nd
+# pixel classified (the energy blurs the likelihoods anyway); callers keep the image's features.
+STROKE_SETTINGS = {"forest": {"n_estimators": 32}, "gmm": {}}
+STROKE_STRIDE = 2
+
+
+def classify_strokes(image: np.ndarray, targets: np.ndarray, labels: tuple[str, ...], kind: str = "forest",
+                     features: np.ndarray | None = None) -> tuple[np.ndarray, PixelClassifier]:  # fmt: skip
+    """Train on painted pixels (``targets``: label index per pixel, −1 unpainted) with the
+    stroke settings and return the probabilities (L, H, W) and the classifier."""
+    clf = make_classifier(kind, labels, **STROKE_SETTINGS[kind])
+    feats = clf.features(image) if features is None else features
+    clf.fit([image], [targets], features=[feats])
+    return clf.predict_proba(image, features=feats, stride=STROKE_STRIDE), clf
 
 
 def write_probabilities(prob: np.ndarray, labels: tuple[str, ...], out) -> list:

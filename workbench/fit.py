@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Collection, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -16,7 +16,7 @@ from .metrics import segmentation_scores
 from .objective import Objective
 from .optimize import Iteration, make_optimizer
 from .overlay import label_image, overlay
-from .psml import write_properties
+from .psml import ParameterSet, write_properties
 from .scene import Scene
 
 
@@ -34,16 +34,24 @@ class FitResult:
     stopped: bool = False
 
 
-def objective_for(scene: Scene, renderer=None, *, fit_view: bool | Sequence[str] = False) -> Objective:
+def objective_for(scene: Scene, renderer=None, *, fit_view: bool | Sequence[str] = False,
+                  fixed: Collection[str] = ()) -> Objective:  # fmt: skip
     """The scene's E(θ); with ``fit_view`` θ also carries the view θv (:mod:`workbench.view`):
-    ``True`` for its orbit (yaw, pitch), or the names of those to estimate."""
+    ``True`` for its orbit (yaw, pitch), or the names of those to estimate. ``fixed`` names
+    parameters that stay where θ0 puts them (as ``KEY.fixed = true`` in a properties file)."""
+    params = scene.parameters
+    if fixed:
+        unknown = set(fixed) - set(params.names)
+        if unknown:
+            raise KeyError(f"unknown parameter(s) to fix: {', '.join(sorted(unknown))}")
+        params = ParameterSet(tuple(replace(p, fixed=p.fixed or p.name in fixed) for p in params.params))
     view = None
     if fit_view:
         from .view import DEFAULT_FREE, OrbitView
 
         free = DEFAULT_FREE if fit_view is True else tuple(fit_view)
         view = OrbitView.around(scene.camera, scene.grammar.derive(scene.parameters.as_dict()), free=free)
-    return Objective(scene.grammar, scene.camera, scene.likelihood, scene.parameters, renderer, view=view)
+    return Objective(scene.grammar, scene.camera, scene.likelihood, params, renderer, view=view)
 
 
 def fit(scene: Scene, method: str = "robust", *, theta0: np.ndarray | None = None,
@@ -107,8 +115,9 @@ def _iterations(obj: Objective, method: str, theta0: np.ndarray, settings: dict)
         return
     held, start, index = obj.with_view_free(()), np.asarray(theta0, float), 0
     gd = method == "gd"
-    alone = {**({} if gd else HELD_SETTINGS), **settings}
-    joint = {**({} if gd else JOINT_SETTINGS), **settings}
+    cma = method in ("robust", "cmaes")  # the restart settings are CMA-ES's
+    alone = {**(HELD_SETTINGS if cma else {}), **settings}
+    joint = {**(JOINT_SETTINGS if cma else {}), **settings}
     for _ in range(VIEW_ROUNDS):
         for o, kw in ((held, alone), (obj, joint)):
             best = None

@@ -1,10 +1,11 @@
-"""The browser workbench: model, camera frustum and overlay in 3D; θg sliders; fitting; grammar
-editing; scenes. A thin layer over the Python API the CLI uses.
+"""The browser workbench: model, camera frustum and photo in 3D; θg sliders; fitting; grammar
+editing; painting scribbles; scenes. A thin layer over the Python API the CLI uses.
 
 Threads: GUI callbacks only validate and post; one render worker derives, renders and scores the
-latest θ (stale requests are dropped); Apply and Run have a thread each. What they share is one
-:class:`Session` (scene + objective), replaced whole under ``lock``: every change (a new grammar,
-an upload, another scene) is built from the session current at commit time, so none is lost.
+latest θ (stale requests are dropped); Apply, Run and the stroke classifier have a thread each.
+What they share is one :class:`Session` (scene + objective), replaced whole under ``lock``: every
+change (a new grammar, an upload, a stroke, another scene) is built from the session current at
+commit time, so none is lost. Every browser tab shows this one state (see the README).
 """
 
 from __future__ import annotations
@@ -17,21 +18,26 @@ from pathlib import Path
 import numpy as np
 import viser
 
-from ..fit import FitResult, fit, objective_for, write_fit
+from ..camera import Camera
+from ..fit import objective_for
 from ..likelihood import from_probabilities
 from ..model import Model
 from ..objective import Objective
-from ..optimize import Iteration, make_optimizer
-from ..psml import DerivationCancelled, Limits, PSMLError, write_properties
+from ..psml import DerivationCancelled, Limits, PSMLError
 from ..scene import Scene, load_scene
-from .drawing import draw_frustum, draw_model, place_cameras, view_image
+from .brush import Brush
+from .drawing import ModelNodes, draw_frustum, draw_grid, look_through, photo_depth, place_cameras, view_image
+from .files import Files
+from .fitting import FitRequest, Fitter
 from .guard import Access, check_bindable, guarded_server
-from .inputs import InputError, fenced, inside, limit_uploads
+from .inputs import InputError, inside, limit_uploads, shown
 from .panels import Panels
+from .worker import Newest
 
 DATASETS = Path(__file__).resolve().parents[2] / "datasets"
 APPLY_LIMITS = Limits(max_seconds=10.0)  # grammar text from the page: bounded in time too
 APPLY_MAX_BYTES = 256 << 10  # and in size: parsing (~1 s per 70 kB) cannot be interrupted
+MAX_SCENES_LISTED = 200
 
 
 @dataclass(frozen=True)
@@ -45,58 +51,19 @@ class Session:
     serial: int
 
 
-class Newest:
-    """A thread that runs ``work`` on the newest item posted: an item still waiting when a newer
-    one comes is dropped (slider moves, Apply clicks), so requests never pile up."""
-
-    def __init__(self, work, name: str) -> None:
-        self._work, self._item, self._closing = work, None, False
-        self._lock, self._wake = threading.Lock(), threading.Event()
-        self.idle = threading.Event()  # set while nothing waits or runs
-        self.idle.set()
-        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
-        self._thread.start()
-
-    @property
-    def waiting(self) -> bool:
-        return self._item is not None
-
-    def post(self, item) -> None:
-        with self._lock:
-            self._item = item
-            self.idle.clear()
-        self._wake.set()
-
-    def drop(self) -> None:
-        """Forget the item waiting (not the one running)."""
-        with self._lock:
-            self._item = None
-        self._wake.set()  # so that ``idle`` is set again if nothing runs
-
-    def _run(self) -> None:
-        while not self._closing:
-            self._wake.wait()
-            self._wake.clear()
-            with self._lock:
-                item, self._item = self._item, None
-            try:
-                if item is not None:
-                    self._work(item)
-            finally:
-                with self._lock:
-                    if self._item is None:
-                        self.idle.set()
-
-    def close(self) -> None:
-        self._closing = True
-        self._wake.set()
-        if self._thread is not threading.current_thread():
-            self._thread.join(timeout=30)
-
-
-def scenes_available() -> dict[str, Path]:
-    """The scenes the page may open: name → scene file (the shipped datasets)."""
-    return {p.parent.name: p for p in sorted(DATASETS.glob("*/scene.toml"))}
+def scenes_available(root: Path | None = None) -> dict[str, Path]:
+    """The scenes the page may open: name → scene file. The shipped datasets, then every
+    ``scene.toml`` one or two folders below ``root`` (resolved inside it: no symlink out)."""
+    found = {p.parent.name: p for p in sorted(DATASETS.glob("*/scene.toml"))}
+    if root is not None:
+        root = root.resolve()
+        for pattern in ("*/scene.toml", "*/*/scene.toml"):
+            for p in sorted(root.glob(pattern)):
+                r = p.resolve()
+                if len(found) >= MAX_SCENES_LISTED or not r.is_relative_to(root) or r in found.values():
+                    continue
+                found.setdefault(str(p.parent.relative_to(root)), r)
+    return found
 
 
 class Workbench:
@@ -118,29 +85,30 @@ class Workbench:
         self.root = Path(root or Path.cwd()).resolve()
         self.out_dir = self.root / "workbench-out"
         self.lock = threading.RLock()
-        self._stop_fit = threading.Event()
         self._ui_lock = threading.Lock()  # one rebuild of the page's widgets at a time
         self._apply_cancel: threading.Event | None = None  # of the Apply running now
-        self.fit_thread: threading.Thread | None = None
-        self.last_fit: FitResult | None = None
-        self.history: list[tuple[int, float]] = []
         self.view_mode = "labels"
         self.renders_done = 0
         self.last_energy: float | None = None
         self.model: Model | None = None
         self.label_map: np.ndarray | None = None
-        self._stepper = None
-        self.scenes = scenes_available()
+        self.photo_depth = 1.0
+        self.panels: Panels | None = None
+        self.scenes = scenes_available(self.root)
         start = Path(scene_path).resolve()
         start = start / "scene.toml" if start.is_dir() else start
         name = next((k for k, v in self.scenes.items() if v == start), start.parent.name)
         if self.scenes.get(name) != start:  # a scene from elsewhere, perhaps named like a shipped one
             name = name if name not in self.scenes else f"{name} ({start.parent})"
             self.scenes = {name: start, **self.scenes}
+        self.nodes = ModelNodes(self.server)
+        self.fitter = Fitter(self)
+        self.files = Files(self)
         self._renderer = Newest(self._render_safely, "workbench-render")
         self._applier = Newest(self._apply, "workbench-apply")
         self.apply_idle = self._applier.idle  # set while no Apply is waiting or running
         self.state: Session | None = None
+        self.brush = Brush(self)
         try:
             self.open_scene(name)
         except BaseException:
@@ -160,6 +128,11 @@ class Workbench:
     def theta0(self) -> np.ndarray:
         return self.state.theta0
 
+    # what the fit keeps (the tests and the page read these)
+    history = property(lambda self: self.fitter.history)
+    last_fit = property(lambda self: self.fitter.last)
+    fit_thread = property(lambda self: self.fitter.thread)
+
     def _commit(self, scene: Scene, serial: int, theta0: np.ndarray | None = None) -> bool:
         """Make ``scene`` current (with a fresh objective on the same GL context) unless another
         scene was opened since ``serial``; call with ``lock`` held."""
@@ -168,27 +141,58 @@ class Workbench:
             return False
         theta0 = old.theta0 if theta0 is None else theta0
         self.state = Session(scene, objective_for(scene, old.objective.renderer), theta0, serial)
-        self._stepper = None
+        self.fitter.forget_stepper()
         return True
 
     def open_scene(self, name: str) -> None:
         """Open one of the offered scenes by name (names only: the page never gives a path)."""
         if name not in self.scenes:
             raise InputError("no such scene is offered here")
+        self._open(name, self.scenes[name])
+
+    def open_folder(self, text: str) -> str:
+        """Open the scene in a folder under the served root (``scene.toml`` in it); it joins the
+        scene list. Returns its name there."""
+        folder = inside(self.root, text, "scene folder")
+        path = folder / "scene.toml" if folder.is_dir() else folder
+        if path.name != "scene.toml" or not path.is_file():
+            raise InputError(f"`{shown(text)}` holds no scene.toml (a scene folder has one)")
+        name = next((k for k, v in self.scenes.items() if v == path), str(path.parent.relative_to(self.root)))
+        self._open(name, path)
+        return name
+
+    def _open(self, name: str, path: Path) -> None:
+        self.fitter.stop()
+        self.fitter.join()
         with self._ui_lock:  # two Open clicks at once would build two sets of widgets
-            scene = load_scene(self.scenes[name])
+            scene = load_scene(path)
             with self.lock:
                 old = self.state
                 renderer = old.objective.renderer if old else None  # one GL context for the server
                 self.state = Session(scene, objective_for(scene, renderer), scene.parameters.values,
                                      old.serial + 1 if old else 0)  # fmt: skip
-                self._stepper = None
+                self.fitter.history, self.fitter.last, self.fitter.seconds = (), None, 0.0
+                self.fitter.forget_stepper()
                 self.theta = self.theta0.copy()
-                self.history = []
                 self.source = scene.grammar.source
-            self.panels = Panels(self, tuple(self.scenes), name)
-            self._draw_static()
+                self.scenes.setdefault(name, path)
+                self.brush.reset(self.state.serial, scene.image.shape[:2])
+            model0 = scene.grammar.derive()
+            self.photo_depth = photo_depth(scene.camera, model0)
+            if self.panels is None:
+                self.panels = Panels(self, name)
+            else:
+                self.panels.scene_changed(name)
+            place_cameras(self.server, scene)
+            draw_grid(self.server, model0)
         self.request(self.theta)
+
+    def look_through(self, client: viser.ClientHandle) -> None:
+        """Set this browser's camera to the scene camera (for painting and comparing); an opaque
+        model is made see-through, or it would hide the photo behind it."""
+        look_through(client, self.scene.camera, self.photo_depth)
+        if self.panels.see_through():
+            self.request(self.theta)
 
     def apply_grammar(self, text: str) -> None:
         """Derive new PSML text on the Apply thread, within :data:`APPLY_LIMITS`; the last good
@@ -240,8 +244,9 @@ class Workbench:
             if not self._commit(replace(self.state.scene, grammar=g), st.serial,
                                 g.parameters.values if changed else None):  # fmt: skip
                 return
-            if changed:
+            if changed:  # another parameter vector: the history's θs no longer apply
                 self.theta = self.theta0.copy()
+                self.fitter.history, self.fitter.last = (), None
             self.source = g.source
             theta = self.theta
         with self._ui_lock:
@@ -249,11 +254,22 @@ class Workbench:
         self.request(theta)
 
     def set_image(self, image: np.ndarray) -> None:
-        """Show (and classify scribbles on) another photograph of the scene's size."""
+        """Show (and classify scribbles on) another photograph of the scene's size; painted
+        strokes belonged to the old one and are dropped."""
         with self.lock:
             st = self.state
             self._commit(replace(st.scene, image=image), st.serial)
+            self.brush.reset(st.serial, image.shape[:2])
         self.request(self.theta)
+
+    def set_camera(self, camera: Camera, serial: int) -> bool:
+        """Make ``camera`` the scene's (a fitted view); False if the scene changed since."""
+        with self.lock:
+            if not self._commit(replace(self.state.scene, camera=camera), serial):
+                return False
+            self.photo_depth = photo_depth(camera, self.model or self.scene.grammar.derive())
+        self.request(self.theta)
+        return True
 
     def set_likelihood_layer(self, label: str, layer: np.ndarray, serial: int) -> bool:
         """Replace one label's likelihood (probabilities in [0, 1], unblurred) in the current
@@ -268,13 +284,16 @@ class Workbench:
         self.request(self.theta)
         return True
 
-    def set_likelihood(self, prob: np.ndarray, serial: int) -> bool:
-        """Score against new probabilities (L, H, W) from now on; False if the scene changed."""
+    def set_likelihood(self, prob: np.ndarray, serial: int, scribbles: bool = False) -> bool:
+        """Score against new probabilities (L, H, W) from now on; False if the scene changed.
+        ``scribbles``: they come from the strokes painted in the page (which stay)."""
         with self.lock:
             if self.state.serial != serial:
                 return False
             s = self.state.scene
             self._commit(s.with_likelihood(from_probabilities(prob, s.labels, blur_sigma=s.blur_sigma)), serial)
+            if not scribbles:
+                self.brush.reset(serial, s.image.shape[:2])
         self.request(self.theta)
         return True
 
@@ -307,147 +326,68 @@ class Workbench:
             self.model, self.label_map, self.last_energy = model, lm, rep.total
             self.renders_done += 1
         with self.server.atomic():
-            draw_model(self.server, model, st.scene.labels, st.objective.label_ids, self.panels.show_void)
+            self.nodes.draw(model, st.scene.labels, obj.label_ids, self.panels.show_void, self.panels.model_opacity)
             self._draw_images(st)
-            self.panels.show_energy(rep, ms)
+            self.panels.show_energy(rep, ms, st.objective.params.as_dict(theta), lm)
 
     # -- drawing --------------------------------------------------------------------------------
-    def _draw_static(self) -> None:
-        self.frustum_scale = place_cameras(self.server, self.scene)
-
     def view_image(self, st: Session | None = None) -> np.ndarray:
-        """The image the overlay shows now: labels, one label's mask, or the per-pixel cost."""
+        """The image the overlay shows now: labels, one label's mask, the per-pixel cost, the
+        classifier's argmax or uncertainty; with the painted strokes on top."""
         st = st or self.state
-        return view_image(st.scene, st.objective.energy_fn, self.label_map, self.view_mode)
+        img = view_image(st.scene, st.objective.energy_fn, self.label_map, self.view_mode)
+        return self.brush.decorate(img, st.scene.labels)
 
     def _draw_images(self, st: Session) -> None:
         self.current_view = img = self.view_image(st)
-        draw_frustum(self.server, st.scene.camera, img, self.frustum_scale)
+        draw_frustum(self.server, st.scene.camera, img, self.photo_depth)
         self.panels.show_image(img)
 
-    # -- fitting --------------------------------------------------------------------------------
-    def step(self) -> float:
-        """One iteration of the selected method from the current θ; returns the new energy."""
-        method, settings = self.panels.fit_settings()
+    def redraw_overlay(self) -> None:
+        """Draw the overlay again (new strokes) without a new render."""
         with self.lock:
             st = self.state
-            if self._stepper is None:
-                obj = objective_for(st.scene, st.objective.renderer)
-                self._stepper = (obj, make_optimizer(method, **settings).iterate(obj, self.theta))
-                first = next(self._stepper[1])
-                if not self.history:
-                    self.history.append((0, first.energy * obj.npix))
-            obj, stepper = self._stepper
-            try:
-                it = next(stepper)
-            except StopIteration:
-                self._stepper = None
-                return float(self.last_energy or 0.0)
-            self.history.append((len(self.history), it.energy * obj.npix))
-        self._publish_theta(it.theta)
-        return it.energy * obj.npix
+        self._draw_images(st)
+
+    # -- fitting (the page's Fit tab) -----------------------------------------------------------
+    def fit_request(self) -> FitRequest:
+        method, settings = self.panels.fit_settings()
+        return FitRequest(method, settings, self.panels.fixed(), self.panels.fit_view)
+
+    def step(self) -> float:
+        """One iteration of the selected method from the current θ; returns the new energy."""
+        return self.fitter.step(self.fit_request())
 
     def run(self) -> None:
         """Fit with the selected method and settings from the current θ, in a thread: the same
         :func:`~workbench.fit.fit` as ``workbench fit``, so the same θ."""
-        method, settings = self.panels.fit_settings()
-        with self.lock:  # a double click starts one fit
-            if self.fit_thread is not None and self.fit_thread.is_alive():
-                return
-            st, theta = self.state, self.theta.copy()
-            self._stop_fit.clear()
-            self.fit_thread = threading.Thread(target=self._run, args=(st, theta, method, settings),
-                                               name="workbench-fit", daemon=True)  # fmt: skip
-            self.fit_thread.start()
-
-    def _run(self, st: Session, theta: np.ndarray, method: str, settings: dict) -> None:
-        obj = objective_for(st.scene, st.objective.renderer)  # its own counters and cache
-        self.panels.progress(0.0, running=True)
-        total = settings.get("max_iter", 200) if method == "gd" else None
-
-        def on_iteration(it: Iteration) -> None:
-            with self.lock:
-                self.history.append((len(self.history), it.energy * obj.npix))
-            if self.state.serial == st.serial:
-                self._publish_theta(it.theta)
-            if total:
-                self.panels.progress(min(99.0, 100.0 * it.index / total), running=True)
-
-        try:
-            res = fit(st.scene, method, theta0=theta, objective=obj, on_iteration=on_iteration,
-                      should_stop=self._stop_fit.is_set, **settings)  # fmt: skip
-        except Exception as e:
-            self.panels.show_fit_message(f"fit failed:\n{fenced(str(e))}")
-            self.panels.progress(0.0, running=False)
-            return
-        self.last_fit = res
-        if self.state.serial == st.serial:
-            self._publish_theta(res.theta)
-        self.panels.progress(100.0, running=False)
+        self.fitter.run(self.fit_request())
 
     def stop(self) -> None:
-        self._stop_fit.set()
+        self.fitter.stop()
 
     def reset(self) -> None:
-        self.stop()
-        if self.fit_thread is not None:
-            self.fit_thread.join(timeout=30)
-        with self.lock:
-            self.history = []
-            self._stepper = None
-            theta0 = self.theta0
-        self._publish_theta(theta0)
-
-    def _publish_theta(self, theta: np.ndarray) -> None:
-        self.panels.set_slider_values(theta)
-        self.panels.show_history(self.history)
-        self.request(theta)
+        self.fitter.reset()
 
     def set_from_slider(self, theta: np.ndarray) -> None:
-        with self.lock:
-            self._stepper = None
+        self.fitter.forget_stepper()
         self.request(theta)
 
-    def output_folder(self, text: str) -> Path:
-        """The page's output folder, which must lie inside :attr:`root`."""
-        self.out_dir = inside(self.root, text, "output folder")
-        return self.out_dir
-
+    # -- files ----------------------------------------------------------------------------------
     def save(self, folder: str | None = None) -> Path:
-        out = self.output_folder(folder) if folder is not None else self.out_dir
-        with self.lock:
-            st, theta = self.state, self.theta.copy()
-        path = out / "params.properties"
-        write_properties(path, st.objective.params.with_values(theta),
-                         header=f"saved from the workbench: {st.scene.path}")  # fmt: skip
-        return path
+        return self.files.save(folder)
 
     def export(self, folder: str | None = None) -> Path:
-        """Every file ``workbench fit`` writes, for the θ on screen."""
-        out = self.output_folder(folder) if folder is not None else self.out_dir
-        with self.lock:
-            st, theta = self.state, self.theta.copy()
-        obj, res = st.objective, self.last_fit
-        if res is None or not np.array_equal(res.theta, theta):  # θ set by hand since
-            its = self._history_iterations(st, theta)
-            res = FitResult("manual", st.theta0, theta, obj.report(theta).total, obj.report(st.theta0).total, its)
-        write_fit(st.scene, obj, res, out, command=f"the browser workbench ({res.method})")
-        return out
-
-    def _history_iterations(self, st: Session, theta: np.ndarray) -> list[Iteration]:
-        npix = st.objective.npix
-        its = [Iteration(i, st.theta0, e / npix, 0, 0) for i, e in self.history[:-1]]
-        e_now = (self.last_energy or 0.0) / npix
-        return [*its, Iteration(len(its), theta, e_now, 0, 0)]
+        return self.files.export(folder)
 
     def close(self) -> None:
         """Stop the threads (nothing is drawn after this), then the server."""
         self.stop()
         self.cancel_apply()
+        self.brush.close()
         self._renderer.close()
         self._applier.close()
-        if self.fit_thread is not None and self.fit_thread is not threading.current_thread():
-            self.fit_thread.join(timeout=30)
+        self.fitter.join()
         self.server.stop()
 
     @property

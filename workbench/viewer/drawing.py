@@ -17,9 +17,17 @@ from ..palette import label_colors
 from ..scene import Scene
 
 
-def place_cameras(server: viser.ViserServer, scene: Scene) -> float:
-    """Point every browser's camera at the model from behind the scene camera; returns the
-    frustum's drawing scale."""
+def photo_depth(cam: Camera, model: Model) -> float:
+    """How far in front of the scene camera the photo hangs: just behind the model's far side,
+    so the model stands in front of its own image instead of cutting through it."""
+    corners = np.array(np.meshgrid(*model.bounds().T)).reshape(3, -1).T
+    _, depth = cam.project(corners)
+    far = float(depth.max()) if len(depth) and np.isfinite(depth).all() else 0.0
+    return max(far * 1.05, 10 * cam.znear, 1e-3)
+
+
+def place_cameras(server: viser.ViserServer, scene: Scene) -> None:
+    """Point every browser's camera at the model from behind and above the scene camera."""
     cam = scene.camera
     centre = scene.grammar.derive().bounds().mean(0)
     reach = np.linalg.norm(cam.eye - centre)
@@ -28,38 +36,82 @@ def place_cameras(server: viser.ViserServer, scene: Scene) -> float:
     for client in server.get_clients().values():
         client.camera.position = server.initial_camera.position
         client.camera.look_at = server.initial_camera.look_at
-    return float(reach * 0.35)
 
 
-def _hidden(server: viser.ViserServer, name: str) -> None:
-    server.scene.add_mesh_simple(name, np.zeros((3, 3)), np.array([[0, 1, 2]]), visible=False)
+def look_through(client: viser.ClientHandle, cam: Camera, depth: float) -> None:
+    """Set a browser's camera to the scene camera: same eye, direction, up and vertical field of
+    view, so the photo on its plane fills the view height and lines up with the model."""
+    fwd, up = -cam.pose[:3, 2], cam.pose[:3, 1]
+    with client.atomic():
+        client.camera.fov = cam.yfov
+        client.camera.up_direction = tuple(up)
+        client.camera.position = tuple(cam.eye)
+        client.camera.look_at = tuple(cam.eye + fwd * depth)
 
 
-def draw_model(server: viser.ViserServer, model: Model, labels: tuple[str, ...], label_ids: dict[str, int],
-               show_void: bool) -> None:  # fmt: skip
-    """One mesh per label (``/model/LABEL``) from the renderer's batched arrays, and the void
-    terminals (which the renderer never sees) as a wireframe ``/void``."""
-    colors = label_colors(labels)
-    all_tris, ids = model_triangles(model, label_ids)
-    for k, lab in enumerate(labels[1:], start=1):
-        tris = all_tris[ids == k]
-        if not len(tris):
-            _hidden(server, f"/model/{lab}")
-            continue
-        v = tris.reshape(-1, 3).astype(np.float32)
-        server.scene.add_mesh_simple(f"/model/{lab}", v, np.arange(len(v)).reshape(-1, 3), color=tuple(colors[lab]),
-                                     flat_shading=True)  # fmt: skip
-    voids = [tri for t in model.terminals if t.void and len(tri := terminal_triangles(t))]
-    if not voids:
-        _hidden(server, "/void")
-        return
-    v = np.concatenate(voids).reshape(-1, 3).astype(np.float32)
-    server.scene.add_mesh_simple("/void", v, np.arange(len(v)).reshape(-1, 3), wireframe=True, color=(0.5, 0.5, 0.5),
-                                 visible=show_void)  # fmt: skip
+def draw_grid(server: viser.ViserServer, model: Model) -> None:
+    """A ground grid (y = 0, the xz plane) under the model, a little wider than it."""
+    lo, hi = model.bounds()
+    size = float(max(hi[0] - lo[0], hi[2] - lo[2], 1e-3)) * 2.0
+    cell = float(10.0 ** np.floor(np.log10(size / 10)))
+    server.scene.add_grid("/grid", width=size, height=size, plane="xz", cell_size=cell, section_size=cell * 5,
+                          position=((lo[0] + hi[0]) / 2, 0.0, (lo[2] + hi[2]) / 2))  # fmt: skip
+
+
+class ModelNodes:
+    """The model's scene nodes: one mesh per label (``/model/LABEL``) and the void terminals as a
+    wireframe (``/void``). A node of a label the new model's scene lacks is removed, so opening
+    another scene leaves nothing of the old one."""
+
+    def __init__(self, server: viser.ViserServer) -> None:
+        self.server = server
+        self._nodes: dict[str, object] = {}
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(self._nodes)
+
+    def _set(self, name: str, handle) -> None:
+        self._nodes[name] = handle
+
+    def _hidden(self, name: str) -> None:
+        self._set(name, self.server.scene.add_mesh_simple(name, np.zeros((3, 3)), np.array([[0, 1, 2]]), visible=False))
+
+    def draw(self, model: Model, labels: tuple[str, ...], label_ids: dict[str, int], show_void: bool,
+             opacity: float = 1.0) -> None:  # fmt: skip
+        colors = label_colors(labels)
+        all_tris, ids = model_triangles(model, label_ids)
+        wanted = {f"/model/{lab}" for lab in labels[1:]} | {"/void"}
+        for name in [n for n in self._nodes if n not in wanted]:
+            self._nodes.pop(name).remove()
+        for k, lab in enumerate(labels[1:], start=1):
+            tris = all_tris[ids == k]
+            if not len(tris):
+                self._hidden(f"/model/{lab}")
+                continue
+            v = tris.reshape(-1, 3).astype(np.float32)
+            self._set(f"/model/{lab}", self.server.scene.add_mesh_simple(
+                f"/model/{lab}", v, np.arange(len(v)).reshape(-1, 3), color=tuple(colors[lab]), flat_shading=True,
+                opacity=None if opacity >= 1.0 else float(opacity)))  # fmt: skip
+        voids = [tri for t in model.terminals if t.void and len(tri := terminal_triangles(t))]
+        if not voids:
+            self._hidden("/void")
+            return
+        v = np.concatenate(voids).reshape(-1, 3).astype(np.float32)
+        self._set("/void", self.server.scene.add_mesh_simple("/void", v, np.arange(len(v)).reshape(-1, 3),
+                                                             wireframe=True, color=(0.5, 0.5, 0.5),
+                                                             visible=show_void))  # fmt: skip
+
+
+def uncertainty(prob: np.ndarray) -> np.ndarray:
+    """Normalised entropy of per-pixel label probabilities (L, H, W): 0 sure, 1 uniform."""
+    p = np.clip(prob, 1e-12, 1.0)
+    return -(p * np.log(p)).sum(0) / np.log(max(len(prob), 2))
 
 
 def view_image(scene: Scene, energy: EnergyFunction, label_map: np.ndarray | None, mode: str) -> np.ndarray:
-    """The overlay for ``mode``: "labels", "label map", "cost" or "mask: LABEL"."""
+    """The overlay for ``mode``: "labels", "label map", "cost", "classifier argmax" (of the
+    likelihoods), "uncertainty" (their entropy) or "mask: LABEL"."""
     lm = label_map
     if lm is None or lm.shape != scene.image.shape[:2]:
         return scene.image
@@ -69,12 +121,20 @@ def view_image(scene: Scene, energy: EnergyFunction, label_map: np.ndarray | Non
         return mask_overlay(scene.image, lm == scene.labels.index(mode[6:]))
     if mode == "label map":
         return colorize(lm, scene.labels)
+    if mode == "classifier argmax":
+        return colorize(scene.likelihood.prob.argmax(0), scene.labels)
+    if mode == "uncertainty":
+        return heat(uncertainty(scene.likelihood.prob), vmax=1.0)
     return overlay(scene.image, lm, scene.labels)
 
 
-def draw_frustum(server: viser.ViserServer, cam: Camera, image: np.ndarray, scale: float) -> None:
-    """The scene camera's frustum with ``image`` on it (at most 320 pixels wide)."""
+def draw_frustum(server: viser.ViserServer, cam: Camera, image: np.ndarray, depth: float) -> None:
+    """The scene camera's frustum reaching to the photo plane ``depth`` in front of it, with
+    ``image`` (at most 320 pixels wide) on that plane."""
     R = cam.pose[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # OpenGL camera → viser's OpenCV frame
     small = image[:: max(1, cam.width // 320), :: max(1, cam.width // 320)]
-    server.scene.add_camera_frustum("/camera", fov=cam.yfov, aspect=cam.width / cam.height, scale=scale, image=small,
+    t = np.tan(cam.yfov / 2)
+    aspect = cam.width / cam.height
+    scale = depth * np.cbrt(t * t * aspect / 3.0)  # viser normalises the frustum to unit volume
+    server.scene.add_camera_frustum("/camera", fov=cam.yfov, aspect=aspect, scale=float(scale), image=small,
                                     wxyz=vtf.SO3.from_matrix(R).wxyz, position=cam.eye, color=(230, 60, 60))  # fmt: skip

@@ -1,102 +1,162 @@
-"""GUI panels of the workbench. Widgets stay private; the app reads typed, validated properties
-and calls ``show_*`` to publish. Callbacks only check what the page sent (:mod:`.inputs`) and
-forward to the app, which posts work to its threads."""
+"""GUI panels of the workbench, built once per server. Widgets stay private; the app reads typed,
+validated properties and calls ``show_*`` to publish; another scene updates the widgets that
+depend on it (:meth:`Panels.scene_changed`) instead of rebuilding the page, so the open tab stays.
+Callbacks only check what the page sent (:mod:`.inputs`) and forward to the app, which posts work
+to its threads."""
 
 from __future__ import annotations
 
 from collections import Counter
+from pathlib import PurePath
 
 import numpy as np
 import viser.uplot as uplot
 
+from ..metrics import segmentation_scores
 from ..optimize import METHODS
 from ..optimize.gd import GRADIENTS
-from ..palette import label_colors
+from .brush import ERASE
 from .inputs import InputError, choice, fenced, number, read_upload, shown, upload_image, vector
+from .page import PAGE_HEAD, SHARED_NOTE, colour_scale, error_position, legend, numbered_listing
 
 CLASSIFIERS = ("forest", "gmm")
+ERASER = "(erase)"
+COST_VMAX = 7.0  # nats per pixel at which the cost view saturates
+SETTINGS_OF = {  # which Fit settings each method reads
+    "gd": {"γ (gd)", "ε (gd)", "gradient (gd)", "max iterations"},
+    "lbfgs": {"max iterations"}, "robust": {"seed"}, "cmaes": {"seed"},
+}  # fmt: skip
+
+
+def _slider_step(p) -> float:
+    """A key press moves 1/100 of the range unless the properties give a ``.step``."""
+    span = p.max - p.min
+    default = span / 1000 if span else 1e-3
+    if span <= 0 or not np.isclose(p.step, default):
+        return p.step
+    raw = span / 100
+    e = 10 ** np.floor(np.log10(raw))
+    return float(min((m * e for m in (1, 2, 5, 10) if m * e >= raw * 0.99), default=raw))
 
 
 class Panels:
-    def __init__(self, app, scene_names: tuple[str, ...], current: str) -> None:
+    def __init__(self, app, current: str) -> None:
         self.app = app
         self.server = app.server
-        self._sliders = []
+        self._sliders, self._fixes = [], []
         self.buttons: dict = {}  # label → handle (tests press them as the page does)
-        self._scene_names = scene_names
-        labels = app.scene.labels
-        self._views = ("labels", "label map", "cost", *(f"mask: {lab}" for lab in labels))
+        self._prev_energy: float | None = None
+        self._files_said = {"save": "", "export": ""}
         gui = self.server.gui
-        gui.reset()
         gui.configure_theme(control_width="large")
+        gui.add_html(PAGE_HEAD)
         self._energy = gui.add_markdown("**Energy** …")
-        swatches = "".join(
-            f'<span style="display:inline-block;margin-right:10px"><span style="display:inline-block;'
-            f"width:11px;height:11px;background:rgb({int(r * 255)},{int(g * 255)},{int(b_ * 255)});"
-            f'border:1px solid #888;margin-right:4px"></span>{lab}</span>'
-            for lab, (r, g, b_) in label_colors(labels).items()
-        )  # labels are identifiers (checked where they enter), safe in HTML
-        gui.add_html(f'<div style="font-size:0.85em;padding:2px 0">{swatches}</div>')
+        self._legend = gui.add_html("")
         self._image = gui.add_image(app.scene.image, label="overlay", format="jpeg")
-        self._view = gui.add_dropdown("view", self._views)
-        self._void = gui.add_checkbox("show void volumes", False)
+        self._scale = gui.add_html(colour_scale(COST_VMAX, "cost, nats per pixel"), visible=False)
+        self._view = gui.add_dropdown("view", ("labels",))
+        b_look = self._button("Look through camera")
+        gui.add_html(SHARED_NOTE)
         tabs = gui.add_tab_group()
         with tabs.add_tab("Parameters"):
             self._param_folder = gui.add_folder("θg", expand_by_default=True)
+            self._fix_folder = gui.add_folder("fixed during Step / Run", expand_by_default=False)
+            up_props = gui.add_upload_button("Load parameters (.properties)", mime_type="text/plain")
             self._param_msg = gui.add_markdown("")
         with tabs.add_tab("Fit"):
-            self._method = gui.add_dropdown("method", METHODS, initial_value="gd")
-            self._seed = gui.add_number("seed (robust, cmaes)", 0, min=0, max=2**31 - 1, step=1)
-            self._gamma = gui.add_number("γ (gd)", 0.02, min=1e-5, max=10.0, step=1e-3)
-            self._eps = gui.add_number("ε (gd)", 1e-7, min=0.0, max=1.0, step=1e-7)
-            self._gradient = gui.add_dropdown("gradient (gd)", GRADIENTS, initial_value="exact")
-            self._max_iter = gui.add_number("max iterations (gd)", 300, min=1, max=100000, step=1)
             b_step, b_run, b_stop, b_reset = (self._button(n) for n in ("Step", "Run", "Stop", "Reset"))
+            self._status = gui.add_markdown("*ready*")
             self._progress = gui.add_progress_bar(0.0, animated=False)
             self._plot = gui.add_uplot(
-                (np.zeros(1), np.zeros(1)), (uplot.Series(label="iteration"),
-                                             uplot.Series(label="energy", stroke="#1f77b4", width=2)),
-                title="energy per iteration", aspect=2.0)  # fmt: skip
-            self._out = gui.add_text("output folder", str(app.out_dir.relative_to(app.root)))
-            b_save, b_export = self._button("Save parameters"), self._button("Export")
-            self._fit_msg = gui.add_markdown(f"Save and Export write inside `{shown(app.root)}`.")
+                (np.zeros(1), np.zeros(1)),
+                (uplot.Series(label="iteration"), uplot.Series(label="energy", stroke="#1f77b4", width=2)),
+                scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(distr=3, auto=True)},
+                axes=(uplot.Axis(label="iteration"), uplot.Axis(size=72, label="E (log)")),
+                title="energy per iteration", aspect=1.6)  # fmt: skip
+            self._history = gui.add_slider("history", min=0, max=1, step=1, initial_value=0, disabled=True)
+            with gui.add_folder("settings"):
+                self._method = gui.add_dropdown("method", METHODS, initial_value="gd")
+                self._fit_view = gui.add_checkbox("estimate the view (orbit yaw, pitch)", False)
+                self._settings = {
+                    "seed": gui.add_number("seed", 0, min=0, max=2**31 - 1, step=1),
+                    "γ (gd)": gui.add_number("γ (gd)", 0.02, min=1e-5, max=10.0, step=1e-3),
+                    "ε (gd)": gui.add_number("ε (gd)", 1e-7, min=0.0, max=1.0, step=1e-7),
+                    "gradient (gd)": gui.add_dropdown("gradient (gd)", GRADIENTS, initial_value="exact"),
+                    "max iterations": gui.add_number("max iterations", 300, min=1, max=100000, step=1),
+                }
+            self._gamma = self._settings["γ (gd)"]
+            with gui.add_folder("results"):
+                self._out = gui.add_text("output folder", str(app.out_dir.relative_to(app.root)))
+                b_save, b_export = self._button("Save parameters"), self._button("Export")
+                b_dl_params, b_dl_res = self._button("Download parameters"), self._button("Download results (.zip)")
+                self._files_msg = gui.add_markdown(f"Save and Export write inside `{shown(app.root)}`.")
         with tabs.add_tab("Grammar"):
             self._source = gui.add_text("PSML", app.source, multiline=True)
             b_apply, b_cancel = self._button("Apply"), self._button("Cancel")
+            self._grammar_path = gui.add_text("grammar file", "")
+            b_gsave, b_revert = self._button("Save grammar"), self._button("Revert")
             self._grammar_msg = gui.add_markdown("")
+            with gui.add_folder("numbered source", expand_by_default=False):
+                self._listing = gui.add_html("")
             self._tree = gui.add_markdown("")
+        with tabs.add_tab("Paint"):
+            gui.add_markdown("**Shift+click** paints a dot, **Shift+drag** a box, on the photo in the 3D view "
+                             "(press *Look through camera* first). After each stroke a classifier retrains on "
+                             "all strokes and the likelihoods, overlay and energy follow.")  # fmt: skip
+            self._paint_label = gui.add_dropdown("paint label", (ERASER,))
+            self._radius = gui.add_slider("brush radius (px)", min=1, max=40, step=1, initial_value=6)
+            self._classifier = gui.add_dropdown("classifier", CLASSIFIERS, initial_value="forest")
+            b_undo, b_clear = self._button("Undo stroke"), self._button("Clear strokes")
+            self._paint_msg = gui.add_markdown("")
         with tabs.add_tab("Scene"):
-            self._scene = gui.add_dropdown("scene", scene_names, initial_value=current)
+            self._opacity = gui.add_slider("model opacity", min=0.1, max=1.0, step=0.1, initial_value=1.0)
+            self._void = gui.add_checkbox("show void volumes", False)
+            self._scene = gui.add_dropdown("scene", tuple(app.scenes), initial_value=current)
             b_open = self._button("Open scene")
+            self._folder = gui.add_text("scene folder (under the root)", "")
+            b_open_folder = self._button("Open folder")
             up_img = gui.add_upload_button("Upload input image", mime_type="image/*")
             up_lik = gui.add_upload_button("Upload likelihood (LABEL.png)", mime_type="image/*")
-            self._classifier = gui.add_dropdown("classifier", CLASSIFIERS, initial_value="forest")
             up_scr = gui.add_upload_button("Upload scribbles (PNG, legend colours)", mime_type="image/*")
-            self._upload_buttons = {"image": up_img, "likelihood": up_lik, "scribbles": up_scr}
+            self._upload_buttons = {"image": up_img, "likelihood": up_lik, "scribbles": up_scr, "properties": up_props}
             gui.add_markdown("Scribbles: strokes in the legend's label colours (background: white) on a "
-                             "transparent or black PNG of the photo's size; a classifier trained on them "
-                             "replaces every likelihood.")  # fmt: skip
-            self._scene_msg = gui.add_markdown(f"`{shown(app.scene.path)}`")
-        self.rebuild_sliders()
-        self._show_tree()
+                             "transparent or black PNG of the photo's size; a classifier (Paint tab) trained on "
+                             "them replaces every likelihood.")  # fmt: skip
+            self._scene_msg = gui.add_markdown("")
+        self.scene_changed(current)
 
-        self._view.on_update(self._guarded(self._set_view, self._show_scene_msg))
+        g = self._guarded
+        self._view.on_update(g(self._set_view, self._show_scene_msg))
         self._void.on_update(lambda _: self.app.request(self.app.theta))
-        b_step.on_click(self._guarded(lambda _: self.app.step(), self.show_fit_message))
-        b_run.on_click(self._guarded(lambda _: self.app.run(), self.show_fit_message))
+        self._opacity.on_update(lambda _: self.app.request(self.app.theta))
+        b_look.on_click(lambda e: e.client is not None and self.app.look_through(e.client))
+        self._method.on_update(lambda _: self._show_settings())
+        b_step.on_click(g(lambda _: self.app.step(), self.fit_status))
+        b_run.on_click(g(lambda _: self.app.run(), self.fit_status))
         b_stop.on_click(lambda _: self.app.stop())
         b_reset.on_click(lambda _: self.app.reset())
-        b_save.on_click(self._guarded(lambda _: self._said(f"Saved `{shown(self.app.save(self._out.value))}`"),
-                                      self.show_fit_message))  # fmt: skip
-        b_export.on_click(self._guarded(lambda _: self._said(f"Exported to `{shown(self.app.export(self._out.value))}`"),
-                                        self.show_fit_message))  # fmt: skip
+        self._history.on_update(g(self._history_moved, self.fit_status))
+        b_save.on_click(g(lambda _: self._files_done("save", f"Saved `{shown(self.app.save(self._out.value))}`"),
+                          self._files_error))  # fmt: skip
+        b_export.on_click(g(lambda _: self._files_done("export", f"Exported to `{shown(self.app.export(self._out.value))}`"),
+                            self._files_error))  # fmt: skip
+        b_dl_params.on_click(g(lambda e: self._download(e, "params.properties", self.app.files.params_text().encode()),
+                               self._files_error))  # fmt: skip
+        b_dl_res.on_click(g(lambda e: self._download(e, "workbench-result.zip", self.app.files.results_zip()),
+                            self._files_error))  # fmt: skip
         b_apply.on_click(lambda _: self.app.apply_grammar(self._source.value))
         b_cancel.on_click(lambda _: self.app.cancel_apply())
-        b_open.on_click(self._guarded(lambda _: self.app.open_scene(choice(self._scene.value, self._scene_names,
-                                                                           "scene")), self._show_scene_msg))  # fmt: skip
-        up_img.on_upload(self._guarded(lambda e: self._upload_image(e.target.value), self._show_scene_msg))
-        up_lik.on_upload(self._guarded(lambda e: self._upload_likelihood(e.target.value), self._show_scene_msg))
-        up_scr.on_upload(self._guarded(lambda e: self._upload_scribbles(e.target.value), self._show_scene_msg))
+        b_gsave.on_click(g(self._save_grammar, self._grammar_said))
+        b_revert.on_click(lambda _: self._revert())
+        b_undo.on_click(lambda _: self.app.brush.undo() or self.paint_status("nothing to undo"))
+        b_clear.on_click(lambda _: self.app.brush.clear())
+        b_open.on_click(g(lambda _: self.app.open_scene(choice(self._scene.value, tuple(self.app.scenes), "scene")),
+                          self._show_scene_msg))  # fmt: skip
+        b_open_folder.on_click(g(lambda _: self.app.open_folder(self._folder.value), self._show_scene_msg))
+        up_img.on_upload(g(lambda e: self._upload_image(e.target.value), self._show_scene_msg))
+        up_lik.on_upload(g(lambda e: self._upload_likelihood(e.target.value), self._show_scene_msg))
+        up_scr.on_upload(g(lambda e: self._upload_scribbles(e.target.value), self._show_scene_msg))
+        up_props.on_upload(g(lambda e: self._upload_properties(e.target.value), self._show_param_msg))
 
     def _button(self, label: str):
         self.buttons[label] = self.server.gui.add_button(label)
@@ -117,44 +177,121 @@ class Panels:
             except OSError as e:  # a folder that cannot be made or written
                 report(f"**Could not write**: {shown(e.strerror or type(e).__name__)} "
                        f"(`{shown(e.filename or '')}`)")  # fmt: skip
-            except ValueError as e:
+            except (ValueError, KeyError) as e:
                 report(f"**Refused**:\n{fenced(str(e))}")
 
         return callback
 
-    def _said(self, text: str) -> None:
-        self._fit_msg.content = text
+    # -- another scene --------------------------------------------------------------------------
+    def scene_changed(self, name: str) -> None:
+        """Point every scene-dependent widget at the app's (new) scene."""
+        app = self.app
+        labels = app.scene.labels
+        self._views = ("labels", "label map", "cost", "classifier argmax", "uncertainty",
+                       *(f"mask: {lab}" for lab in labels))  # fmt: skip
+        if self._view.value not in self._views:
+            self._view.value = "labels"
+            app.view_mode = "labels"
+        self._view.options = self._views
+        self._legend.content = legend(labels)
+        self._paint_labels = (*labels, ERASER)
+        self._paint_label.options = self._paint_labels
+        self._paint_label.value = labels[1] if len(labels) > 1 else labels[0]
+        self._scene_names = tuple(app.scenes)
+        self._scene.options = self._scene_names
+        self._scene.value = name
+        self._source.value = app.source
+        grammar = app.scene.grammar.file
+        self._grammar_path.value = self._relative(grammar) if not grammar.startswith("<") else "workbench-out/grammar.psml"
+        self._grammar_msg.content = ""
+        self._prev_energy = None
+        self.rebuild_sliders()
+        self.show_history(())
+        self.progress(0.0, running=False)
+        self.fit_status("*ready*")
+        self._show_settings()
+        self._show_tree()
+        self._scene_msg.content = f"`{shown(app.scene.path)}`"
+        self._paint_msg.content = ""
+
+    def _relative(self, path) -> str:
+        try:
+            return str(PurePath(path).relative_to(self.app.root))
+        except ValueError:
+            return f"workbench-out/{PurePath(path).name}"
 
     # -- typed, validated properties the app reads ---------------------------------------------
     def fit_settings(self) -> tuple[str, dict]:
         """The method and its settings as ``workbench fit`` takes them (seed for the CMA-ES
         methods; γ, ε, the gradient and the iteration limit for gd; the limit for lbfgs)."""
         method = choice(self._method.value, METHODS, "method")
+        s = self._settings
         if method in ("robust", "cmaes"):
-            return method, {"seed": int(number(self._seed.value, 0, 2**31 - 1, "seed"))}
+            return method, {"seed": int(number(s["seed"].value, 0, 2**31 - 1, "seed"))}
+        max_iter = int(number(s["max iterations"].value, 1, 100000, "max iterations"))
         if method == "lbfgs":
-            return method, {"max_iter": int(number(self._max_iter.value, 1, 100000, "max iterations"))}
-        return method, {"gamma": number(self._gamma.value, 1e-5, 10.0, "γ"),
-                        "eps": number(self._eps.value, 0.0, 1.0, "ε"),
-                        "gradient": choice(self._gradient.value, GRADIENTS, "gradient"),
-                        "max_iter": int(number(self._max_iter.value, 1, 100000, "max iterations"))}  # fmt: skip
+            return method, {"max_iter": max_iter}
+        return method, {"gamma": number(s["γ (gd)"].value, 1e-5, 10.0, "γ"),
+                        "eps": number(s["ε (gd)"].value, 0.0, 1.0, "ε"),
+                        "gradient": choice(s["gradient (gd)"].value, GRADIENTS, "gradient"),
+                        "max_iter": max_iter}  # fmt: skip
+
+    def fixed(self) -> frozenset[str]:
+        """The parameters whose fix toggle is on."""
+        names = self.app.objective.params.names
+        return frozenset(n for n, c in zip(names, self._fixes) if c.value is True)
+
+    @property
+    def fit_view(self) -> bool:
+        return self._fit_view.value is True
 
     @property
     def show_void(self) -> bool:
         return self._void.value is True
 
+    @property
+    def model_opacity(self) -> float:
+        v = self._opacity.value
+        return float(v) if isinstance(v, (int, float)) and 0.1 <= v <= 1.0 else 1.0
+
+    def see_through(self, opacity: float = 0.4) -> bool:
+        """Lower an opaque model's opacity (the slider shows it); True if it changed."""
+        if self.model_opacity < 1.0:
+            return False
+        self._opacity.value = opacity
+        return True
+
+    def brush_settings(self) -> tuple[int, float]:
+        """(label index or ERASE, radius in pixels) for the next stroke."""
+        lab = choice(self._paint_label.value, self._paint_labels, "paint label")
+        k = ERASE if lab == ERASER else self.app.scene.labels.index(lab)
+        return k, number(self._radius.value, 1, 40, "brush radius")
+
+    def classifier_kind(self) -> str:
+        return choice(self._classifier.value, CLASSIFIERS, "classifier")
+
+    def _show_settings(self) -> None:
+        """Show only the settings the chosen method reads."""
+        used = SETTINGS_OF.get(self._method.value, set())
+        for name, w in self._settings.items():
+            w.visible = name in used
+
     # -- parameters ----------------------------------------------------------------------------
     def rebuild_sliders(self) -> None:
-        for s in self._sliders:
-            s.remove()
-        self._sliders = []
+        for w in (*self._sliders, *self._fixes):
+            w.remove()
+        self._sliders, self._fixes = [], []
         ps = self.app.objective.params
+        gui = self.server.gui
         with self._param_folder:
             for p, v in zip(ps.params, self.app.theta):
-                s = self.server.gui.add_slider(p.name, min=p.min, max=p.max, step=p.step,
-                                               initial_value=float(v), disabled=p.fixed)  # fmt: skip
+                s = gui.add_slider(p.name, min=p.min, max=p.max, step=_slider_step(p), initial_value=float(v),
+                                   disabled=p.fixed)  # fmt: skip
                 s.on_update(self._slider_moved)
                 self._sliders.append(s)
+        with self._fix_folder:
+            for p in ps.params:
+                self._fixes.append(gui.add_checkbox(f"fix {p.name}", p.fixed, disabled=p.fixed))
 
     def _slider_moved(self, event) -> None:
         if event.client is None:  # our own set_slider_values
@@ -177,9 +314,25 @@ class Panels:
                 s.value = float(v)
 
     # -- publishing ----------------------------------------------------------------------------
-    def show_energy(self, rep, ms: float) -> None:
+    def show_energy(self, rep, ms: float, values: dict[str, float], label_map: np.ndarray) -> None:
+        scene = self.app.scene
+        npix = label_map.size
+        delta = "" if self._prev_energy is None else f" · Δ {rep.total - self._prev_energy:+,.1f}"
+        self._prev_energy = rep.total
         rows = " · ".join(f"{k} {v:,.0f}" for k, v in rep.per_label.items())
-        self._energy.content = f"**Energy** {rep.total:.1f}  \n{rows}  \n*{ms:.0f} ms derive+render+energy*"
+        lines = [f"**Energy** {rep.total:.1f} · {rep.total / npix:.4f} per pixel{delta}", rows]
+        if scene.truth_labels is not None and scene.truth_labels.shape == label_map.shape:
+            sc = segmentation_scores(label_map, scene.truth_labels, scene.labels)
+            lines.append(f"vs truth: pixel accuracy {100 * sc['pixel_accuracy']:.1f} % · mean IoU "
+                         f"{100 * sc['mean_iou']:.1f} %")  # fmt: skip
+        if scene.truth_params:
+            err = {k: abs(values[k] - v) / abs(v) * 100 if v else abs(values[k]) * 100
+                   for k, v in scene.truth_params.items() if k in values}  # fmt: skip
+            if err:
+                worst = max(err, key=err.get)
+                lines[-1] += f" · worst parameter error {err[worst]:.1f} % (`{shown(worst)}`)"
+        lines.append(f"*{ms:.0f} ms derive+render+energy*")
+        self._energy.content = "  \n".join(lines)
 
     def show_image(self, img) -> None:
         self._image.image = img
@@ -187,18 +340,36 @@ class Panels:
     def show_error(self, msg: str) -> None:
         self._grammar_msg.content = fenced(msg)
 
-    def show_fit_message(self, msg: str) -> None:
-        self._fit_msg.content = msg
+    def fit_status(self, msg: str) -> None:
+        self._status.content = msg
+
+    def paint_status(self, msg: str) -> None:
+        self._paint_msg.content = msg
 
     def _show_scene_msg(self, msg: str) -> None:
         self._scene_msg.content = msg
 
+    def _show_param_msg(self, msg: str) -> None:
+        self._param_msg.content = msg
+
+    def _files_done(self, which: str, msg: str) -> None:
+        self._files_said[which] = msg
+        self._files_msg.content = "  \n".join(m for m in self._files_said.values() if m)
+
+    def _files_error(self, msg: str) -> None:
+        self._files_msg.content = msg
+
     def show_history(self, history) -> None:
-        if not history:
+        """The energy plot (x: iteration number, y: E on a log scale) and the scrubber's range."""
+        n = len(history)
+        if not n:
             self._plot.data = (np.zeros(1), np.zeros(1))
-            return
-        it, e = np.array(history, float).T
-        self._plot.data = (it, e)
+        else:
+            self._plot.data = (np.arange(n, dtype=float), np.array([e.energy for e in history]))
+        with self.server.atomic():
+            self._history.max = max(1, n - 1)
+            self._history.value = max(0, n - 1)
+            self._history.disabled = n < 2
 
     def progress(self, value: float, running: bool) -> None:
         self._progress.value = value
@@ -209,11 +380,15 @@ class Panels:
 
     def apply_done(self, msg: str, *, ok: bool, sliders: bool = False) -> None:
         if not ok:
+            pos = error_position(msg)
             self._grammar_msg.content = f"**Error** (the last good model is kept)\n{fenced(msg)}"
-            self._tree.content = "*(derivation of the last good grammar)*\n\n" + self._tree.content.split("\n\n", 1)[-1]
+            self._listing.content = numbered_listing(self._source.value, pos[0] if pos else None)
+            self._tree.content = ("**Derivation — stale**: the table below is of the last good grammar, not "
+                                  "of the text in the editor.\n\n" + self._tree.content.split("\n\n", 1)[-1])  # fmt: skip
             return
         if sliders:
             self.rebuild_sliders()
+            self.show_history(())
         self._grammar_msg.content = msg
         self._show_tree()
 
@@ -223,17 +398,44 @@ class Panels:
         rules = Counter((sym, line) for _, sym, line in d.trace)
         labels = Counter(t.label for t in d.model.visible)
         lines = ["**Derivation**", "", "| rule (line) | applied |", "|---|---|"]
-        lines += [
-            f"| `{sym}` ({line}) | {n} |" for (sym, line), n in sorted(rules.items(), key=lambda x: x[0][1])
-        ]
+        lines += [f"| `{sym}` ({line}) | {n} |" for (sym, line), n in sorted(rules.items(), key=lambda x: x[0][1])]
         lines += ["", "| label | terminals |", "|---|---|"]
         lines += [f"| {lab} | {n} |" for lab, n in labels.items()]
         self._tree.content = "\n".join(lines)
+        self._listing.content = numbered_listing(app.source)
 
     # -- actions -------------------------------------------------------------------------------
     def _set_view(self, _event) -> None:
-        self.app.view_mode = choice(self._view.value, self._views, "view")
+        mode = self.app.view_mode = choice(self._view.value, self._views, "view")
+        scales = {"cost": (COST_VMAX, "cost, nats per pixel"), "uncertainty": (1.0, "uncertainty (normalised entropy)")}
+        if mode in scales:
+            self._scale.content = colour_scale(*scales[mode])
+        self._scale.visible = mode in scales
         self.app.request(self.app.theta)
+
+    def _history_moved(self, event) -> None:
+        if event.client is None:  # our own show_history
+            return
+        n = len(self.app.history)
+        self.app.fitter.jump(int(number(self._history.value, 0, max(0, n - 1), "history")))
+
+    def _download(self, event, name: str, content: bytes) -> None:
+        if event.client is None:
+            return
+        event.client.send_file_download(name, content, save_immediately=True)
+        self._files_done("export", f"Sent `{name}` ({len(content):,} bytes) to this browser.")
+
+    def _save_grammar(self, _event) -> None:
+        path = self.app.files.save_grammar(self._grammar_path.value, self._source.value)
+        self._grammar_said(f"Saved the editor's text to `{shown(path)}`.")
+
+    def _grammar_said(self, msg: str) -> None:
+        self._grammar_msg.content = msg
+
+    def _revert(self) -> None:
+        self._source.value = self.app.source
+        self._grammar_msg.content = "Reverted to the grammar on screen (the last one applied)."
+        self._show_tree()
 
     def _upload_image(self, f) -> None:
         cam = self.app.scene.camera
@@ -241,8 +443,6 @@ class Panels:
         self._scene_msg.content = f"Input image `{shown(f.name)}` loaded."
 
     def _upload_likelihood(self, f) -> None:
-        from pathlib import PurePath
-
         from ..io import gray01
 
         st = self.app.state
@@ -261,7 +461,7 @@ class Panels:
         st = self.app.state
         cam = st.scene.camera
         img = read_upload(f.name, f.content, (cam.height, cam.width), "RGBA")
-        kind = choice(self._classifier.value, CLASSIFIERS, "classifier")
+        kind = self.classifier_kind()
         self._scene_msg.content = f"Training a {kind} classifier on `{shown(f.name)}`…"
         try:
             prob, clf = classify_scribbles(st.scene.image, img, st.scene.labels, kind)
@@ -270,3 +470,7 @@ class Panels:
         if self.app.set_likelihood(prob, st.serial):
             self._scene_msg.content = (f"Likelihoods from **{kind}** on `{shown(f.name)}` ({clf.trained_on} "
                                        f"scribbled pixels, T = {clf.temperature:.2f}).")  # fmt: skip
+
+    def _upload_properties(self, f) -> None:
+        theta = self.app.files.load_properties(f.name, f.content)
+        self._param_msg.content = f"θ from `{shown(f.name)}` ({len(theta)} parameters)."

@@ -1,0 +1,265 @@
+"""The pieces behind the workbench's daily tools, against hand-worked cases: photo-plane picking,
+scribbles (from several threads), the stroke classifier, fix toggles, uploads of θ, Export."""
+
+import json
+import threading
+
+import numpy as np
+import pytest
+from conftest import DATASETS, free_port, wait_for
+
+from workbench.camera import Camera
+
+
+def cam():
+    return Camera.look_at((0.0, 0.0, 0.0), (0.0, 0.0, -1.0), yfov_deg=60.0, width=64, height=48)
+
+
+def test_a_ray_through_a_pixel_centre_meets_the_photo_plane_at_that_pixel():
+    from workbench.viewer.paint import pixel_of_ray
+
+    c = cam()
+    for u, v in ((0.5, 0.5), (31.5, 20.5), (63.5, 47.5)):
+        d = np.array([(u - c.cx) / c.fx, -(v - c.cy) / c.fy, -1.0])  # OpenGL camera = world here
+        np.testing.assert_allclose(pixel_of_ray(c, 5.0, (0, 0, 0), d), (u, v), atol=1e-9)
+    # from anywhere else: a ray aimed at the plane's top-left corner lands on pixel (0, 0)
+    tl = c.frustum_corners(5.0)[0]
+    o = np.array([3.0, -2.0, 4.0])
+    np.testing.assert_allclose(pixel_of_ray(c, 5.0, o, tl - o), (0.0, 0.0), atol=1e-9)
+    assert pixel_of_ray(c, 5.0, o, o - tl) is None  # pointing away
+    assert pixel_of_ray(c, 5.0, (0, 0, 0), (1.0, 0.0, 0.0)) is None  # parallel to the plane
+
+
+def test_the_photo_hangs_behind_the_far_side_of_the_model():
+    from workbench.model import Model, Terminal
+    from workbench.viewer.drawing import photo_depth
+
+    lo, hi = np.zeros(3), np.ones(3)
+    box = Terminal("a", "s", "box", np.array([-0.5, -0.5, -6.0]), np.eye(3), np.array([1.0, 1.0, 2.0]), lo, hi, lo, hi)
+    assert photo_depth(cam(), Model([box])) == pytest.approx(6.0 * 1.05)
+
+
+def test_discs_boxes_undo_and_clear_paint_the_pixels_a_loop_says():
+    from workbench.viewer.paint import ERASE, Scribbles
+
+    s = Scribbles(10, 12)
+    assert s.disc((4.0, 5.0), 2.0, 1)
+    want = np.full((10, 12), -1)
+    for y in range(10):
+        for x in range(12):
+            if (x + 0.5 - 4) ** 2 + (y + 0.5 - 5) ** 2 <= 4:
+                want[y, x] = 1
+    np.testing.assert_array_equal(s.targets(), want)
+    assert s.box((8.2, 1.0), (10.7, 3.0), 2)  # corners in any order, partly covered pixels included
+    want[1:3, 8:11] = 2
+    np.testing.assert_array_equal(s.targets(), want)
+    assert not s.box((20, 20), (30, 30), 2)  # outside the photo: nothing, and no undo entry
+    assert s.disc((4.0, 5.0), 1.0, ERASE)
+    assert s.undo() and s.undo()
+    np.testing.assert_array_equal(s.targets()[want == 1], 1)
+    assert (s.targets()[want == 2] == -1).all()
+    assert s.clear() and s.painted() == 0
+
+
+def test_strokes_from_many_threads_all_land():
+    from workbench.viewer.paint import Scribbles
+
+    s = Scribbles(40, 80)
+    go = threading.Barrier(8)
+
+    def paint(k):
+        go.wait()
+        for r in range(5):
+            s.box((k * 10, r * 8), (k * 10 + 10, r * 8 + 8), k)
+
+    threads = [threading.Thread(target=paint, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    np.testing.assert_array_equal(s.targets(), np.repeat(np.arange(8), 10)[None].repeat(40, 0))
+
+
+def test_the_stroke_classifier_agrees_with_the_full_one():
+    from conftest import scribbles_from
+
+    from workbench.classify import classify_scribbles, classify_strokes, scribble_targets
+    from workbench.scene import load_scene
+
+    s = load_scene(DATASETS / "three_blocks" / "scene.toml")
+    scr = scribbles_from(s.truth_labels, s.labels)
+    full, _ = classify_scribbles(s.image, scr, s.labels)
+    quick, _ = classify_strokes(s.image, scribble_targets(scr, s.labels), s.labels)
+    assert quick.shape == full.shape and np.allclose(quick.sum(0), 1.0, atol=1e-5)
+    assert (quick.argmax(0) == full.argmax(0)).mean() > 0.95
+    assert (quick.argmax(0) == s.truth_labels).mean() > 0.9
+
+
+def test_uncertainty_is_zero_when_sure_and_one_when_uniform():
+    from workbench.viewer.drawing import uncertainty
+
+    p = np.zeros((4, 1, 2))
+    p[:, 0, 0] = 0.25
+    p[2, 0, 1] = 1.0
+    np.testing.assert_allclose(uncertainty(p)[0], [1.0, 0.0], atol=1e-9)
+
+
+def test_a_key_press_moves_a_slider_a_hundredth_unless_the_properties_say():
+    from workbench.psml.properties import Parameter
+    from workbench.viewer.panels import _slider_step
+
+    assert _slider_step(Parameter("a", 8.5, 6.0, 14.0, 8.0 / 1000)) == pytest.approx(0.1)
+    assert _slider_step(Parameter("a", 3.0, 1.5, 4.0, 2.5 / 1000)) == pytest.approx(0.05)
+    assert _slider_step(Parameter("a", 3.0, 1.5, 4.0, 0.3)) == 0.3  # a `.step` given
+
+
+def test_fixed_parameters_stay_in_gd_and_lbfgs():
+    from workbench.fit import fit, objective_for
+    from workbench.scene import load_scene
+
+    s = load_scene(DATASETS / "three_blocks" / "scene.toml")
+    name = s.parameters.names[2]
+    for method in ("gd", "lbfgs"):
+        obj = objective_for(s, fixed={name})
+        res = fit(s, method, objective=obj, max_iter=4)
+        assert res.theta[2] == s.parameters.values[2]
+        assert np.abs(res.theta - s.parameters.values).max() > 1e-3
+    with pytest.raises(KeyError, match=r"unknown parameter.*nope"):
+        objective_for(s, fixed={"nope"})
+
+
+def test_theta_from_an_uploaded_properties_file():
+    from workbench.psml import PSMLError
+    from workbench.scene import load_scene
+    from workbench.viewer.files import theta_from_properties
+    from workbench.viewer.inputs import InputError
+
+    ps = load_scene(DATASETS / "three_blocks" / "scene.toml").parameters
+    a, b = ps.params[0], ps.params[1]
+    theta = theta_from_properties("t.properties", f"{a.name} = {a.min}\n{a.name}.max = 99\n".encode(), ps)
+    want = ps.values.copy()
+    want[0] = a.min
+    np.testing.assert_array_equal(theta, want)  # metadata ignored, the rest keep θ0
+    with pytest.raises(InputError, match=r"`t.properties` sets zz, which this grammar does not have"):
+        theta_from_properties("t.properties", b"zz = 1\n", ps)
+    with pytest.raises(PSMLError) as e:
+        theta_from_properties("t.properties", f"# x\n{b.name} = {b.max + 1}\n".encode(), ps)
+    assert str(e.value).startswith("t.properties:2:") and "outside its bounds" in str(e.value)
+    with pytest.raises(InputError, match="not UTF-8 text"):
+        theta_from_properties("t.properties", b"\xff\xfe", ps)
+
+
+@pytest.fixture(scope="module")
+def wb(tmp_path_factory):
+    from workbench.viewer import Workbench
+
+    wb = Workbench(DATASETS / "three_blocks", port=free_port(), root=tmp_path_factory.mktemp("root"))
+    yield wb
+    wb.close()
+
+
+def test_export_after_steps_says_how_theta_was_made(wb):
+    wb.reset()
+    for _ in range(2):
+        wb.step()
+    out = wb.export("steps")
+    doc = json.loads((out / "result.json").read_text())
+    assert doc["method"] == "steps" and doc["iterations"] == 2 and doc["seconds"] > 0
+    assert (out / "params.properties").read_text().startswith("# fitted by the browser workbench (Step clicks)")
+    np.testing.assert_allclose(list(doc["params"].values()), wb.theta)
+
+
+def test_strokes_painted_from_many_threads_retrain_once_they_settle(wb):
+    from workbench.viewer.brush import Stroke
+
+    wb.open_scene("three_blocks")
+    old = wb.scene.likelihood
+    truth = wb.scene.truth_labels
+    go = threading.Barrier(4)
+    spots = []
+    for k in range(4):
+        ys, xs = np.nonzero(truth == k)
+        spots.append((k, (xs[len(xs) // 2] + 0.5, ys[len(ys) // 2] + 0.5)))
+
+    def paint(k, xy):
+        go.wait()
+        wb.brush.paint(Stroke(k, xy, radius=4.0))
+
+    threads = [threading.Thread(target=paint, args=s) for s in spots]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    wait_for(lambda: wb.brush.idle.is_set() and wb.scene.likelihood is not old, timeout=60)
+    assert wb.brush.idle.wait(60)
+    t = wb.brush.targets()
+    for k, (x, y) in spots:
+        assert t[int(y), int(x)] == k
+    assert "Likelihoods from a **forest** on" in wb.panels._paint_msg.content
+    assert (wb.scene.likelihood.prob.argmax(0)[t >= 0] == t[t >= 0]).mean() > 0.9
+
+
+def test_a_scene_folder_under_the_root_opens_and_joins_the_list(wb):
+    from conftest import scene_copy
+
+    from workbench.viewer.inputs import InputError
+
+    dst = scene_copy(wb.root / "mine", "facade")  # root/mine/s/scene.toml
+    name = wb.open_folder("mine/s")
+    assert name == "mine/s" and wb.scene.path == dst / "scene.toml" and wb.scenes[name] == dst / "scene.toml"
+    assert wb.panels._scene.value == "mine/s" and "mine/s" in wb.panels._scene.options
+    with pytest.raises(InputError, match="outside"):
+        wb.open_folder(str(DATASETS / "house"))
+    with pytest.raises(InputError, match=r"holds no scene\.toml"):
+        wb.open_folder("mine")
+    wb.open_scene("three_blocks")
+
+
+def test_the_grammar_editor_saves_inside_the_root_and_marks_a_failed_apply_stale(wb):
+    from workbench.viewer.inputs import InputError
+
+    wb.open_scene("three_blocks")
+    text = "grammar Draft {\n  half a thought\n"  # does not parse: saved all the same
+    path = wb.files.save_grammar("drafts/draft.psml", text)
+    assert path == wb.root / "drafts" / "draft.psml" and path.read_text() == text
+    for bad, msg in (("../x.psml", "outside"), ("drafts/draft.txt", "ends in .psml"), ("drafts", "ends in .psml")):
+        with pytest.raises(InputError, match=msg):
+            wb.files.save_grammar(bad, text)
+    wb.panels._source.value = text
+    wb.apply_grammar(text)
+    assert wb.apply_idle.wait(30)
+    assert "**Error**" in wb.panels._grammar_msg.content
+    assert wb.panels._tree.content.startswith("**Derivation — stale**")
+    assert "background:rgba(230,60,60" in wb.panels._listing.content  # the error's line, highlighted
+    wb.panels._revert()
+    assert wb.panels._source.value == wb.source == wb.scene.grammar.source
+
+
+def test_view_estimation_from_the_fit_tab_moves_the_scene_camera(wb):
+    from workbench.viewer.fitting import FitRequest
+
+    wb.open_scene("three_blocks")
+    before = wb.scene.camera
+    wb.fitter.run(FitRequest("lbfgs", {"max_iter": 3}, fit_view=True))
+    wait_for(lambda: wb.last_fit is not None and not wb.fit_thread.is_alive(), timeout=120)
+    assert wb.last_fit.theta.shape == (len(wb.objective.params) + 4,)  # θg and θv
+    assert not np.allclose(wb.scene.camera.pose, before.pose)
+    np.testing.assert_allclose(wb.scene.camera.pose, wb.objective.camera.pose)
+    assert "lbfgs:" in wb.panels._status.content
+    wb.open_scene("three_blocks")
+
+
+def test_a_fit_says_why_it_ended():
+    from workbench.fit import FitResult
+    from workbench.optimize import Iteration
+    from workbench.viewer.fitting import FitRequest, ended
+
+    def res(n, stopped=False):
+        its = [Iteration(i, np.zeros(1), 1.0, 0, 0) for i in range(n + 1)]
+        return FitResult("gd", np.zeros(1), np.zeros(1), 1.0, 2.0, its, stopped=stopped)
+
+    gd = FitRequest("gd", {"max_iter": 5})
+    assert ended(gd, res(5)) == "iteration limit reached (5)"
+    assert ended(gd, res(3)) == "converged after 3 iterations"
+    assert ended(gd, res(2, stopped=True)) == "stopped at iteration 2"
+    assert ended(FitRequest("robust", {"seed": 0}), res(40)) == "finished (40 iterations)"

@@ -1,0 +1,141 @@
+"""Files to and from the page: Save/Export into folders under the served root, downloads to the
+browser (``send_file_download``), a ``.properties`` upload as θ, the grammar editor's Save.
+
+Paths from the page are checked with :func:`~.inputs.inside` (within ``--root``, never through a
+symlink out); uploaded text is parsed, never evaluated."""
+
+from __future__ import annotations
+
+import io
+import tempfile
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from ..fit import FitResult, write_fit
+from ..io import write_text_atomic
+from ..optimize import Iteration
+from ..psml import PSMLError, format_properties, parse_properties, write_properties
+from .inputs import MAX_UPLOAD_BYTES, InputError, inside, shown
+
+MAX_GRAMMAR_BYTES = 256 << 10
+MAX_PROPERTIES_BYTES = 1 << 20
+
+
+def theta_from_properties(name: str, content: bytes, params) -> np.ndarray:
+    """θ from an uploaded properties file: values for the grammar's own parameters (metadata keys
+    ignored), each within its bounds; a parameter it leaves out keeps its θ0 value."""
+    if len(content) > MAX_PROPERTIES_BYTES:
+        raise InputError(f"`{shown(name)}` is larger than {MAX_PROPERTIES_BYTES >> 20} MiB")
+    try:
+        text = content.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InputError(f"`{shown(name)}` is not UTF-8 text: upload a .properties file") from None
+    props = parse_properties(text, shown(name))
+    known = set(params.names)
+    keys = [k for k in props.keys() if not k.endswith((".min", ".max", ".step", ".fixed"))]  # noqa: SIM118
+    unknown = sorted(k for k in keys if k not in known)
+    if unknown:
+        raise InputError(f"`{shown(name)}` sets {', '.join(shown(k) for k in unknown[:5])}, which this grammar "
+                         f"does not have (its parameters: {', '.join(params.names)})")  # fmt: skip
+    if not keys:
+        raise InputError(f"`{shown(name)}` sets none of this grammar's parameters ({', '.join(params.names)})")
+    theta = params.values.copy()
+    for k in keys:
+        i = params.names.index(k)
+        v, p = props.number(k), params.params[i]
+        if not p.min <= v <= p.max:
+            raise props.error(k, f"{k} = {v:g} lies outside its bounds [{p.min:g}, {p.max:g}]",
+                              "move it inside, or widen the bounds in the scene's properties")  # fmt: skip
+        theta[i] = v
+    return theta
+
+
+class Files:
+    def __init__(self, app) -> None:
+        self.app = app
+
+    def folder(self, text: str) -> Path:
+        """The page's output folder, which must lie inside the served root."""
+        self.app.out_dir = inside(self.app.root, text, "output folder")
+        return self.app.out_dir
+
+    def _snapshot(self):
+        with self.app.lock:
+            return self.app.state, self.app.theta.copy()
+
+    def params_text(self) -> str:
+        st, theta = self._snapshot()
+        return format_properties(st.objective.params.with_values(theta), header=f"saved from the workbench: {st.scene.path}")
+
+    def save(self, folder: str | None = None) -> Path:
+        out = self.folder(folder) if folder is not None else self.app.out_dir
+        st, theta = self._snapshot()
+        path = out / "params.properties"
+        write_properties(path, st.objective.params.with_values(theta), header=f"saved from the workbench: {st.scene.path}")
+        return path
+
+    def result(self) -> FitResult:
+        """The fit behind the θ on screen: the last Run if θ is still its result, else the history
+        since the last Reset (Steps, jumps, slider moves) ending at θ."""
+        st, theta = self._snapshot()
+        fitter, obj = self.app.fitter, st.objective
+        res = fitter.last
+        if res is not None and np.array_equal(res.theta[: obj.n_model], theta):
+            return res
+        npix, hist = obj.npix, fitter.history
+        its = [Iteration(i, e.theta[: obj.n_model], e.energy / npix, 0, 0) for i, e in enumerate(hist[:-1])]
+        its.append(Iteration(len(its), theta, (self.app.last_energy or obj.report(theta).total) / npix, 0, 0))
+        what = "manual" if not hist else "steps"
+        return FitResult(what, st.theta0, theta, obj.report(theta).total, obj.report(st.theta0).total, its,
+                         seconds=fitter.seconds)  # fmt: skip
+
+    def export(self, folder: str | None = None) -> Path:
+        """Every file ``workbench fit`` writes, for the θ on screen."""
+        out = self.folder(folder) if folder is not None else self.app.out_dir
+        st, _ = self._snapshot()
+        res = self.result()
+        how = {"manual": "sliders set by hand", "steps": "Step clicks"}.get(res.method, f"Run with --method {res.method}")
+        write_fit(st.scene, st.objective, res, out, command=f"the browser workbench ({how})")
+        return out
+
+    def results_zip(self) -> bytes:
+        """:meth:`export`'s files as one zip, for a download."""
+        st, _ = self._snapshot()
+        res = self.result()
+        buf = io.BytesIO()
+        with tempfile.TemporaryDirectory(prefix="workbench-export-") as tmp:
+            write_fit(st.scene, st.objective, res, Path(tmp) / "result", command="the browser workbench (download)")
+            with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+                for f in sorted((Path(tmp) / "result").rglob("*")):
+                    if f.is_file():
+                        z.write(f, f.relative_to(tmp))
+        return buf.getvalue()
+
+    def save_grammar(self, path_text: str, text: str) -> Path:
+        """Write the editor's text to a ``.psml`` file inside the root (even if it does not parse:
+        the editor's work is never lost)."""
+        if not isinstance(text, str) or len(text.encode("utf-8", "replace")) > MAX_GRAMMAR_BYTES:
+            raise InputError(f"the grammar text must be at most {MAX_GRAMMAR_BYTES >> 10} KiB")
+        path = inside(self.app.root, path_text, "grammar file")
+        if path.suffix != ".psml":
+            raise InputError(f"`{shown(path_text)}`: a grammar file name ends in .psml")
+        if path.is_dir():
+            raise InputError(f"`{shown(path_text)}` is a folder; give a file name ending in .psml")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return write_text_atomic(path, text)
+
+    def load_properties(self, name: str, content: bytes) -> np.ndarray:
+        st, _ = self._snapshot()
+        try:
+            theta = theta_from_properties(name, content, st.objective.model_params)
+        except PSMLError as e:
+            raise InputError(str(e)) from None
+        self.app.fitter.forget_stepper()
+        self.app.panels.set_slider_values(theta)
+        self.app.request(theta)
+        return theta
+
+
+__all__ = ["MAX_UPLOAD_BYTES", "Files", "theta_from_properties"]

@@ -1,0 +1,188 @@
+"""Fitting from the page: Step, Run, Stop, Reset and the θ history, over the API ``workbench fit``
+uses. Every Step and every iteration of a Run appends (θ, E) to the history; the page's
+scrubber jumps back to any entry, which sets θ and shows that entry's energy again."""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..fit import VIEW_ROUNDS, FitResult, fit, objective_for
+from ..optimize import Iteration, make_optimizer
+from .inputs import InputError, fenced
+
+ITERATION_LIMITED = ("gd", "lbfgs")  # the methods whose iteration limit bounds the progress bar
+
+
+@dataclass(frozen=True)
+class Entry:
+    """One point of the history: θ (model and view part), total E, and what made it."""
+
+    theta: np.ndarray
+    energy: float
+    what: str
+
+
+@dataclass(frozen=True)
+class FitRequest:
+    """What the page asked for: method, its settings, the parameters held fixed, the view too."""
+
+    method: str
+    settings: dict
+    fixed: frozenset[str] = frozenset()
+    fit_view: bool = False
+
+
+def ended(req: FitRequest, res: FitResult) -> str:
+    """Why a fit ended, as a user reads it."""
+    n = len(res.history) - 1
+    if res.stopped:
+        return f"stopped at iteration {n}"
+    if req.fit_view:
+        return f"finished: {n} iterations, θg alone then with the view, {VIEW_ROUNDS} rounds"
+    limit = req.settings.get("max_iter")
+    if req.method in ITERATION_LIMITED and limit is not None and n >= limit:
+        return f"iteration limit reached ({limit})"
+    return f"converged after {n} iterations" if req.method in ITERATION_LIMITED else f"finished ({n} iterations)"
+
+
+class Fitter:
+    """The fit state of one workbench (shared by its tabs); its lists are replaced, never
+    mutated in place, under the app's lock."""
+
+    def __init__(self, app) -> None:
+        self.app = app
+        self.history: tuple[Entry, ...] = ()
+        self.thread: threading.Thread | None = None
+        self.last: FitResult | None = None
+        self.seconds = 0.0  # spent in Step and Run since the last Reset
+        self._stop = threading.Event()
+        self._stepper = None
+        self._step_lock = threading.Lock()  # Step clicks arrive on several threads: one at a time
+
+    def forget_stepper(self) -> None:
+        self._stepper = None
+
+    def _append(self, theta: np.ndarray, energy: float, what: str) -> None:
+        with self.app.lock:
+            self.history = (*self.history, Entry(np.array(theta, float), float(energy), what))
+
+    def objective(self, st, req: FitRequest):
+        return objective_for(st.scene, st.objective.renderer, fit_view=req.fit_view, fixed=req.fixed)
+
+    def step(self, req: FitRequest) -> float:
+        """One iteration of the requested method from the θ on screen; returns the new E."""
+        with self._step_lock:
+            return self._step(req)
+
+    def _step(self, req: FitRequest) -> float:
+        t0 = time.perf_counter()
+        with self.app.lock:
+            st = self.app.state
+            if self._stepper is None or self._stepper[0] != (req, st.serial):
+                obj = self.objective(st, req)
+                start = np.concatenate([self.app.theta, obj.params.values[obj.n_model :]])
+                it = make_optimizer(req.method, **req.settings).iterate(obj, start)
+                first = next(it)
+                self._stepper = ((req, st.serial), obj, it)
+                if not self.history:
+                    self._append(first.theta, first.energy * obj.npix, "start")
+            _, obj, it = self._stepper
+        try:
+            step = next(it)
+        except StopIteration:
+            self._stepper = None
+            self.app.panels.fit_status(f"{req.method}: nothing left to do (converged)")
+            return float(self.app.last_energy or 0.0)
+        self.seconds += time.perf_counter() - t0
+        self._append(step.theta, step.energy * obj.npix, f"step ({req.method})")
+        self._publish(step.theta, obj)
+        self.app.panels.fit_status(f"step {len(self.history) - 1} ({req.method})")
+        return step.energy * obj.npix
+
+    def run(self, req: FitRequest) -> None:
+        """Fit in a thread with :func:`~workbench.fit.fit`, as ``workbench fit`` does: same θ."""
+        with self.app.lock:  # a double click starts one fit
+            if self.thread is not None and self.thread.is_alive():
+                return
+            st, theta = self.app.state, self.app.theta.copy()
+            self._stop.clear()
+            self.thread = threading.Thread(target=self._run, args=(st, theta, req), name="workbench-fit", daemon=True)
+            self.thread.start()
+
+    def _run(self, st, theta: np.ndarray, req: FitRequest) -> None:
+        panels = self.app.panels
+        try:
+            obj = self.objective(st, req)  # its own counters and cache
+        except Exception as e:
+            panels.fit_status(f"fit failed:\n{fenced(str(e))}")
+            return
+        limit = req.settings.get("max_iter") if req.method in ITERATION_LIMITED and not req.fit_view else None
+        panels.progress(0.0 if limit else 100.0, running=True)  # no known end: an animated full bar
+        panels.fit_status(f"{req.method}: starting…")
+
+        def on_iteration(it: Iteration) -> None:
+            self._append(it.theta, it.energy * obj.npix, req.method)
+            if self.app.state.serial == st.serial:
+                self._publish(it.theta, obj)
+            if limit:
+                panels.progress(min(100.0, 100.0 * it.index / limit), running=True)
+            panels.fit_status(f"{req.method}: iteration {it.index}" + (f" of at most {limit}" if limit else ""))
+
+        try:
+            res = fit(st.scene, req.method, theta0=theta, objective=obj, on_iteration=on_iteration,
+                      should_stop=self._stop.is_set, **req.settings)  # fmt: skip
+        except Exception as e:
+            panels.fit_status(f"fit failed:\n{fenced(str(e))}")
+            panels.progress(0.0, running=False)
+            return
+        self.last, self.seconds = res, self.seconds + res.seconds
+        if self.app.state.serial == st.serial:
+            if obj.view is not None:  # the fitted view becomes the scene's camera
+                self.app.set_camera(obj.camera_at(res.theta), st.serial)
+            self._publish(res.theta, obj)
+        done = min(100.0, 100.0 * (len(res.history) - 1) / limit) if limit and res.stopped else 100.0
+        panels.progress(done, running=False)
+        panels.fit_status(f"{req.method}: {ended(req, res)} in {res.seconds:.1f} s, {res.renders} renders")
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def join(self) -> None:
+        if self.thread is not None and self.thread is not threading.current_thread():
+            self.thread.join(timeout=30)
+
+    def reset(self) -> None:
+        """Stop any fit, forget the history and go back to θ0."""
+        self.stop()
+        self.join()
+        with self.app.lock:
+            self.history, self._stepper, self.seconds, self.last = (), None, 0.0, None
+            theta0 = self.app.theta0
+        self.app.panels.fit_status("reset to θ0")
+        self._publish(theta0)
+
+    def jump(self, index: int) -> Entry:
+        """Go back to history entry ``index`` (θ and its energy)."""
+        with self.app.lock:
+            if not 0 <= index < len(self.history):
+                raise InputError(f"history: no entry {index} (there are {len(self.history)})")
+            entry = self.history[index]
+            self._stepper = None
+            n = self.app.objective.n_model
+        self.app.panels.set_slider_values(entry.theta[:n])
+        self.app.request(entry.theta[:n])
+        self.app.panels.fit_status(f"history entry {index} ({entry.what}): E {entry.energy:.1f}")
+        return entry
+
+    def _publish(self, theta: np.ndarray, obj=None) -> None:
+        n = obj.n_model if obj is not None else len(theta)
+        self.app.panels.set_slider_values(theta[:n])
+        self.app.panels.show_history(self.history)
+        self.app.request(theta[:n])
+
+
+__all__ = ["Entry", "FitRequest", "Fitter", "ended"]
