@@ -66,8 +66,19 @@ def look_through(page, wb):
     page.get_by_role("button", name="Look through camera").click()
     cam = wb.scene.camera
     wait_for(lambda: np.allclose(client_of(wb).camera.position, cam.eye, atol=1e-3)
-             and looks_along(client_of(wb).camera, cam) > 1 - 1e-6, timeout=20)  # fmt: skip
-    time.sleep(0.5)  # the browser's camera settles on the next frame
+             and looks_along(client_of(wb).camera, cam) > 1 - 1e-6
+             and np.allclose(client_of(wb).camera.up_direction, cam.pose[:3, 1], atol=1e-6), timeout=20)  # fmt: skip
+    settled(wb)
+
+
+def settled(wb, quiet: float = 0.6) -> None:
+    """Wait until the browser's camera reports stop changing (viser animates camera moves)."""
+    def still():
+        a = np.asarray(client_of(wb).camera.position).copy()
+        time.sleep(quiet)
+        return np.array_equal(a, client_of(wb).camera.position)
+
+    wait_for(still, timeout=20)
 
 
 def test_opening_facade_after_three_blocks_leaves_none_of_its_nodes(page, wb):
@@ -105,6 +116,7 @@ def test_a_click_ray_is_the_screen_ray_of_the_browser_camera(page, wb):
 
     got = []
     wb.server.scene.on_click(modifier="shift")(got.append)  # beside the brush's own
+    settled(wb)
     page.keyboard.down("Shift")
     page.mouse.click(300, 500)
     page.keyboard.up("Shift")

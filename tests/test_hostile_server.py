@@ -347,3 +347,47 @@ def test_a_scene_that_does_not_load_releases_the_port(tmp_path):
     wb = Workbench(DATASETS / "three_blocks", port=port)  # the port is free again
     assert wb.server.get_port() == port
     wb.close()
+
+
+def test_crafted_pointer_events_and_properties_cannot_put_html_in_the_page(wb, page, tmp_path):
+    wb.open_scene("three_blocks")
+    evil = "<img src=x onerror=alert(1)>"
+    wb.panels._paint_msg.content = ""
+    page.send({"type": "ScenePointerMessage", "event_type": "click", "ray_origin": [evil, 0, 0],
+               "ray_direction": [0, 0, 1], "screen_pos": [[0.5, 0.5]], "modifier": "shift"})  # fmt: skip
+    # viser itself converts the ray to floats and drops the connection: no callback, no message
+    from websockets.exceptions import ConnectionClosed
+
+    def closed():
+        try:
+            page.ws.recv(timeout=0.1)
+        except ConnectionClosed:
+            return True
+        except TimeoutError:
+            pass
+        return False
+
+    wait_for(closed)
+    assert wb.panels._paint_msg.content == ""
+    page = PageClient(wb.server.get_port())  # the server goes on for everyone else
+    page.ws.recv(timeout=10)
+    page.send({"type": "ScenePointerMessage", "event_type": "click", "ray_origin": [0, 0, float("nan")],
+               "ray_direction": [0, 0, 1], "screen_pos": [[0.5, 0.5]], "modifier": "shift"})  # fmt: skip
+    assert wait_for(lambda: wb.panels._paint_msg.content) == "**Not painted**: ray origin must be 3 finite numbers"
+    assert wb.brush.targets() is None  # nothing painted
+    # a properties value quoted back in a parse error arrives fenced, as code
+    name = wb.objective.params.names[0]
+    wb.panels._param_msg.content = ""
+    upload(page, wb.panels._upload_buttons["properties"], "p.properties", f"{name} = {evil}\n".encode())
+    msg = wait_for(lambda: wb.panels._param_msg.content)
+    assert evil in msg and msg.startswith("```") and msg.rstrip().endswith("```") and msg.count("```") == 2
+    page.close()
+
+
+def upload(page, handle, name: str, content: bytes) -> None:
+    """What the page sends for a one-part upload."""
+    uuid, t = handle._impl.uuid, f"t-{name}"
+    page.send({"type": "FileTransferStartUpload", "source_component_uuid": uuid, "transfer_uuid": t,
+               "filename": name, "mime_type": "text/plain", "part_count": 1, "size_bytes": len(content)})  # fmt: skip
+    page.send({"type": "FileTransferPart", "source_component_uuid": uuid, "transfer_uuid": t, "part_index": 0,
+               "content": content})  # fmt: skip

@@ -242,7 +242,7 @@ def test_view_estimation_from_the_fit_tab_moves_the_scene_camera(wb):
     before = wb.scene.camera
     wb.fitter.run(FitRequest("lbfgs", {"max_iter": 3}, fit_view=True))
     wait_for(lambda: wb.last_fit is not None and not wb.fit_thread.is_alive(), timeout=120)
-    assert wb.last_fit.theta.shape == (len(wb.objective.params) + 4,)  # θg and θv
+    assert len(wb.last_fit.history[-1].theta) == len(wb.objective.params)  # θg: the view went into the camera
     assert not np.allclose(wb.scene.camera.pose, before.pose)
     np.testing.assert_allclose(wb.scene.camera.pose, wb.objective.camera.pose)
     assert "lbfgs:" in wb.panels._status.content
@@ -263,3 +263,59 @@ def test_a_fit_says_why_it_ended():
     assert ended(gd, res(3)) == "converged after 3 iterations"
     assert ended(gd, res(2, stopped=True)) == "stopped at iteration 2"
     assert ended(FitRequest("robust", {"seed": 0}), res(40)) == "finished (40 iterations)"
+
+
+def test_a_change_of_scene_state_stops_a_run_and_a_step_waits_for_no_run(wb):
+    from workbench.viewer.fitting import FitRequest
+    from workbench.viewer.inputs import InputError
+
+    wb.open_scene("three_blocks")
+    wb.fitter.run(FitRequest("robust", {"seed": 0}))
+    wait_for(lambda: len(wb.history) >= 2, timeout=60)
+    with pytest.raises(InputError, match="a Run is going"):
+        wb.step()
+    layer = np.full(wb.scene.likelihood.shape, 0.3, np.float32)
+    assert wb.set_likelihood_layer("east", layer, wb.state.serial)  # an upload while it runs
+    n = len(wb.history)
+    wb.fitter.join()
+    assert not wb.fit_thread.is_alive() and wb.last_fit is None
+    assert len(wb.history) <= n + 1  # at most the iteration in flight when the upload landed
+    assert "the scene changed" in wb.panels._status.content
+    assert not wb.set_image(wb.scene.image.copy(), wb.state.serial - 1)  # an upload for an older scene
+    wb.open_scene("three_blocks")
+
+
+def test_a_stepped_view_and_reset_move_the_camera_and_back(wb, tmp_path):
+    from workbench.camera import camera_from_dict
+    from workbench.viewer.fitting import FitRequest
+
+    wb.open_scene("three_blocks")
+    cam0 = wb.scene.camera
+    req = FitRequest("gd", {"gamma": 0.02, "eps": 1e-7, "gradient": "exact", "max_iter": 10}, fit_view=True)
+    for _ in range(2):
+        wb.fitter.step(req)
+    moved = wb.scene.camera
+    assert moved is not cam0 and not np.allclose(moved.pose, cam0.pose)
+    assert wb.history[-1].camera is moved or np.allclose(wb.history[-1].camera.pose, moved.pose)
+    wb.fitter.jump(0)  # the start entry: scored with the scene's own camera
+    wait_for(lambda: np.allclose(wb.scene.camera.pose, cam0.pose))
+    wb.fitter.jump(2)
+    out = wb.export("view")
+    import tomllib
+
+    back = camera_from_dict(tomllib.loads((out / "camera.toml").read_text())["camera"])
+    np.testing.assert_allclose(back.pose, wb.scene.camera.pose, atol=1e-9)
+    wb.reset()
+    assert wb.scene.camera is cam0
+    wb.open_scene("three_blocks")
+
+
+def test_a_symlink_loop_under_the_root_is_refused_not_a_traceback(wb):
+    from workbench.viewer.app import scenes_available
+    from workbench.viewer.inputs import InputError
+
+    (wb.root / "loop").mkdir()
+    (wb.root / "loop" / "scene.toml").symlink_to(wb.root / "loop" / "scene.toml")
+    assert "loop" not in scenes_available(wb.root)
+    with pytest.raises(InputError, match="cannot be resolved"):
+        wb.open_folder("loop/scene.toml")

@@ -59,7 +59,10 @@ def scenes_available(root: Path | None = None) -> dict[str, Path]:
         root = root.resolve()
         for pattern in ("*/scene.toml", "*/*/scene.toml"):
             for p in sorted(root.glob(pattern)):
-                r = p.resolve()
+                try:
+                    r = p.resolve()
+                except (OSError, RuntimeError):  # a symlink loop: not a scene
+                    continue
                 if len(found) >= MAX_SCENES_LISTED or not r.is_relative_to(root) or r in found.values():
                     continue
                 found.setdefault(str(p.parent.relative_to(root)), r)
@@ -141,7 +144,7 @@ class Workbench:
             return False
         theta0 = old.theta0 if theta0 is None else theta0
         self.state = Session(scene, objective_for(scene, old.objective.renderer), theta0, serial)
-        self.fitter.forget_stepper()
+        self.fitter.session_changed()  # a fit on the old objective stops and publishes no more
         return True
 
     def open_scene(self, name: str) -> None:
@@ -172,7 +175,9 @@ class Workbench:
                 self.state = Session(scene, objective_for(scene, renderer), scene.parameters.values,
                                      old.serial + 1 if old else 0)  # fmt: skip
                 self.fitter.history, self.fitter.last, self.fitter.seconds = (), None, 0.0
-                self.fitter.forget_stepper()
+                self.fitter.session_changed()  # a Run clicked while the scene loaded
+                self.model = self.label_map = self.last_energy = None
+                self.camera0 = scene.camera  # Reset returns to it after a fitted view
                 self.theta = self.theta0.copy()
                 self.source = scene.grammar.source
                 self.scenes.setdefault(name, path)
@@ -253,14 +258,17 @@ class Workbench:
             self.panels.apply_done("Applied.", ok=True, sliders=changed)
         self.request(theta)
 
-    def set_image(self, image: np.ndarray) -> None:
+    def set_image(self, image: np.ndarray, serial: int) -> bool:
         """Show (and classify scribbles on) another photograph of the scene's size; painted
-        strokes belonged to the old one and are dropped."""
+        strokes belonged to the old one and are dropped. False if the scene changed since."""
         with self.lock:
             st = self.state
-            self._commit(replace(st.scene, image=image), st.serial)
-            self.brush.reset(st.serial, image.shape[:2])
+            if st.serial != serial or image.shape[:2] != st.scene.image.shape[:2]:
+                return False
+            self._commit(replace(st.scene, image=image), serial)
+            self.brush.reset(serial, image.shape[:2])
         self.request(self.theta)
+        return True
 
     def set_camera(self, camera: Camera, serial: int) -> bool:
         """Make ``camera`` the scene's (a fitted view); False if the scene changed since."""
@@ -342,12 +350,6 @@ class Workbench:
         self.current_view = img = self.view_image(st)
         draw_frustum(self.server, st.scene.camera, img, self.photo_depth)
         self.panels.show_image(img)
-
-    def redraw_overlay(self) -> None:
-        """Draw the overlay again (new strokes) without a new render."""
-        with self.lock:
-            st = self.state
-        self._draw_images(st)
 
     # -- fitting (the page's Fit tab) -----------------------------------------------------------
     def fit_request(self) -> FitRequest:

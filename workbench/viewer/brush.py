@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..classify import classify_strokes, make_classifier, scribble_palette
+from .inputs import InputError, fenced, finite
 from .paint import ERASE, Scribbles, draw_scribbles, pixel_of_ray, screen_ray
 from .worker import Newest
 
@@ -71,28 +72,33 @@ class Brush:
     def _guard(self, action) -> None:
         try:
             action()
+        except InputError as e:  # our own message, from checked parts
+            self.app.panels.paint_status(f"**Not painted**: {e}")
         except Exception as e:  # a page event must never kill viser's callback thread
-            self.app.panels.paint_status(f"**Not painted**: {type(e).__name__}: {e}")
+            self.app.panels.paint_status(f"**Not painted** ({type(e).__name__}):\n{fenced(str(e))}")
 
     def _click(self, event) -> None:
         label, radius = self.app.panels.brush_settings()
         st = self.app.state
-        xy = pixel_of_ray(st.scene.camera, self.app.photo_depth, event.ray_origin, event.ray_direction)
+        o, d = finite(event.ray_origin, 3, "ray origin"), finite(event.ray_direction, 3, "ray direction")
+        xy = pixel_of_ray(st.scene.camera, self.app.photo_depth, o, d)
         self.paint(Stroke(label, self._checked(xy), radius=radius), t0=time.perf_counter())
 
     def _rect(self, event) -> None:
         label, _ = self.app.panels.brush_settings()
         cam, c = self.app.state.scene.camera, event.client.camera
         corners = []
+        pose = finite(c.position, 3, "camera position"), finite(c.wxyz, 4, "camera rotation")
+        fov, aspect = finite([c.fov, c.aspect], 2, "camera fov and aspect")
         for sxy in (event.screen_min, event.screen_max):
-            o, d = screen_ray(c.position, c.wxyz, c.fov, c.aspect, sxy)
+            o, d = screen_ray(*pose, fov, aspect, finite(sxy, 2, "screen point"))
             corners.append(self._checked(pixel_of_ray(cam, self.app.photo_depth, o, d)))
         self.paint(Stroke(label, corners[0], corners[1]), t0=time.perf_counter())
 
     @staticmethod
     def _checked(xy) -> tuple[float, float]:
         if xy is None or not np.isfinite(xy).all():
-            raise ValueError("the stroke misses the photo plane: click on the photo (Look through camera helps)")
+            raise InputError("the stroke misses the photo plane: click on the photo (Look through camera helps)")
         return float(xy[0]), float(xy[1])
 
     # -- strokes → likelihoods ------------------------------------------------------------------
@@ -122,7 +128,7 @@ class Brush:
             self._changed(self._serial, None)
 
     def _changed(self, serial: int, t0: float | None) -> None:
-        self.app.redraw_overlay()
+        self.app.request(self.app.theta)  # the strokes on the overlay, drawn by the render worker
         self._worker.post((serial, t0 or time.perf_counter()))
 
     def features(self, image: np.ndarray, kind: str) -> np.ndarray:
@@ -140,7 +146,7 @@ class Brush:
         try:
             self._train_checked(serial, t0)
         except Exception as e:  # keep the worker alive; say what went wrong
-            self.app.panels.paint_status(f"**Classifier failed**: {type(e).__name__}: {e}")
+            self.app.panels.paint_status(f"**Classifier failed** ({type(e).__name__}):\n{fenced(str(e))}")
 
     def _train_checked(self, serial: int, t0: float) -> None:
         st = self.app.state

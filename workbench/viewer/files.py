@@ -16,7 +16,7 @@ import numpy as np
 from ..fit import FitResult, write_fit
 from ..io import write_text_atomic
 from ..optimize import Iteration
-from ..psml import PSMLError, format_properties, parse_properties, write_properties
+from ..psml import format_properties, parse_properties, write_properties
 from .inputs import MAX_UPLOAD_BYTES, InputError, inside, shown
 
 MAX_GRAMMAR_BYTES = 256 << 10
@@ -41,6 +41,10 @@ def theta_from_properties(name: str, content: bytes, params) -> np.ndarray:
                          f"does not have (its parameters: {', '.join(params.names)})")  # fmt: skip
     if not keys:
         raise InputError(f"`{shown(name)}` sets none of this grammar's parameters ({', '.join(params.names)})")
+    fixed = [k for k in keys if params[k].fixed]
+    if fixed:
+        raise InputError(f"`{shown(name)}` sets {', '.join(shown(k) for k in fixed[:5])}, fixed in this scene's "
+                         "properties (`.fixed = true`): leave it out")  # fmt: skip
     theta = params.values.copy()
     for k in keys:
         i = params.names.index(k)
@@ -98,6 +102,15 @@ class Files:
         res = self.result()
         how = {"manual": "sliders set by hand", "steps": "Step clicks"}.get(res.method, f"Run with --method {res.method}")
         write_fit(st.scene, st.objective, res, out, command=f"the browser workbench ({how})")
+        cam = st.scene.camera
+        if cam is not self.app.camera0:  # a fitted view: the camera to paste into scene.toml
+            from ..synth import camera_toml
+
+            table = {"width": cam.width, "height": cam.height, "eye": cam.eye.tolist(),
+                     "target": (cam.eye - cam.pose[:3, 2] * self.app.photo_depth).tolist(),
+                     "up": cam.pose[:3, 1].tolist(), "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
+                     "znear": cam.znear, "zfar": cam.zfar}  # fmt: skip
+            write_text_atomic(out / "camera.toml", f"# the view fitted in the browser workbench\n{camera_toml(table)}")
         return out
 
     def results_zip(self) -> bytes:
@@ -128,10 +141,7 @@ class Files:
 
     def load_properties(self, name: str, content: bytes) -> np.ndarray:
         st, _ = self._snapshot()
-        try:
-            theta = theta_from_properties(name, content, st.objective.model_params)
-        except PSMLError as e:
-            raise InputError(str(e)) from None
+        theta = theta_from_properties(name, content, st.objective.model_params)  # a PSMLError is shown fenced
         self.app.fitter.forget_stepper()
         self.app.panels.set_slider_values(theta)
         self.app.request(theta)

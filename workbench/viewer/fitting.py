@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
+from ..camera import Camera
 from ..fit import VIEW_ROUNDS, FitResult, fit, objective_for
 from ..optimize import Iteration, make_optimizer
 from .inputs import InputError, fenced
@@ -19,10 +20,11 @@ ITERATION_LIMITED = ("gd", "lbfgs")  # the methods whose iteration limit bounds 
 
 @dataclass(frozen=True)
 class Entry:
-    """One point of the history: θ (model and view part), total E, and what made it."""
+    """One point of the history: θg, total E, the camera it was scored with, and what made it."""
 
     theta: np.ndarray
     energy: float
+    camera: Camera
     what: str
 
 
@@ -66,31 +68,44 @@ class Fitter:
     def forget_stepper(self) -> None:
         self._stepper = None
 
-    def _append(self, theta: np.ndarray, energy: float, what: str) -> None:
+    def session_changed(self) -> None:
+        """The scene, grammar or likelihoods changed: a Run on the old objective stops (and
+        publishes nothing more), and the next Step starts afresh."""
+        self._stop.set()
+        self._stepper = None
+
+    def _append(self, st, obj, theta: np.ndarray, energy: float, what: str) -> bool:
+        """Add an entry unless the session changed since ``st`` (then the entry is not this one's)."""
+        entry = Entry(np.array(theta[: obj.n_model], float), float(energy), obj.camera_at(theta), what)
         with self.app.lock:
-            self.history = (*self.history, Entry(np.array(theta, float), float(energy), what))
+            if self.app.state is not st:
+                return False
+            self.history = (*self.history, entry)
+            return True
 
     def objective(self, st, req: FitRequest):
         return objective_for(st.scene, st.objective.renderer, fit_view=req.fit_view, fixed=req.fixed)
 
     def step(self, req: FitRequest) -> float:
         """One iteration of the requested method from the θ on screen; returns the new E."""
-        with self._step_lock:
+        if self.thread is not None and self.thread.is_alive():
+            raise InputError("a Run is going: Stop it before stepping")
+        with self._step_lock:  # Step clicks arrive on several threads: one at a time
             return self._step(req)
 
     def _step(self, req: FitRequest) -> float:
         t0 = time.perf_counter()
         with self.app.lock:
-            st = self.app.state
-            if self._stepper is None or self._stepper[0] != (req, st.serial):
-                obj = self.objective(st, req)
-                start = np.concatenate([self.app.theta, obj.params.values[obj.n_model :]])
-                it = make_optimizer(req.method, **req.settings).iterate(obj, start)
-                first = next(it)
-                self._stepper = ((req, st.serial), obj, it)
-                if not self.history:
-                    self._append(first.theta, first.energy * obj.npix, "start")
-            _, obj, it = self._stepper
+            st, theta, stepper = self.app.state, self.app.theta.copy(), self._stepper
+        if stepper is None or stepper[0] != req or stepper[1] is not st:
+            obj = self.objective(st, req)
+            start = np.concatenate([theta, obj.params.values[obj.n_model :]])
+            it = make_optimizer(req.method, **req.settings).iterate(obj, start)
+            first = next(it)  # outside the lock: a CMA-ES generation renders a whole population
+            stepper = self._stepper = (req, st, obj, it)
+            if not self.history:
+                self._append(st, obj, first.theta, first.energy * obj.npix, "start")
+        _, _, obj, it = stepper
         try:
             step = next(it)
         except StopIteration:
@@ -98,8 +113,11 @@ class Fitter:
             self.app.panels.fit_status(f"{req.method}: nothing left to do (converged)")
             return float(self.app.last_energy or 0.0)
         self.seconds += time.perf_counter() - t0
-        self._append(step.theta, step.energy * obj.npix, f"step ({req.method})")
+        if not self._append(st, obj, step.theta, step.energy * obj.npix, f"step ({req.method})"):
+            return float(self.app.last_energy or 0.0)  # the scene changed while it ran
         self._publish(step.theta, obj)
+        if obj.view is not None:  # the stepped view becomes the scene's camera (the next Step starts there)
+            self.app.set_camera(obj.camera_at(step.theta), st.serial)
         self.app.panels.fit_status(f"step {len(self.history) - 1} ({req.method})")
         return step.energy * obj.npix
 
@@ -125,9 +143,9 @@ class Fitter:
         panels.fit_status(f"{req.method}: starting…")
 
         def on_iteration(it: Iteration) -> None:
-            self._append(it.theta, it.energy * obj.npix, req.method)
-            if self.app.state.serial == st.serial:
-                self._publish(it.theta, obj)
+            if not self._append(st, obj, it.theta, it.energy * obj.npix, req.method):
+                return
+            self._publish(it.theta, obj)
             if limit:
                 panels.progress(min(100.0, 100.0 * it.index / limit), running=True)
             panels.fit_status(f"{req.method}: iteration {it.index}" + (f" of at most {limit}" if limit else ""))
@@ -139,13 +157,19 @@ class Fitter:
             panels.fit_status(f"fit failed:\n{fenced(str(e))}")
             panels.progress(0.0, running=False)
             return
-        self.last, self.seconds = res, self.seconds + res.seconds
-        if self.app.state.serial == st.serial:
-            if obj.view is not None:  # the fitted view becomes the scene's camera
-                self.app.set_camera(obj.camera_at(res.theta), st.serial)
-            self._publish(res.theta, obj)
         done = min(100.0, 100.0 * (len(res.history) - 1) / limit) if limit and res.stopped else 100.0
         panels.progress(done, running=False)
+        if self.app.state is not st:  # an Apply, upload or stroke meanwhile: this fit is of the old one
+            panels.fit_status(f"{req.method}: stopped at iteration {len(res.history) - 1}: the scene changed "
+                              "(an Apply, an upload or a stroke) while it ran")  # fmt: skip
+            return
+        n = obj.n_model  # the result as of the scene from now on: θg, the fitted view as its camera
+        self.last = replace(res, theta=res.theta[:n], theta0=res.theta0[:n],
+                            history=[replace(h, theta=h.theta[:n]) for h in res.history])  # fmt: skip
+        self.seconds += res.seconds
+        self._publish(res.theta, obj)
+        if obj.view is not None:
+            self.app.set_camera(obj.camera_at(res.theta), st.serial)
         panels.fit_status(f"{req.method}: {ended(req, res)} in {res.seconds:.1f} s, {res.renders} renders")
 
     def stop(self) -> None:
@@ -156,25 +180,28 @@ class Fitter:
             self.thread.join(timeout=30)
 
     def reset(self) -> None:
-        """Stop any fit, forget the history and go back to θ0."""
+        """Stop any fit, forget the history and go back to θ0 (and the scene's own camera)."""
         self.stop()
         self.join()
         with self.app.lock:
             self.history, self._stepper, self.seconds, self.last = (), None, 0.0, None
-            theta0 = self.app.theta0
+            st, theta0, camera0 = self.app.state, self.app.theta0, self.app.camera0
+        if st.scene.camera is not camera0:
+            self.app.set_camera(camera0, st.serial)
         self.app.panels.fit_status("reset to θ0")
         self._publish(theta0)
 
     def jump(self, index: int) -> Entry:
-        """Go back to history entry ``index`` (θ and its energy)."""
+        """Go back to history entry ``index``: its θg, its camera, so its energy."""
         with self.app.lock:
             if not 0 <= index < len(self.history):
                 raise InputError(f"history: no entry {index} (there are {len(self.history)})")
-            entry = self.history[index]
+            entry, st = self.history[index], self.app.state
             self._stepper = None
-            n = self.app.objective.n_model
-        self.app.panels.set_slider_values(entry.theta[:n])
-        self.app.request(entry.theta[:n])
+        if st.scene.camera is not entry.camera:
+            self.app.set_camera(entry.camera, st.serial)
+        self.app.panels.set_slider_values(entry.theta)
+        self.app.request(entry.theta)
         self.app.panels.fit_status(f"history entry {index} ({entry.what}): E {entry.energy:.1f}")
         return entry
 

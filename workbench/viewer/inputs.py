@@ -51,12 +51,26 @@ def vector(values, lower: np.ndarray, upper: np.ndarray, what: str = "θ") -> np
     return np.clip(v, lower, upper)
 
 
+def finite(value: object, n: int, what: str) -> np.ndarray:
+    """``n`` finite numbers (a ray, a screen point, a camera pose sent by the page)."""
+    try:
+        v = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise InputError(f"{what} must be {n} numbers") from None
+    if v.shape != (n,) or not np.isfinite(v).all():
+        raise InputError(f"{what} must be {n} finite numbers")
+    return v
+
+
 def inside(root: Path, text: object, what: str = "folder") -> Path:
     """``text`` as a path inside ``root`` (relative to it, or absolute but within it)."""
     if not isinstance(text, str) or not text.strip() or "\x00" in text or len(text) > 1024:
         raise InputError(f"{what}: give the name of a folder inside {shown(root)}")
     root = root.resolve()
-    resolved = (root / text.strip()).resolve()  # an absolute path replaces root; symlinks are followed
+    try:
+        resolved = (root / text.strip()).resolve()  # an absolute path replaces root; symlinks are followed
+    except (OSError, RuntimeError):  # a symlink loop
+        raise InputError(f"{what} `{shown(text.strip())}` cannot be resolved (a symlink loop?)") from None
     if not resolved.is_relative_to(root) or resolved == root:
         raise InputError(f"{what} `{shown(text.strip())}` is outside {shown(root)}: the workbench writes only "
                          "into folders inside it (start `workbench serve --root DIR` to change that)")  # fmt: skip

@@ -179,6 +179,8 @@ class Panels:
                        f"(`{shown(e.filename or '')}`)")  # fmt: skip
             except (ValueError, KeyError) as e:
                 report(f"**Refused**:\n{fenced(str(e))}")
+            except Exception as e:  # a bug, or a render that failed: say so, never a silent traceback
+                report(f"**Failed** ({type(e).__name__}):\n{fenced(str(e))}")
 
         return callback
 
@@ -438,9 +440,10 @@ class Panels:
         self._show_tree()
 
     def _upload_image(self, f) -> None:
-        cam = self.app.scene.camera
-        self.app.set_image(read_upload(f.name, f.content, (cam.height, cam.width), "RGB"))
-        self._scene_msg.content = f"Input image `{shown(f.name)}` loaded."
+        st = self.app.state
+        cam = st.scene.camera
+        if self.app.set_image(read_upload(f.name, f.content, (cam.height, cam.width), "RGB"), st.serial):
+            self._scene_msg.content = f"Input image `{shown(f.name)}` loaded."
 
     def _upload_likelihood(self, f) -> None:
         from ..io import gray01
