@@ -13,13 +13,12 @@ maps against the ground truth (unlabelled pixels left out):
 from __future__ import annotations
 
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
 
 from . import artdeco as A
+from .cluster import engine
 from .metrics import confusion, scores_from_confusion
 
 VARIANTS = ("classifier", "grammar", "oracle", "perspective")
@@ -70,27 +69,19 @@ def fit_labels(problem: A.Problem, prob: np.ndarray, settings: dict = FIT) -> tu
     return A.to_classes(full.label_map(res.theta)), info
 
 
-_CLF = None
-
-
-def _init(clf) -> None:
-    global _CLF
-    _CLF = clf
-
-
-def _facade(job: tuple[str, int, float, float, dict]) -> dict:
+def _facade(job: tuple[str, int, float, float, dict], clf) -> dict:
     data, i, yaw, pitch, settings = job
     n = len(A.CLASSES)
     out: dict = {"index": i, "cm": {}, "maps": {}, "fits": {}}
     front = A.problem(Path(data), i)
-    prob = _CLF.predict_proba(front.image)
+    prob = clf.predict_proba(front.image)
     out["maps"]["classifier"] = A.to_classes(prob.argmax(0))
-    out["maps"]["grammar"], out["fits"]["grammar"] = fit_labels(front, A.pixel_likelihoods(prob, _CLF.prior), settings)
+    out["maps"]["grammar"], out["fits"]["grammar"] = fit_labels(front, A.pixel_likelihoods(prob, clf.prior), settings)
     out["maps"]["oracle"], out["fits"]["oracle"] = fit_labels(front, A.oracle_probabilities(front.truth), settings)
     turned = A.problem(Path(data), i, perspective=True, yaw=yaw, pitch=pitch)
-    tprob = _CLF.predict_proba(turned.image)
+    tprob = clf.predict_proba(turned.image)
     out["maps"]["perspective"], out["fits"]["perspective"] = fit_labels(
-        turned, A.pixel_likelihoods(tprob, _CLF.prior), settings)
+        turned, A.pixel_likelihoods(tprob, clf.prior), settings)
     out["maps"]["perspective_classifier"] = A.to_classes(np.where(turned.valid, tprob.argmax(0), 0))
     for k, m in out["maps"].items():
         truth = turned.truth if k.startswith("perspective") else front.truth
@@ -120,7 +111,8 @@ def side_by_side(r: dict) -> np.ndarray:
 
 
 def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None = None, limit: int | None = None,
-        yaw: float = 30.0, pitch: float = 10.0, examples: int = 3, quick: bool = False, log=print) -> dict:  # fmt: skip
+        yaw: float = 30.0, pitch: float = 10.0, examples: int = 3, quick: bool = False, scheduler: str | None = None,
+        log=print) -> dict:  # fmt: skip
     """The benchmark document (see the module docstring); side-by-side PNGs under ``out``."""
     from .io import write_image_atomic
 
@@ -131,8 +123,11 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     clf = train_classifier(data, log=log)
     settings = QUICK_FIT if quick else FIT
     results = []
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_init, initargs=(clf,)) as pool:
-        for r in pool.map(_facade, [(str(data), i, yaw, pitch, settings) for i in indices]):
+    with engine(scheduler, workers) as client:  # one task per facade, on Dask (cluster.py)
+        shared = client.scatter(clf, broadcast=True)  # sent to every worker once
+        jobs = [(str(data), i, yaw, pitch, settings) for i in indices]
+        for fut in client.map(_facade, jobs, clf=shared, pure=False):
+            r = fut.result()
             acc = {k: np.trace(c) / max(c.sum(), 1) for k, c in r["cm"].items()}
             log(f"facade_{r['index']:<3} classifier {acc['classifier']:.3f}  grammar {acc['grammar']:.3f}  "
                 f"oracle {acc['oracle']:.3f}  perspective {acc['perspective']:.3f}  "

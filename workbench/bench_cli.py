@@ -46,7 +46,7 @@ def cmd_suite(args) -> int:
     doc = suite.run({p.parent.name: p for p in paths}, trials=args.trials, methods=tuple(args.methods.split(",")),
                     seed=args.seed, workers=args.workers, speed_repeat=args.repeat,
                     fit_view=tuple(args.fit_view.split(",")) if args.fit_view else (),
-                    view_offset=args.view_offset)  # fmt: skip
+                    view_offset=args.view_offset, scheduler=args.scheduler)  # fmt: skip
     print(suite.table(doc))
     _write(doc, args.json)
     return 0
@@ -79,7 +79,7 @@ def cmd_artdeco(args) -> int:
         raise ValueError(f"{args.data or '../shared/datasets/artdeco'}: no Art-deco dataset here (expected "
                          "images/facade_N.png and labels/facade_N.png); pass --data DIR")  # fmt: skip
     doc = artdeco_bench.run(data, args.split, workers=args.workers, out=Path(args.out), limit=args.limit,
-                            yaw=args.yaw, pitch=args.pitch, quick=args.quick)  # fmt: skip
+                            yaw=args.yaw, pitch=args.pitch, quick=args.quick, scheduler=args.scheduler)  # fmt: skip
     print(artdeco_bench.table(doc))
     _write(doc, args.json)
     return 0
@@ -106,6 +106,8 @@ def register(sub) -> None:
                    "paper's one-sided differences; lbfgs and cmaes too)")  # fmt: skip
     c.add_argument("--seed", type=COUNT, default=0)
     c.add_argument("--workers", type=POSITIVE_COUNT, help="trials run side by side (default: cores, at most 4)")
+    c.add_argument("--scheduler", metavar="tcp://HOST:8786", help="run the trials on this Dask scheduler's workers "
+                   "(default: a local cluster of --workers processes)")  # fmt: skip
     c.add_argument("--repeat", type=POSITIVE_COUNT, default=20, help="calls per speed measurement")
     c.add_argument("--fit-view", dest="fit_view", nargs="?", const="yaw,pitch", metavar="NAMES",
                    help="start each trial from a wrong camera and estimate these view parameters too")  # fmt: skip
@@ -134,6 +136,8 @@ def register(sub) -> None:
                    help="test: facades 50–79 (default); train: 1–49 (in-sample)")
     c.add_argument("--limit", type=POSITIVE_COUNT, help="only the first N facades of the split")
     c.add_argument("--workers", type=POSITIVE_COUNT, default=2, help="facades fitted side by side")
+    c.add_argument("--scheduler", metavar="tcp://HOST:8786", help="fit on this Dask scheduler's workers "
+                   "(default: a local cluster of --workers processes)")  # fmt: skip
     c.add_argument("--yaw", type=FINITE, default=30.0, help="perspective variant: camera yaw (degrees)")
     c.add_argument("--pitch", type=FINITE, default=10.0, help="perspective variant: camera pitch (degrees)")
     c.add_argument("--quick", action="store_true",

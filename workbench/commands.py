@@ -181,6 +181,48 @@ def cmd_fit(args) -> int:
     return 0
 
 
+def cmd_fit_many(args) -> int:
+    from .cluster import engine, fit_many, table
+
+    paths = []
+    for text in args.scenes:
+        p = Path(text)
+        p = p / "scene.toml" if p.is_dir() else p
+        if not p.is_file():
+            raise ValueError(f"{text}: no such scene (give a scene.toml or its folder)")
+        paths.append(p.resolve())
+    if args.max_iter is not None and args.method not in ("gd", "lbfgs"):
+        raise PSMLError("--max-iter applies to --method gd or lbfgs only", file="<command line>")
+    settings = {"seed": args.seed} if args.method in ("robust", "cmaes") else {}
+    if args.max_iter is not None:
+        settings["max_iter"] = args.max_iter
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(paths), desc=f"fit-many {args.method}", unit="scene", file=sys.stderr)
+
+    def on_done(name: str, row: dict) -> None:
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix_str(f"{name}: {row['status']}")
+        if row["status"] == "failed":
+            print(f"{name}: failed: {row['error']}", file=sys.stderr)
+
+    try:
+        with engine(args.scheduler, args.workers) as client:
+            doc = fit_many(paths, Path(args.out), client, method=args.method, settings=settings, force=args.force,
+                           on_done=on_done)  # fmt: skip
+    finally:
+        if bar is not None:
+            bar.close()
+    if not args.quiet:
+        print(table(doc))
+        print(f"{len(paths)} scenes on {doc['workers']} workers in {doc['wall_seconds']:.1f} s; "
+              f"{doc['failed']} failed → {Path(args.out) / 'summary.json'}")  # fmt: skip
+    return 1 if doc["failed"] else 0
+
+
 def cmd_synth(args) -> int:
     from .io import read_toml
     from .psml import read_properties
@@ -271,6 +313,19 @@ def register(sub) -> None:
     c.add_argument("--blob-radius", dest="blob_radius", type=POSITIVE, default=10.0)
     c.add_argument("--out", required=True, metavar="DIR")
     c.set_defaults(func=cmd_synth)
+
+    c = sub.add_parser("fit-many", help="fit many scenes on Dask (a local cluster, or a scheduler by address)")
+    c.add_argument("scenes", nargs="+", metavar="SCENE", help="scene files or folders")
+    c.add_argument("--out", required=True, metavar="DIR", help="results in DIR/<scene-name>/, DIR/summary.json")
+    c.add_argument("--method", default="robust", choices=METHODS)
+    c.add_argument("--seed", type=COUNT, default=0)
+    c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd / lbfgs iteration limit")
+    c.add_argument("--scheduler", metavar="tcp://HOST:8786", help="a running Dask scheduler (default: a local "
+                   "cluster of --workers processes, started and closed here)")  # fmt: skip
+    c.add_argument("--workers", type=POSITIVE_COUNT, help="local worker processes (default: one per core)")
+    c.add_argument("--force", action="store_true", help="fit again scenes that already have a result.json")
+    c.add_argument("--quiet", action="store_true", help="no progress bar or table")
+    c.set_defaults(func=cmd_fit_many)
 
     register_classify(sub)
     register_serve(sub)

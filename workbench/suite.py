@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import ProcessPoolExecutor
-from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+
+from .cluster import engine, n_workers
 
 SUCCESS_PCT = 2.0
 SUITE_SCENES = ("three_blocks", "facade", "house", "silo", "mug")
@@ -104,7 +104,7 @@ def summarize(trials: list[dict]) -> dict:
 
 def run(scene_paths: dict[str, Path], *, trials: int = 20, methods=("robust", "gd", "gd-fd"), seed: int = 0,
         workers: int | None = None, speed_repeat: int = 20, fit_view: tuple[str, ...] = (),
-        view_offset: float = 3.0, log=print) -> dict:  # fmt: skip
+        view_offset: float = 3.0, scheduler: str | None = None, log=print) -> dict:  # fmt: skip
     """The suite document: ``scenes`` (first method), ``baseline`` (the others), ``speed``, ``machine``."""
     from . import bench
     from .scene import load_scene
@@ -124,8 +124,10 @@ def run(scene_paths: dict[str, Path], *, trials: int = 20, methods=("robust", "g
     workers = workers or min(os.cpu_count() or 1, 4)
     results: dict[tuple[str, str], list[dict]] = {}
     t0 = time.perf_counter()
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-        for (name, method, k), r in zip(keys, pool.map(_trial, jobs)):
+    with engine(scheduler, workers) as client:  # one task per trial, on Dask (cluster.py)
+        workers = n_workers(client)
+        for (name, method, k), fut in zip(keys, client.map(_trial, jobs, pure=False)):
+            r = fut.result()
             results.setdefault((name, method), []).append(r)
             log(f"{name:>13} {method:>7} trial {k + 1:>2}/{trials}: worst error {r['error_pct']:7.3f} %  "
                 f"{r['seconds']:6.1f} s  {r['renders']:5d} renders")  # fmt: skip

@@ -1,0 +1,124 @@
+"""``workbench fit-many`` on real Dask clusters: a LocalCluster of 2 worker processes, and a
+scheduler and a worker started as separate processes with the ``dask`` command line."""
+
+import json
+import subprocess
+import sys
+import time
+
+import pytest
+from conftest import DATASETS, free_port, run_cli, scene_copy, wait_for
+
+pytest.importorskip("distributed")
+
+SCENES = ("three_blocks", "silo", "house")
+ARGS = ("--method", "gd", "--max-iter", "3", "--quiet")
+
+
+def direct_params(name: str) -> dict:
+    """The same fit in this process, without Dask."""
+    from workbench.fit import fit
+    from workbench.scene import load_scene
+
+    scene = load_scene(DATASETS / name / "scene.toml")
+    res = fit(scene, "gd", max_iter=3)
+    return scene.parameters.as_dict(res.theta)
+
+
+@pytest.fixture(scope="module")
+def scenes(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scenes")
+    good = [scene_copy(root / n, n).rename(root / n / n) for n in SCENES]  # folders named as the scenes
+    broken = scene_copy(root / "broken", "three_blocks").rename(root / "broken" / "broken")
+    grammar = broken / "broken.psml"
+    grammar.write_text("grammar Broken {\n  method main() { rules { Axiom::i(\"box\" {a}; } }\n}\n")
+    toml = (broken / "scene.toml").read_text()
+    start = toml.index('grammar = "') + len('grammar = "')
+    end = toml.index('"', start)
+    (broken / "scene.toml").write_text(toml[:start] + str(grammar) + toml[end:])
+    return good, broken
+
+
+def test_a_local_cluster_of_two_fits_three_scenes_and_reports_a_broken_one(scenes, tmp_path):
+    good, broken = scenes
+    out = tmp_path / "out"
+    rc, stdout, stderr = run_cli("fit-many", *good, broken, "--out", out, "--workers", "2", *ARGS[:-1], timeout=300)
+    assert rc == 1, stderr  # one scene failed: the exit code says so
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["workers"] == 2 and doc["failed"] == 1
+    for d in good:
+        row = doc["scenes"][d.name]
+        assert row["status"] == "done" and row["iterations"] == 3
+        result = json.loads((out / d.name / "result.json").read_text())
+        want = direct_params(d.name)
+        assert result["params"] == pytest.approx(want, rel=1e-12)  # the same θ as a fit here
+    bad = doc["scenes"]["broken"]
+    assert bad["status"] == "failed" and "broken.psml:2:" in bad["error"]
+    assert "broken.psml:2:" in stderr and "| failed |" in stdout
+    # a second run skips what is finished; --force fits again
+    before = (out / good[0].name / "result.json").stat().st_mtime_ns
+    rc, stdout, _ = run_cli("fit-many", *good, "--out", out, "--workers", "2", *ARGS[:-1], timeout=300)
+    assert rc == 0 and stdout.count("| skipped |") == 3
+    assert (out / good[0].name / "result.json").stat().st_mtime_ns == before
+    rc, stdout, _ = run_cli("fit-many", good[0], "--out", out, "--workers", "1", "--force", *ARGS[:-1], timeout=300)
+    assert rc == 0 and "| done |" in stdout
+    assert (out / good[0].name / "result.json").stat().st_mtime_ns != before
+
+
+def test_names_are_made_unique():
+    from pathlib import Path
+
+    from workbench.cluster import scene_names
+
+    paths = [Path("a/s/scene.toml"), Path("b/s/scene.toml"), Path("c/t.toml"), Path("d/s/scene.toml")]
+    assert scene_names(paths) == ["s", "s-2", "t", "s-3"]
+
+
+def test_a_scheduler_and_a_worker_started_with_the_dask_command_line(scenes, tmp_path):
+    good, _ = scenes
+    port = free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    procs = [subprocess.Popen([sys.executable, "-m", "dask", "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                               "--no-dashboard"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)]  # fmt: skip
+    try:
+        from distributed import Client
+
+        wait_for(lambda: _reachable(address), timeout=60, every=0.5)
+        procs.append(subprocess.Popen([sys.executable, "-m", "dask", "worker", address, "--nworkers", "1",
+                                       "--nthreads", "1", "--no-dashboard"], stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL))  # fmt: skip
+        with Client(address, timeout=30) as c:
+            wait_for(lambda: len(c.scheduler_info()["workers"]) == 1, timeout=60, every=0.5)
+        out = tmp_path / "out"
+        rc, _, stderr = run_cli("fit-many", *good[:2], "--out", out, "--scheduler", address, *ARGS, timeout=300)
+        assert rc == 0, stderr
+        doc = json.loads((out / "summary.json").read_text())
+        assert doc["workers"] == 1 and doc["failed"] == 0
+        for d in good[:2]:
+            assert json.loads((out / d.name / "result.json").read_text())["params"] == pytest.approx(
+                direct_params(d.name), rel=1e-12)  # fmt: skip
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=30)
+
+
+def _reachable(address: str) -> bool:
+    from distributed import Client
+
+    try:
+        with Client(address, timeout=2):
+            return True
+    except (OSError, TimeoutError):
+        return False
+
+
+def test_an_unreachable_scheduler_is_one_line_with_what_to_do(scenes, tmp_path):
+    good, _ = scenes
+    t = time.monotonic()
+    rc, _, stderr = run_cli("fit-many", good[0], "--out", tmp_path, "--scheduler", f"tcp://127.0.0.1:{free_port()}",
+                            "--quiet", timeout=120)  # fmt: skip
+    assert rc == 1 and time.monotonic() - t < 90
+    (line,) = [x for x in stderr.strip().splitlines() if x]
+    assert line.startswith("error: cannot reach the Dask scheduler at tcp://127.0.0.1:") and "dask scheduler" in line

@@ -1,0 +1,132 @@
+"""Many independent fits on Dask distributed: a ``LocalCluster`` on a laptop, or any running
+scheduler by its address (``dask scheduler`` / ``dask worker`` by hand, dask-jobqueue on a batch
+system, dask-kubernetes) with the same code.
+
+One task per scene. A task loads its scene, fits it and writes the result set inside the worker
+process, which derives and renders with its own OSMesa context (one per process, made on first
+use); only a short summary row travels back. A scene that fails returns its error and the others
+go on.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+SCHEDULER_TIMEOUT = 20  # seconds to reach a scheduler given by address
+
+
+@contextmanager
+def engine(scheduler: str | None = None, workers: int | None = None) -> Iterator:
+    """A ``distributed.Client``: on the scheduler at ``scheduler`` (``tcp://host:8786``), or on a
+    ``LocalCluster`` of ``workers`` single-threaded processes (default: one per core), bound to
+    127.0.0.1 with no dashboard, closed on exit."""
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+        except (OSError, TimeoutError) as e:
+            raise OSError(f"cannot reach the Dask scheduler at {scheduler} ({type(e).__name__}: {e}); start one "
+                          "with `dask scheduler` and workers with `dask worker ADDRESS`") from None  # fmt: skip
+        try:
+            yield client
+        finally:
+            client.close()
+        return
+    n = workers or os.cpu_count() or 1
+    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as client:  # fmt: skip
+        yield client
+
+
+def n_workers(client) -> int:
+    return len(client.scheduler_info().get("workers", {}))
+
+
+def fit_one(scene_path: str, out: str, method: str, settings: dict) -> dict:
+    """Fit one scene and write its result set to ``out`` (runs in a worker); a summary row."""
+    from .fit import fit, objective_for, write_fit
+    from .scene import load_scene
+
+    scene = load_scene(scene_path)
+    obj = objective_for(scene)
+    doc = write_fit(scene, obj, fit(scene, method, objective=obj, **settings), out)
+    row = {k: doc[k] for k in ("energy", "initial_energy", "iterations", "renders", "seconds")}
+    truth = doc.get("truth") or {}
+    for k in ("max_error_pct", "pixel_accuracy", "mean_iou"):
+        if k in truth:
+            row[k] = truth[k]
+    return row
+
+
+def scene_names(paths: list[Path]) -> list[str]:
+    """A folder name per scene (``scene.toml``'s folder), made unique with ``-2``, ``-3``…"""
+    names, seen = [], {}
+    for p in paths:
+        base = p.parent.name if p.name == "scene.toml" else p.stem
+        seen[base] = seen.get(base, 0) + 1
+        names.append(base if seen[base] == 1 else f"{base}-{seen[base]}")
+    return names
+
+
+def fit_many(scenes: list[Path], out: Path, client, *, method: str = "robust", settings: dict | None = None,
+             force: bool = False, on_done: Callable[[str, dict], None] | None = None) -> dict:  # fmt: skip
+    """Fit every scene on ``client`` into ``out/<name>/``; the ``summary.json`` document.
+
+    A scene whose ``out/<name>/result.json`` exists is skipped unless ``force``. ``on_done(name,
+    row)`` is called as each task completes (a progress bar)."""
+    from distributed import as_completed
+
+    from .io import write_json_atomic
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = dict(settings or {})
+    rows: dict[str, dict] = {}
+    futures = {}
+    t0 = time.perf_counter()
+    for name, path in zip(scene_names(scenes), scenes):
+        if not force and (out / name / "result.json").is_file():
+            rows[name] = {"scene": str(path), "status": "skipped", "note": "finished before (--force fits again)"}
+            if on_done:
+                on_done(name, rows[name])
+            continue
+        key = f"fit-{name}-{time.time_ns()}"  # unique: the scheduler may hold an earlier run's task
+        fut = client.submit(fit_one, str(path), str(out / name), method, settings, pure=False, key=key)
+        futures[fut] = (name, path)
+    for fut in as_completed(futures):
+        name, path = futures[fut]
+        try:
+            rows[name] = {"scene": str(path), "status": "done", **fut.result()}
+        except Exception as e:  # the scene's own error (a PSMLError names file:line:col); the others go on
+            rows[name] = {"scene": str(path), "status": "failed", "error": f"{type(e).__name__}: {e}"}
+        if on_done:
+            on_done(name, rows[name])
+    order = scene_names(scenes)
+    doc = {"method": method, "settings": settings, "workers": n_workers(client),
+           "wall_seconds": time.perf_counter() - t0,
+           "failed": sum(r["status"] == "failed" for r in rows.values()),
+           "scenes": {n: rows[n] for n in order}}  # fmt: skip
+    write_json_atomic(out / "summary.json", doc)
+    return doc
+
+
+def table(doc: dict) -> str:
+    lines = ["| scene | status | energy | iterations | renders | seconds | worst error % | note |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    def num(r: dict, k: str, f: str) -> str:
+        return format(r[k], f) if k in r else ""
+
+    for name, r in doc["scenes"].items():
+        note = r.get("error") or r.get("note") or ""
+        lines.append(f"| {name} | {r['status']} | {num(r, 'energy', '.1f')} | {num(r, 'iterations', 'd')} | "
+                     f"{num(r, 'renders', 'd')} | {num(r, 'seconds', '.1f')} | {num(r, 'max_error_pct', '.3f')} | "
+                     f"{note.splitlines()[0] if note else ''} |")  # fmt: skip
+    return "\n".join(lines)
+
+
+__all__ = ["engine", "fit_many", "fit_one", "scene_names", "table"]
