@@ -195,6 +195,7 @@ def test_the_history_jumps_back_to_an_earlier_theta_with_its_energy(page, wb):
     assert len(wb.history) == 4  # the start and three steps
     entry = wb.history[1]
     slider = page.get_by_role("slider").last  # the history scrubber (the Fit tab's only slider)
+    wait_for(lambda: slider.get_attribute("aria-valuemax") == "3" and slider.get_attribute("aria-valuenow") == "3")
     slider.focus()
     slider.press("Home")
     slider.press("ArrowRight")

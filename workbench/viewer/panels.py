@@ -46,6 +46,7 @@ class Panels:
         self._sliders, self._fixes = [], []
         self.buttons: dict = {}  # label → handle (tests press them as the page does)
         self._prev_energy: float | None = None
+        self._history_echo: int | None = None  # the scrubber value we set last
         self._files_said = {"save": "", "export": ""}
         gui = self.server.gui
         gui.configure_theme(control_width="large")
@@ -370,7 +371,7 @@ class Panels:
             self._plot.data = (np.arange(n, dtype=float), np.array([e.energy for e in history]))
         with self.server.atomic():
             self._history.max = max(1, n - 1)
-            self._history.value = max(0, n - 1)
+            self._history.value = self._history_echo = max(0, n - 1)
             self._history.disabled = n < 2
 
     def progress(self, value: float, running: bool) -> None:
@@ -418,6 +419,10 @@ class Panels:
     def _history_moved(self, event) -> None:
         if event.client is None:  # our own show_history
             return
+        if self._history.value == self._history_echo:  # the page echoing the value we set, not a move
+            self._history_echo = None
+            return
+        self._history_echo = None
         n = len(self.app.history)
         self.app.fitter.jump(int(number(self._history.value, 0, max(0, n - 1), "history")))
 
