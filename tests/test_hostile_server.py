@@ -391,3 +391,18 @@ def upload(page, handle, name: str, content: bytes) -> None:
                "filename": name, "mime_type": "text/plain", "part_count": 1, "size_bytes": len(content)})  # fmt: skip
     page.send({"type": "FileTransferPart", "source_component_uuid": uuid, "transfer_uuid": t, "part_index": 0,
                "content": content})  # fmt: skip
+
+
+def test_a_slider_value_that_changes_nothing_keeps_the_step_going(wb, page):
+    wb.reset()
+    wb.step()
+    stepper = wb.fitter._stepper
+    assert stepper is not None
+    page.update(wb.panels._sliders[0], float(wb.theta[0]))  # what an echo of our own value looks like
+    page.update(wb.panels._sliders[1], float(wb.theta[1]))
+    time.sleep(0.5)
+    assert wb.fitter._stepper is stepper  # gd keeps its state for the next Step
+    moved = float(wb.theta[0]) * 0.99
+    page.update(wb.panels._sliders[0], moved)
+    wait_for(lambda: wb.theta[0] == moved)
+    assert wb.fitter._stepper is None  # a real move starts the next Step afresh

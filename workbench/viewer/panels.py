@@ -306,7 +306,10 @@ class Panels:
             self._param_msg.content = f"**Refused**: {e}"
             self.set_slider_values(self.app.theta)
             return
-        self.app.set_from_slider(np.where(ps.free, theta, self.app.theta))
+        theta = np.where(ps.free, theta, self.app.theta)
+        if np.array_equal(theta, self.app.theta):  # the page echoing values we set: not a move
+            return
+        self.app.set_from_slider(theta)
 
     def set_slider_values(self, theta) -> None:
         ps = self.app.objective.params
