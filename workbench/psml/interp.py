@@ -222,6 +222,9 @@ class _Run(Expressions):
             return self._derive()
         except MemoryError:
             pass
+        except SystemError as e:  # numpy, when an allocation fails, sometimes returns NULL unset
+            if "without setting an exception" not in str(e):
+                raise
         # raised outside the except block, whose traceback keeps the derivation's shapes alive
         self._raise("derivation ran out of memory", self._pos,
                     hint="check repeat() sizes, recursive rules and growing strings")  # fmt: skip
