@@ -12,7 +12,7 @@ from pathlib import PurePath
 import numpy as np
 import viser.uplot as uplot
 
-from ..metrics import segmentation_scores
+from ..fit import truth_summary
 from ..optimize import METHODS
 from ..optimize.gd import GRADIENTS
 from .brush import ERASE
@@ -327,16 +327,16 @@ class Panels:
         self._prev_energy = rep.total
         rows = " · ".join(f"{k} {v:,.0f}" for k, v in rep.per_label.items())
         lines = [f"**Energy** {rep.total:.1f} · {rep.total / npix:.4f} per pixel{delta}", rows]
-        if scene.truth_labels is not None and scene.truth_labels.shape == label_map.shape:
-            sc = segmentation_scores(label_map, scene.truth_labels, scene.labels)
-            lines.append(f"vs truth: pixel accuracy {100 * sc['pixel_accuracy']:.1f} % · mean IoU "
-                         f"{100 * sc['mean_iou']:.1f} %")  # fmt: skip
-        if scene.truth_params:
-            err = {k: abs(values[k] - v) / abs(v) * 100 if v else abs(values[k]) * 100
-                   for k, v in scene.truth_params.items() if k in values}  # fmt: skip
-            if err:
-                worst = max(err, key=err.get)
-                lines[-1] += f" · worst parameter error {err[worst]:.1f} % (`{shown(worst)}`)"
+        truth = truth_summary(scene, values, label_map)  # the numbers `workbench fit` writes
+        if truth:
+            parts = []
+            if "pixel_accuracy" in truth:
+                parts.append(f"pixel accuracy {100 * truth['pixel_accuracy']:.1f} % · mean IoU "
+                             f"{100 * truth['mean_iou']:.1f} %")  # fmt: skip
+            if truth.get("error_pct"):
+                worst = max(truth["error_pct"], key=truth["error_pct"].get)
+                parts.append(f"worst parameter error {truth['error_pct'][worst]:.1f} % (`{shown(worst)}`)")
+            lines.append("vs truth: " + " · ".join(parts))
         lines.append(f"*{ms:.0f} ms derive+render+energy*")
         self._energy.content = "  \n".join(lines)
 
