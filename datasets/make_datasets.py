@@ -3,6 +3,10 @@
 three_blocks: the paper's figure 5 (Algorithm 1; labels background, south, north, east).
 facade: figure 6 / Table I (an oblique, non-rectified view; more wrong paint).
 house, silo, mug: the other shipped grammars (pyramids, cylinders, domes, a turned half-cylinder).
+mug_views: the mug seen from three sides 120° apart, from a little above (a multi-view scene:
+one θg, three cameras, the whole mug in each). The first sees the handle's thickness nearly
+face-on, the second its outline from behind, the third hardly any of it.
+facade_pair: the facade seen obliquely from its right and from its left.
 
 The simulated painting splashes wrong paint (blobs, both added and removed) but does not shift or
 erode a label's region: a systematic misregistration moves the energy's minimum away from the
@@ -10,6 +14,7 @@ truth (a 1-pixel shift of a 29-pixel band is a 3 % error), and the benchmark sui
 searcher, not that bias. ``workbench synth --shift/--morph`` makes the biased kind.
 """
 
+import math
 import sys
 from pathlib import Path
 
@@ -67,8 +72,26 @@ SCENES = {
 }  # fmt: skip
 
 
+def orbit(camera: dict, degrees: float) -> dict:
+    """``camera`` turned about the vertical line through its target by ``degrees``."""
+    (ex, ey, ez), (tx, _, tz) = camera["eye"], camera["target"]
+    c, s = math.cos(math.radians(degrees)), math.sin(math.radians(degrees))
+    dx, dz = ex - tx, ez - tz
+    return {**camera, "eye": [round(tx + c * dx + s * dz, 6), ey, round(tz - s * dx + c * dz, 6)]}
+
+
+MUG, FACADE = SCENES["mug"], SCENES["facade"]
+MUG_ABOVE = {**MUG["camera"], "eye": [4.0, 13.5, 27.0], "target": [4.0, 5.0, 4.0]}  # 20° above, 24.5 away
+MULTI_VIEW = {
+    "mug_views": dict(MUG, camera=[(name, orbit(MUG_ABOVE, az)) for name, az in
+                                   (("front", 65.0), ("back", 185.0), ("left", -55.0))], seed=10),
+    "facade_pair": dict(FACADE, camera=[("right", FACADE["camera"]),
+                                        ("left", {**FACADE["camera"], "eye": [-5.0, 5.0, 14.0]})], seed=11),
+}  # fmt: skip
+
+
 def main(out: Path = HERE) -> None:
-    for name, s in SCENES.items():
+    for name, s in {**SCENES, **MULTI_VIEW}.items():
         path = synthesize(s["grammar"], s["truth"], s["camera"], out / name, init=s["init"],
                           blur_sigma=s["blur"], noise=s["noise"], seed=s["seed"])  # fmt: skip
         print(path)

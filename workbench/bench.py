@@ -9,6 +9,7 @@ import numpy as np
 from .camera import Camera
 from .fit import objective_for
 from .geometry import model_triangles
+from .joint import JointObjective
 from .objective import Objective
 from .scene import load_scene
 
@@ -86,10 +87,15 @@ def speed(scene_path, n: int = 30) -> dict:
     scene = load_scene(scene_path)
     obj = objective_for(scene)
     theta = scene.parameters.values
-    out = _box_costs(obj, theta, n)
     jitter = lambda i: _jitter(theta, i)  # noqa: E731
+    if isinstance(obj, JointObjective):  # the boxes of one view; then the whole problem's evaluation
+        out = _box_costs(obj.parts[0], theta, n)
+        out.update(_views_cost(obj, jitter, n))
+    else:
+        out = _box_costs(obj, theta, n)
+    views = [scene.view(i) for i in range(len(scene.views))]
     r = pyrender.OffscreenRenderer(scene.camera.width, scene.camera.height)
-    paper_ms = _per_call(lambda i: paper_way_energy(scene, jitter(i), r), max(3, n // 5))
+    paper_ms = _per_call(lambda i: sum(paper_way_energy(v, jitter(i), r) for v in views), max(3, n // 5))
     r.delete()
     out["paper_way_ms_per_eval"] = paper_ms
     out["speedup_vs_paper_way"] = paper_ms / out["ms_per_eval"]
@@ -107,6 +113,16 @@ def speed(scene_path, n: int = 30) -> dict:
                       **_batched(quarter, off, m)}  # fmt: skip
     out["quarter"]["evals_per_s"] = 1e3 / out["quarter"]["ms_per_eval"]
     return out
+
+
+def _views_cost(obj: JointObjective, jitter, n: int) -> dict:
+    """ms per evaluation of the first k views, k = 1 … V (θg derived once per evaluation)."""
+    by = {"1": _per_call(lambda i: obj.parts[0].energy(jitter(i)), n)}
+    for k in range(2, len(obj.parts) + 1):
+        sub = JointObjective(obj.names[:k], obj.parts[:k])
+        by[str(k)] = _per_call(lambda i, sub=sub: sub.energy(jitter(i)), n)
+    return {"views": len(obj.parts), "ms_per_eval_by_views": by, "ms_per_eval": by[str(len(obj.parts))],
+            "evals_per_s": 1e3 / by[str(len(obj.parts))]}  # fmt: skip
 
 
 def _batched(obj: Objective, off, n: int) -> dict:

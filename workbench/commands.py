@@ -141,7 +141,7 @@ def cmd_fit(args) -> int:
         raise PSMLError(f"--fit-view: {e}", file="<command line>") from None
     settings = {"seed": args.seed} if args.method in ("robust", "cmaes") else {}
     for key, methods in (("gamma", ("gd",)), ("eps", ("gd",)), ("gradient", ("gd",)),
-                         ("max_iter", ("gd", "lbfgs"))):  # fmt: skip
+                         ("max_iter", ("gd", "lbfgs")), ("sweeps", ("robust", "cmaes"))):  # fmt: skip
         if getattr(args, key) is not None:
             if args.method not in methods:
                 raise PSMLError(f"--{key.replace('_', '-')} applies to --method {' or '.join(methods)} only",
@@ -170,6 +170,8 @@ def cmd_fit(args) -> int:
             f"{args.method}: Energy {doc['initial_energy']:.1f} → {doc['energy']:.1f} in "
             f"{doc['iterations']} iterations, {doc['renders']} renders, {doc['seconds']:.1f} s"
         )
+        if "views" in doc:
+            print("per view: " + ", ".join(f"{k} E {v['energy']:.1f}" for k, v in doc["views"].items()))
         truth = doc.get("truth") or {}
         if "error_pct" in truth:
             worst = max(truth["error_pct"], key=truth["error_pct"].get)
@@ -228,10 +230,15 @@ def cmd_synth(args) -> int:
     from .psml import read_properties
     from .synth import Noise, synthesize
 
-    cam_doc = read_toml(args.camera, "camera")
-    table = cam_doc.get("camera", cam_doc)
-    if not isinstance(table, dict):
-        raise PSMLError("[camera] must be a table", file=args.camera)
+    views = []
+    for path in args.camera:  # one view per camera file; two or more make a multi-view scene
+        cam_doc = read_toml(path, "camera")
+        table = cam_doc.get("camera", cam_doc)
+        if not isinstance(table, dict):
+            raise PSMLError("[camera] must be a table", file=path)
+        name = cam_doc.get("name", table.pop("name", Path(path).stem))
+        views.append((name, {k: v for k, v in table.items() if k != "name"}))
+    table = views[0][1] if len(views) == 1 else views
     truth_p = read_properties(args.truth)
     from .psml import load_grammar
 
@@ -287,6 +294,8 @@ def register(sub) -> None:
     c.add_argument("--gamma", type=POSITIVE, help="gd step factor γ")
     c.add_argument("--eps", type=NONNEGATIVE, help="gd stop when |ΔE| per pixel < ε")
     c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd / lbfgs iteration limit")
+    c.add_argument("--sweeps", type=COUNT, help="robust / cmaes: coordinate sweeps over every parameter's "
+                   "whole range before CMA-ES (jumps repeat counts into their basin; default 0)")  # fmt: skip
     c.add_argument("--gradient", choices=GRADIENTS,
                    help="gd's gradient: exact (default; the boundary integral, one render a step) or "
                    "fd (the paper's one-sided differences, M + 1 renders a step)")  # fmt: skip
@@ -295,7 +304,8 @@ def register(sub) -> None:
     c.add_argument("--fit-view", dest="fit_view", nargs="?", const="yaw,pitch", metavar="NAMES",
                    help="estimate the view θv too, near the scene's camera: the orbit yaw,pitch (the "
                    "default), and distance or yfov on request (hold a size fixed to anchor the "
-                   "scale); writes DIR/camera.toml")  # fmt: skip
+                   "scale; in a multi-view scene the first view's distance and yfov anchor it); "
+                   "writes DIR/camera.toml (per view: DIR/NAME/camera.toml)")  # fmt: skip
     c.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     c.add_argument("--out", required=True, metavar="DIR")
     c.set_defaults(func=cmd_fit)
@@ -303,7 +313,9 @@ def register(sub) -> None:
     c = sub.add_parser("synth", help="make a synthetic scene from a truth θg and a camera")
     c.add_argument("grammar")
     c.add_argument("--truth", required=True, metavar="P", help="properties file with the truth θg")
-    c.add_argument("--camera", required=True, metavar="CAM.toml", help="a [camera] table")
+    c.add_argument("--camera", required=True, action="append", metavar="CAM.toml",
+                   help="a [camera] table; repeat it for a multi-view scene (each view named by the "
+                   "file's stem, or by a name key in the file)")  # fmt: skip
     c.add_argument("--init", metavar="P", help="θ0 (default: the truth moved randomly)")
     c.add_argument("--blur", type=NONNEGATIVE, default=3.0, help="blur_sigma written to the scene")
     c.add_argument("--seed", type=COUNT, default=0)

@@ -12,6 +12,7 @@ import numpy as np
 from .energy import EnergyReport
 from .geometry import export
 from .io import child, result_set, write_image_atomic, write_json_atomic, write_text_atomic
+from .joint import GAUGE_FIXED, JointObjective
 from .metrics import segmentation_scores
 from .objective import Objective
 from .optimize import Iteration, make_optimizer
@@ -35,23 +36,32 @@ class FitResult:
 
 
 def objective_for(scene: Scene, renderer=None, *, fit_view: bool | Sequence[str] = False,
-                  fixed: Collection[str] = ()) -> Objective:  # fmt: skip
+                  fixed: Collection[str] = ()) -> Objective | JointObjective:  # fmt: skip
     """The scene's E(θ); with ``fit_view`` θ also carries the view θv (:mod:`workbench.view`):
     ``True`` for its orbit (yaw, pitch), or the names of those to estimate. ``fixed`` names
-    parameters that stay where θ0 puts them (as ``KEY.fixed = true`` in a properties file)."""
+    parameters that stay where θ0 puts them (as ``KEY.fixed = true`` in a properties file).
+
+    A multi-view scene gives a :class:`~workbench.joint.JointObjective` (Σ over views) with one
+    θv per view; the first view's distance and yfov stay fixed, as they set the world's scale."""
     params = scene.parameters
     if fixed:
         unknown = set(fixed) - set(params.names)
         if unknown:
             raise KeyError(f"unknown parameter(s) to fix: {', '.join(sorted(unknown))}")
         params = ParameterSet(tuple(replace(p, fixed=p.fixed or p.name in fixed) for p in params.params))
-    view = None
+    orbits = [None] * len(scene.views)
     if fit_view:
         from .view import DEFAULT_FREE, OrbitView
 
         free = DEFAULT_FREE if fit_view is True else tuple(fit_view)
-        view = OrbitView.around(scene.camera, scene.grammar.derive(scene.parameters.as_dict()), free=free)
-    return Objective(scene.grammar, scene.camera, scene.likelihood, params, renderer, view=view)
+        model0 = scene.grammar.derive(scene.parameters.as_dict())
+        orbits = [OrbitView.around(v.camera, model0, free=tuple(f for f in free if i or len(scene.views) == 1
+                                                             or f not in GAUGE_FIXED))
+                  for i, v in enumerate(scene.views)]  # fmt: skip
+    if len(scene.views) == 1:
+        return Objective(scene.grammar, scene.camera, scene.likelihood, params, renderer, view=orbits[0])
+    return JointObjective.of(scene.grammar, [(v.name, v.camera, v.likelihood, o) for v, o in zip(scene.views, orbits)],
+                             params, renderer)  # fmt: skip
 
 
 def fit(scene: Scene, method: str = "robust", *, theta0: np.ndarray | None = None,
@@ -110,6 +120,8 @@ def _iterations(obj: Objective, method: str, theta0: np.ndarray, settings: dict)
     """The searcher's iterations. With a view to estimate, alternate: θg at the current view
     (a global search over θg and θv together lands in wrong repeat-count basins far more often),
     then θg and θv together from there, locally; twice, so θg is searched again at a better view."""
+    if isinstance(obj, JointObjective) and obj.view is None and method in ("robust", "cmaes"):
+        theta0 = _proposed_start(obj, method, theta0, settings)  # (--fit-view has its own rounds)
     if obj.view is None or not obj.params.free[obj.n_model :].any():
         yield from make_optimizer(method, **settings).iterate(obj, theta0)
         return
@@ -129,8 +141,58 @@ def _iterations(obj: Objective, method: str, theta0: np.ndarray, settings: dict)
             start = best.theta
 
 
+def _view_files(scene: Scene, obj, theta: np.ndarray, out: Path, doc: dict) -> None:
+    """The fitted view(s): ``camera.toml`` (per view under ``NAME/``) and ``result.json``'s ``view``."""
+    from .synth import camera_toml
+
+    n, names = obj.n_model, obj.params.names
+    parts = [(scene.name, obj, theta)] if not scene.others else \
+        [(nm, p, obj.part_theta(theta, i)) for i, (nm, p) in enumerate(zip(obj.names, obj.parts))]  # fmt: skip
+    tables = {}
+    for name, part, th in parts:
+        if part.view is None:
+            continue
+        tables[name] = part.view.table(th[n:])
+        where = child(out, name, "camera.toml") if name and scene.others else out / "camera.toml"
+        write_text_atomic(where, f"# the view fitted by workbench fit --fit-view\n{camera_toml(tables[name])}\n")
+    doc["view"] = {"params": dict(zip(names[n:], map(float, theta[n:])))}
+    if scene.others:
+        doc["view"]["cameras"] = tables
+    else:
+        doc["view"]["camera"] = tables[scene.name]
+
+
+def _scores(scene: Scene, label_map: np.ndarray) -> dict:
+    if scene.truth_labels is None:
+        return {}
+    s = segmentation_scores(label_map, scene.truth_labels, scene.labels)
+    return {"pixel_accuracy": s["pixel_accuracy"], "mean_iou": s["mean_iou"]}
+
+
+def _proposed_start(obj: JointObjective, method: str, theta0: np.ndarray, settings: dict) -> np.ndarray:
+    """Each view proposes θg (the searcher's coarse global stage on that view alone, its view
+    held); the joint search starts from whichever proposal, or θ0, the joint energy likes best.
+    One deceptive view (the facade seen from its left: a basin of too few floors that most random
+    starts fall into) then cannot lead the joint search astray when another view is clear."""
+    searcher = make_optimizer(method, **settings)
+    theta0, m = np.asarray(theta0, float), obj.n_model
+    cands = [theta0]
+    for i, part in enumerate(obj.parts):
+        th = searcher.propose(part, obj.part_theta(theta0, i))
+        cands.append(np.concatenate([th[:m], theta0[m:]]))
+    return cands[int(np.argmin(obj.energies(cands)))]
+
+
 def truth_summary(scene: Scene, values: dict[str, float], label_map: np.ndarray) -> dict | None:
-    if scene.truth_params is None and scene.truth_labels is None:
+    """Parameter errors and segmentation scores against the truth; ``label_map`` may stack every
+    view's map, raveled and concatenated in view order (scores pooled over the views), when
+    every view has truth labels."""
+    truth_labels = scene.truth_labels
+    if scene.others:
+        views = scene.views
+        truth_labels = np.concatenate([v.truth_labels.ravel() for v in views]) \
+            if all(v.truth_labels is not None for v in views) else None  # fmt: skip
+    if scene.truth_params is None and truth_labels is None:
         return None
     out: dict = {}
     if scene.truth_params:
@@ -138,29 +200,53 @@ def truth_summary(scene: Scene, values: dict[str, float], label_map: np.ndarray)
         out["error_pct"] = {k: abs(values[k] - v) / abs(v) * 100 if v else abs(values[k]) * 100
                             for k, v in scene.truth_params.items() if k in values}  # fmt: skip
         out["max_error_pct"] = max(out["error_pct"].values(), default=0.0)
-    if scene.truth_labels is not None:
-        out.update(segmentation_scores(label_map, scene.truth_labels, scene.labels))
+    if truth_labels is not None and label_map.shape == truth_labels.shape:
+        out.update(segmentation_scores(label_map, truth_labels, scene.labels))
     return out
 
 
 def write_render(scene: Scene, obj: Objective, theta: np.ndarray, out: str | Path) -> tuple[np.ndarray, EnergyReport]:
     """What ``workbench render`` writes, as one result set (:func:`~workbench.io.result_set`):
-    ``labels.png``, ``masks/LABEL.png``, ``overlay.png`` and ``energy.json`` for θ."""
+    ``labels.png``, ``masks/LABEL.png``, ``overlay.png`` (per view under ``NAME/`` in a
+    multi-view scene) and ``energy.json`` for θ; returns the first view's label map."""
     with result_set(out) as stage:
-        lm, rep = _render_files(scene, obj, theta, stage)
+        shots, rep = _render_files(scene, obj, theta, stage)
         doc = {**rep.as_dict(), "params": obj.model_params.as_dict(np.asarray(theta)[: obj.n_model])}
+        if scene.others:
+            doc["views"] = {s.name: s.report.as_dict() for s in shots}
         write_json_atomic(stage / "energy.json", doc)
-    return lm, rep
+    return shots[0].label_map, rep
 
 
-def _render_files(scene: Scene, obj: Objective, theta: np.ndarray, out: Path) -> tuple[np.ndarray, EnergyReport]:
-    lm = obj.label_map(theta)
-    rep = obj.report(theta)
-    write_image_atomic(out / "labels.png", label_image(lm, scene.labels))
-    for k, lab in enumerate(scene.labels):
-        write_image_atomic(child(out, "masks", f"{lab}.png"), ((lm == k) * 255).astype(np.uint8))
-    write_image_atomic(out / "overlay.png", overlay(scene.image, lm, scene.labels))
-    return lm, rep
+@dataclass(frozen=True, eq=False)
+class Shot:
+    """One view's outcome at θ: its one-view scene, label map and energy report."""
+
+    name: str
+    scene: Scene
+    label_map: np.ndarray
+    report: EnergyReport
+
+
+def shots(scene: Scene, obj: Objective | JointObjective, theta: np.ndarray, model=None) -> list[Shot]:
+    """Every view's label map and energy at θ (one entry for a one-view scene)."""
+    if not isinstance(obj, JointObjective):
+        lm = obj.label_map(theta, model)
+        return [Shot(scene.name, scene, lm, obj.energy_fn.report(lm))]
+    model = model or obj.model(theta)
+    return [Shot(name, scene.view(i), lm, p.energy_fn.report(lm))
+            for i, (name, p, lm) in enumerate(zip(obj.names, obj.parts, obj.label_maps(theta, model)))]  # fmt: skip
+
+
+def _render_files(scene: Scene, obj, theta: np.ndarray, out: Path) -> tuple[list[Shot], EnergyReport]:
+    found = shots(scene, obj, theta)
+    for s in found:
+        d = child(out, s.name) if scene.others else out
+        write_image_atomic(d / "labels.png", label_image(s.label_map, scene.labels))
+        for k, lab in enumerate(scene.labels):
+            write_image_atomic(child(d, "masks", f"{lab}.png"), ((s.label_map == k) * 255).astype(np.uint8))
+        write_image_atomic(d / "overlay.png", overlay(s.scene.image, s.label_map, scene.labels))
+    return found, obj.report(theta)
 
 
 def write_fit(scene: Scene, obj: Objective, result: FitResult, out: str | Path, *,
@@ -178,7 +264,7 @@ def _fit_files(scene: Scene, obj: Objective, result: FitResult, out: Path, comma
 
     ps, n = obj.params, obj.n_model
     values = obj.model_params.as_dict(result.theta[:n])
-    lm, rep = _render_files(scene, obj, result.theta, out)
+    found, rep = _render_files(scene, obj, result.theta, out)
     write_properties(out / "params.properties", obj.model_params.with_values(result.theta[:n]),
                      header=f"fitted by {command}\nscene: {scene.path}")  # fmt: skip
     names = ps.names
@@ -209,14 +295,13 @@ def _fit_files(scene: Scene, obj: Objective, result: FitResult, out: Path, comma
         ],
     }
     if obj.view is not None:
-        from .synth import camera_toml
-
-        table = obj.view.table(result.theta[n:])
-        doc["view"] = {"params": dict(zip(ps.names[n:], map(float, result.theta[n:]))), "camera": table}
-        write_text_atomic(out / "camera.toml", f"# the view fitted by workbench fit --fit-view\n"
-                                               f"{camera_toml(table)}\n")  # fmt: skip
-    truth = truth_summary(scene, values, lm)
+        _view_files(scene, obj, result.theta, out, doc)
+    truth = truth_summary(scene, values, np.concatenate([s.label_map.ravel() for s in found]) if scene.others
+                          else found[0].label_map)  # pooled over the views  # fmt: skip
     if truth is not None:
         doc["truth"] = truth
+    if scene.others:
+        doc["views"] = {s.name: {"energy": s.report.total, "per_label": s.report.per_label,
+                                 **_scores(s.scene, s.label_map)} for s in found}  # fmt: skip
     write_json_atomic(out / "result.json", doc)
     return doc

@@ -43,6 +43,14 @@ class Likelihood:
         """Label map (H, W) uint8 of the most likely label per pixel (the classifier alone)."""
         return np.argmax(self.prob, axis=0).astype(np.uint8)
 
+    def reordered(self, labels) -> Likelihood:
+        """The same likelihoods with the layers in ``labels`` order (the same label set)."""
+        labels = tuple(labels)
+        if labels == self.labels:
+            return self
+        k = [self.labels.index(lab) for lab in labels]
+        return Likelihood(labels, self.prob[k], self.cost[k])
+
     def resized(self, height: int, width: int) -> Likelihood:
         """The same likelihoods at another resolution (area-averaged p, then −log)."""
         if (height, width) == self.shape:

@@ -6,6 +6,7 @@ This is the only place the boxes meet; each stays unaware of the others.
 from __future__ import annotations
 
 import threading
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -32,37 +33,12 @@ class _Counters:
             self.renders += renders
 
 
-class Objective:
-    """E(θ) for a vector θ in ``params`` order. Thread-safe; counts evaluations and renders.
+class Problem:
+    """What every E(θ) shares, one view or many: parameters, derivation, counters, batches.
 
-    ``energy`` returns the mean cost per pixel (E / pixels) so that step sizes and tolerances
-    do not depend on the image size; :meth:`report` gives the paper's total E.
-
-    With a ``view`` (:class:`~workbench.view.OrbitView`) θ = (θg, θv): its last entries move the
-    camera too, so the view is estimated with the model.
+    A subclass sets ``grammar``, ``model_params``, ``params``, ``n_model``, ``npix``, ``factor``,
+    ``pool`` and ``_counts``, and defines ``_energy_of(theta, model)``.
     """
-
-    def __init__(self, grammar: Grammar, camera: Camera, likelihood: Likelihood,
-                 params: ParameterSet | None = None, renderer: LabelRenderer | None = None,
-                 _counts: _Counters | None = None, view: OrbitView | None = None) -> None:  # fmt: skip
-        if likelihood.shape != (camera.height, camera.width):
-            raise ValueError(f"likelihood {likelihood.shape} does not match camera "
-                             f"{camera.height}×{camera.width}")  # fmt: skip
-        self.grammar, self.camera, self.likelihood = grammar, camera, likelihood
-        self.model_params = params or grammar.parameters
-        self.view = view
-        self.params = (self.model_params if view is None else
-                       ParameterSet(self.model_params.params + view.parameters.params))  # fmt: skip
-        self.n_model = len(self.model_params)
-        self.renderer = renderer or default_renderer()
-        self.energy_fn = EnergyFunction(likelihood)
-        self.label_ids = {lab: k for k, lab in enumerate(likelihood.labels)}
-        self._counts = _counts if _counts is not None else _Counters()
-        self._lock = threading.Lock()
-        self._last: tuple[bytes, np.ndarray] | None = None
-        self.npix = camera.width * camera.height
-        self.factor = 1.0  # resolution relative to the problem as given
-        self.pool = None  # an EvaluatorPool for energies(); set by fit(..., workers=N)
 
     @property
     def evaluations(self) -> int:
@@ -84,80 +60,19 @@ class Objective:
         """The models at many θ, derived as one batch (:meth:`Grammar.derive_many`)."""
         return self.grammar.derive_many([self.model_params.as_dict(np.asarray(t)[: self.n_model]) for t in thetas])
 
-    def camera_at(self, theta: np.ndarray) -> Camera:
-        """The view at θ: the scene's own unless θv is being estimated."""
-        if self.view is None:
-            return self.camera
-        return self.view.camera(np.asarray(theta)[self.n_model :], like=self.camera)
-
-    def label_map(self, theta: np.ndarray, model: Model | None = None) -> np.ndarray:
-        model = model or self.model(theta)
-        camera = self.camera_at(theta)
-        key = self._key(model, camera)
-        with self._lock:
-            if self._last is not None and self._last[0] == key:
-                return self._last[1]
-            lm = self.renderer.render(model, camera, self.label_ids)
-            self._counts.add(renders=1)
-            self._last = (key, lm)
-        return lm
-
-    @staticmethod
-    def _key(model: Model, camera: Camera) -> bytes:
-        return model.fingerprint + camera.pose.tobytes() + np.float64(camera.fy).tobytes()
-
     def energy(self, theta: np.ndarray) -> float:
         """Mean −log p per pixel at θ."""
         return self._energy_of(theta, None)
 
-    def _energy_of(self, theta: np.ndarray, model: Model | None) -> float:
-        self._counts.add(evaluations=1)
-        return self.energy_fn.total(self.label_map(theta, model)) / self.npix
-
-    def energy_and_gradient(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
-        """E(θ) and dE/dθ (mean cost per pixel, per unit of each parameter) from one render.
-
-        The boundary integral of :mod:`workbench.gradient`: the render shows each boundary's
-        owner and depth, one derivation per parameter (no render) shows how each terminal moves.
-        A parameter whose step changes the derivation's terminals (a repeat count jumps within
-        the step) gets the one-sided finite difference of E instead, renders and all.
-        """
-        theta = np.asarray(theta, dtype=np.float64)
-        if not hasattr(self.renderer, "render_ids"):  # a renderer without terminal ids
-            return self.energy(theta), self.fd_gradient(theta)
-        inward = self._steps(theta)
-        steps = inward.copy()
-        m = self.n_model
-        try:  # θ and its M steps as one batch; the steps need no render
-            model, *moved = self.models([theta, *(_moved(theta, j, steps[j]) for j in range(m))])
-        except PSMLError:  # θ itself is refused (raise), or a step is: find which, one by one
-            model = self.model(theta)
-            moved = [self._model_or_none(_moved(theta, j, steps[j])) for j in range(m)]
-        camera = self.camera_at(theta)
-        lm, terms, depth = self.renderer.render_ids(model, camera, self.label_ids)
-        self._counts.add(evaluations=1, renders=1)
-        with self._lock:  # label_map(θ) of the same θ need not render again
-            self._last = (self._key(model, camera), lm)
-        e = self.energy_fn.total(lm) / self.npix
-        bd = gradient.find_boundary(lm, terms, depth, self.likelihood.cost, camera)
-        grad = np.zeros(len(theta))
-        for j in range(m):  # on a jump (θ0 often is one: 17.5 / 3.5 floors), the other side
-            if moved[j] is None or not gradient.same_terminals(model, moved[j]):
-                steps[j] = -steps[j]
-                moved[j] = self._model_or_none(_moved(theta, j, steps[j]))
-        dO, dS, dA, ok = gradient.terminal_rates(model, moved, steps[:m])
-        if len(bd):
-            grad[:m] = gradient.boundary_sum(bd, gradient.boundary_velocity(camera, model, bd, dO, dS, dA))
-        for j in range(m, len(theta)):  # θv: the image of a fixed point moves
-            if len(bd):
-                a = self.camera_at(_moved(theta, j, steps[j])).project(bd.owner_point)[0]
-                b = self.camera_at(_moved(theta, j, -steps[j])).project(bd.owner_point)[0]
-                grad[j] = gradient.boundary_sum(bd, ((a - b) / (2 * steps[j]))[:, None])[0]
-        grad /= self.npix
-        for j in np.flatnonzero(~ok):  # the paper's one-sided difference, inwards at a bound
-            h = inward[j] * 1e3
-            grad[j] = (self.energy(_moved(theta, j, h)) - e) / h
-        return e, grad
+    def energies(self, thetas: list[np.ndarray]) -> np.ndarray:
+        """E at many θ: in the worker pool when there is one, else derived as one batch
+        (:meth:`models`) and rendered one after another."""
+        if self.pool is None or len(thetas) < 2:
+            models = self.models(thetas) if len(thetas) > 1 else [None] * len(thetas)
+            return np.array([self._energy_of(t, m) for t, m in zip(thetas, models)])
+        out = self.pool.energies(self.factor, thetas)
+        self._counts.add(len(out), sum(r for _, r in out))
+        return np.array([e for e, _ in out])
 
     def fd_gradient(self, theta: np.ndarray, h: float = 0.005) -> np.ndarray:
         """The paper's gradient: one-sided differences of E, ``h`` of each range, inwards at the
@@ -184,15 +99,156 @@ class Objective:
         h = 1e-6 * np.maximum(hi - lo, 1e-9)
         return np.where(theta + h <= hi, h, -h)
 
-    def energies(self, thetas: list[np.ndarray]) -> np.ndarray:
-        """E at many θ: in the worker pool when there is one, else derived as one batch
-        (:meth:`models`) and rendered one after another."""
-        if self.pool is None or len(thetas) < 2:
-            models = self.models(thetas) if len(thetas) > 1 else [None] * len(thetas)
-            return np.array([self._energy_of(t, m) for t, m in zip(thetas, models)])
-        out = self.pool.energies(self.factor, thetas)
-        self._counts.add(len(out), sum(r for _, r in out))
-        return np.array([e for e, _ in out])
+    def motion(self, theta: np.ndarray) -> Motion:
+        """How every terminal moves with each θg parameter at θ: derivations only, no render.
+
+        A parameter whose step changes the derivation's terminals (a repeat count jumps within
+        the step; θ0 often is one: 17.5 / 3.5 floors) is stepped the other way; if that jumps
+        too, ``ok`` is False for it and :meth:`_finish` uses a finite difference of E.
+        """
+        m = self.n_model
+        inward = self._steps(theta)[:m]
+        steps = inward.copy()
+        try:  # θ and its M steps as one batch
+            model, *moved = self.models([theta, *(_moved(theta, j, steps[j]) for j in range(m))])
+        except PSMLError:  # θ itself is refused (raise), or a step is: find which, one by one
+            model = self.model(theta)
+            moved = [self._model_or_none(_moved(theta, j, steps[j])) for j in range(m)]
+        for j in range(m):
+            if moved[j] is None or not gradient.same_terminals(model, moved[j]):
+                steps[j] = -steps[j]
+                moved[j] = self._model_or_none(_moved(theta, j, steps[j]))
+        dO, dS, dA, ok = gradient.terminal_rates(model, moved, steps)
+        return Motion(model, inward, dO, dS, dA, ok)
+
+    def _finish(self, theta: np.ndarray, e: float, grad: np.ndarray, motion: Motion) -> tuple[float, np.ndarray]:
+        for j in np.flatnonzero(~motion.ok):  # the paper's one-sided difference, inwards at a bound
+            h = motion.inward[j] * 1e3
+            grad[j] = (self.energy(_moved(theta, j, h)) - e) / h
+        return e, grad
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """d(terminal origins, sizes, axes)/dθg at one θ (:func:`gradient.terminal_rates`)."""
+
+    model: Model
+    inward: np.ndarray  # the derivation step per θg parameter
+    dO: np.ndarray
+    dS: np.ndarray
+    dA: np.ndarray
+    ok: np.ndarray  # False: the derivation jumps both ways, E's finite difference is used
+
+
+class Objective(Problem):
+    """E(θ) for a vector θ in ``params`` order. Thread-safe; counts evaluations and renders.
+
+    ``energy`` returns the mean cost per pixel (E / pixels) so that step sizes and tolerances
+    do not depend on the image size; :meth:`report` gives the paper's total E.
+
+    With a ``view`` (:class:`~workbench.view.OrbitView`) θ = (θg, θv): its last entries move the
+    camera too, so the view is estimated with the model. Several views of one object are a
+    :class:`~workbench.joint.JointObjective` of Objectives.
+    """
+
+    def __init__(self, grammar: Grammar, camera: Camera, likelihood: Likelihood,
+                 params: ParameterSet | None = None, renderer: LabelRenderer | None = None,
+                 _counts: _Counters | None = None, view: OrbitView | None = None) -> None:  # fmt: skip
+        if likelihood.shape != (camera.height, camera.width):
+            raise ValueError(f"likelihood {likelihood.shape} does not match camera "
+                             f"{camera.height}×{camera.width}")  # fmt: skip
+        self.grammar, self.camera, self.likelihood = grammar, camera, likelihood
+        self.model_params = params or grammar.parameters
+        self.view = view
+        self.params = (self.model_params if view is None else
+                       ParameterSet(self.model_params.params + view.parameters.params))  # fmt: skip
+        self.n_model = len(self.model_params)
+        self.renderer = renderer or default_renderer()
+        self.energy_fn = EnergyFunction(likelihood)
+        self.label_ids = {lab: k for k, lab in enumerate(likelihood.labels)}
+        self._counts = _counts if _counts is not None else _Counters()
+        self._lock = threading.Lock()
+        self._last: tuple[bytes, np.ndarray] | None = None
+        self.npix = camera.width * camera.height
+        self.factor = 1.0  # resolution relative to the problem as given
+        self.pool = None  # an EvaluatorPool for energies(); set by fit(..., workers=N)
+
+    def spec(self) -> tuple:
+        """What a worker process needs to build this problem again (:meth:`rebuild`)."""
+        return (self.grammar, self.camera, self.likelihood, self.model_params, self.view)
+
+    @classmethod
+    def rebuild(cls, spec: tuple, renderer: LabelRenderer | None = None, counts=None) -> Objective:
+        *args, view = spec
+        return cls(*args, renderer, counts, view=view)
+
+    def camera_at(self, theta: np.ndarray) -> Camera:
+        """The view at θ: the scene's own unless θv is being estimated."""
+        if self.view is None:
+            return self.camera
+        return self.view.camera(np.asarray(theta)[self.n_model :], like=self.camera)
+
+    def label_map(self, theta: np.ndarray, model: Model | None = None) -> np.ndarray:
+        model = model or self.model(theta)
+        camera = self.camera_at(theta)
+        key = self._key(model, camera)
+        with self._lock:
+            if self._last is not None and self._last[0] == key:
+                return self._last[1]
+            lm = self.renderer.render(model, camera, self.label_ids)
+            self._counts.add(renders=1)
+            self._last = (key, lm)
+        return lm
+
+    @staticmethod
+    def _key(model: Model, camera: Camera) -> bytes:
+        return model.fingerprint + camera.pose.tobytes() + np.float64(camera.fy).tobytes()
+
+    def total(self, theta: np.ndarray, model: Model | None = None) -> float:
+        """The paper's E at θ (a sum over pixels), not counted as an evaluation."""
+        return self.energy_fn.total(self.label_map(theta, model))
+
+    def _energy_of(self, theta: np.ndarray, model: Model | None) -> float:
+        self._counts.add(evaluations=1)
+        return self.total(theta, model) / self.npix
+
+    def energy_and_gradient(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
+        """E(θ) and dE/dθ (mean cost per pixel, per unit of each parameter) from one render.
+
+        The boundary integral of :mod:`workbench.gradient`: the render shows each boundary's
+        owner and depth, one derivation per parameter (no render, :meth:`motion`) shows how
+        each terminal moves.
+        """
+        theta = np.asarray(theta, dtype=np.float64)
+        if not hasattr(self.renderer, "render_ids"):  # a renderer without terminal ids
+            return self.energy(theta), self.fd_gradient(theta)
+        motion = self.motion(theta)
+        self._counts.add(evaluations=1)
+        total, grad = self.boundary_gradient(theta, motion)
+        return self._finish(theta, total / self.npix, grad / self.npix, motion)
+
+    def boundary_gradient(self, theta: np.ndarray, motion: Motion) -> tuple[float, np.ndarray]:
+        """This view's total E and dE/dθ (θ's length, not per pixel) from one render, the
+        terminals moving as ``motion`` says."""
+        model, m = motion.model, self.n_model
+        camera = self.camera_at(theta)
+        lm, terms, depth = self.renderer.render_ids(model, camera, self.label_ids)
+        self._counts.add(renders=1)
+        with self._lock:  # label_map(θ) of the same θ need not render again
+            self._last = (self._key(model, camera), lm)
+        total = self.energy_fn.total(lm)
+        bd = gradient.find_boundary(lm, terms, depth, self.likelihood.cost, camera)
+        grad = np.zeros(len(theta))
+        if not len(bd):
+            return total, grad
+        grad[:m] = gradient.boundary_sum(bd, gradient.boundary_velocity(camera, model, bd, motion.dO,
+                                                                        motion.dS, motion.dA))  # fmt: skip
+        steps = self._steps(theta)
+        for j in range(m, len(theta)):  # θv: the image of a fixed point moves
+            a = self.camera_at(_moved(theta, j, steps[j])).project(bd.owner_point)[0]
+            b = self.camera_at(_moved(theta, j, -steps[j])).project(bd.owner_point)[0]
+            grad[j] = gradient.boundary_sum(bd, ((a - b) / (2 * steps[j]))[:, None])[0]
+        return total, grad
 
     def report(self, theta: np.ndarray) -> EnergyReport:
         return self.energy_fn.report(self.label_map(theta))

@@ -18,10 +18,8 @@ _SCALED: dict = {}
 
 def _init(state: tuple) -> None:
     global _BASE
-    from .objective import Objective
-
-    *args, view = state
-    _BASE = Objective(*args, view=view)
+    cls, spec = state
+    _BASE = cls.rebuild(spec)
 
 
 def _energy(job: tuple[float, np.ndarray]) -> tuple[float, int]:
@@ -38,8 +36,7 @@ class EvaluatorPool:
     """``workers`` processes evaluating one problem's energy; see :meth:`Objective.energies`."""
 
     def __init__(self, objective, workers: int = 2) -> None:
-        state = (objective.grammar, objective.camera, objective.likelihood, objective.model_params,
-                 objective.view)  # fmt: skip
+        state = (type(objective), objective.spec())  # an Objective or a JointObjective
         self.workers = workers
         # the workers hold ``objective`` as it is: a request at factor f of the original problem
         # is f / this factor of theirs (built from a scaled objective, it is not scaled twice)

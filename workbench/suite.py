@@ -36,18 +36,20 @@ def worst_error_pct(params, theta: np.ndarray, truth: dict[str, float]) -> float
 _SCENES: dict = {}  # per worker process: scene path → (scene, objective)
 
 
-def view_offsets(names: tuple[str, ...], trials: int, offset: float, seed: int) -> np.ndarray:
-    """(trials, 4) θv offsets (yaw°, pitch°, distance factor − 1, yfov°), zero where not estimated."""
+def view_offsets(names: tuple[str, ...], trials: int, offset: float, seed: int, views: int = 1) -> np.ndarray:
+    """(trials, views, 4) θv offsets (yaw°, pitch°, distance factor − 1, yfov°) drawn in
+    [−offset, offset] (distance: offset %), zero where not estimated."""
     from .view import VIEW_NAMES
 
-    rng = np.random.default_rng(seed + 1)
-    d = rng.uniform(-offset, offset, (trials, 4)) * np.array([1, 1, 0.01, 1])
-    return d * np.array([n[5:] in names for n in VIEW_NAMES])
+    d = np.stack([np.random.default_rng(seed + 1 + v).uniform(-offset, offset, (trials, 4)) for v in range(views)], 1)
+    return d * np.array([0.01 if n == "view.distance" else 1.0 for n in VIEW_NAMES]) \
+        * np.array([n[5:] in names for n in VIEW_NAMES])  # fmt: skip
 
 
 # a suite method is a searcher's name, or one of these: a searcher with settings
 VARIANTS = {"gd-fd": ("gd", {"gradient": "fd"}),  # the paper's descent, one-sided differences
-            "robust-lbfgs": ("robust", {"polish": "lbfgs"})}  # L-BFGS-B before each compass search
+            "robust-lbfgs": ("robust", {"polish": "lbfgs"}),  # L-BFGS-B before each compass search
+            "robust-sweep": ("robust", {"sweeps": 1})}  # one coordinate sweep first (repeat counts)
 
 
 def method_spec(name: str) -> tuple[str, dict]:
@@ -65,6 +67,7 @@ def _trial(job: tuple) -> dict:
     from dataclasses import replace
 
     from .fit import fit, objective_for
+    from .joint import JointObjective
     from .scene import load_scene
     from .view import view_error
 
@@ -74,18 +77,24 @@ def _trial(job: tuple) -> dict:
         _SCENES[path] = (scene, objective_for(scene))
     scene, obj = _SCENES[path]
     out = {}
-    if view:
+    if view:  # every view's camera moved by its offset, where its θv is estimated
         ref = objective_for(scene, obj.renderer, fit_view=view).view
-        wrong = ref.camera(ref.parameters.values + np.asarray(offset))
-        truth_cam, scene = scene.camera, replace(scene, camera=wrong)
+        orbits = ref if scene.others else (ref,)
+        truth_cams = [v.camera for v in scene.views]
+        wrong = [o.camera(o.parameters.values + np.asarray(off) * o.parameters.free)
+                 for o, off in zip(orbits, offset)]  # fmt: skip
+        for i, cam in enumerate(wrong):
+            scene = scene.with_view(i, replace(scene.view(i), camera=cam))
         obj = objective_for(scene, obj.renderer, fit_view=view)
     t = time.perf_counter()
     searcher, settings = method_spec(method)
     res = fit(scene, searcher, theta0=np.asarray(theta0), objective=obj, **settings)
     err = worst_error_pct(obj.model_params, res.theta[: obj.n_model], scene.truth_params)
-    if view:
-        out = {"view_" + k: v for k, v in view_error(obj.camera_at(res.theta), truth_cam).items()}
-        out["view_start_axis_deg"] = view_error(wrong, truth_cam)["axis_deg"]
+    if view:  # the worst view
+        fitted = obj.cameras_at(res.theta) if isinstance(obj, JointObjective) else [obj.camera_at(res.theta)]
+        errs = [view_error(f, t) for f, t in zip(fitted, truth_cams)]
+        out = {"view_" + k: max(e[k] for e in errs) for k in errs[0]}
+        out["view_start_axis_deg"] = max(view_error(w, t)["axis_deg"] for w, t in zip(wrong, truth_cams))
     return {"error_pct": err, "seconds": time.perf_counter() - t, "renders": res.renders,
             "evaluations": res.evaluations, "success": err <= SUCCESS_PCT, **out}  # fmt: skip
 
@@ -116,7 +125,7 @@ def run(scene_paths: dict[str, Path], *, trials: int = 20, methods=("robust", "g
         scene = load_scene(path)
         if not scene.truth_params:
             raise ValueError(f"{path}: the suite needs a scene with [truth] properties")
-        offsets = view_offsets(fit_view, trials, view_offset, seed)
+        offsets = view_offsets(fit_view, trials, view_offset, seed, len(scene.views))
         for method in methods:
             for k, th in enumerate(starts(scene.parameters, trials, seed)):
                 jobs.append((str(path), method, th.tolist(), tuple(fit_view), offsets[k].tolist()))

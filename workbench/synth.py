@@ -98,11 +98,14 @@ def camera_toml(camera_table: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def synthesize(grammar_path: str | os.PathLike, truth: dict[str, float], camera_table: dict,
+def synthesize(grammar_path: str | os.PathLike, truth: dict[str, float], camera_table,
                out: str | os.PathLike, *, init: dict[str, float] | None = None,
                blur_sigma: float = 3.0, noise: Noise = Noise(), seed: int = 0,
                grammar_properties=None) -> Path:  # fmt: skip
-    """Write a scene folder (scene.toml, input.png, likelihood/, truth.*, init.properties)."""
+    """Write a scene folder (scene.toml, input.png, likelihood/, truth.*, init.properties).
+
+    ``camera_table`` is a ``[camera]`` table, or a list of (view name, table) for a multi-view
+    scene: each view's image, truth labels and likelihoods go to ``out/NAME/``."""
     from .camera import camera_from_dict
     from .render.pyrender_backend import PyrenderLabelRenderer
 
@@ -110,21 +113,28 @@ def synthesize(grammar_path: str | os.PathLike, truth: dict[str, float], camera_
     rng = np.random.default_rng(seed)
     g = Grammar.from_file(grammar_path, grammar_properties)
     ps: ParameterSet = g.parameters
-    camera = camera_from_dict(camera_table, str(final / "scene.toml"))
-    if not 0 <= blur_sigma <= min(camera.width, camera.height) / 4:  # what load_scene will accept
-        raise PSMLError(f"blur_sigma {blur_sigma:g} is outside [0, {min(camera.width, camera.height) / 4:g}] "
+    views = [("", camera_table)] if isinstance(camera_table, dict) else list(camera_table)
+    names = [n.lower() for n, _ in views]
+    if len(views) > 1 and (len(set(names)) < len(names) or "" in names):
+        raise PSMLError(f"views need different, non-empty names; got {', '.join(map(repr, names))}", file="<synth>")
+    cameras = [camera_from_dict(t, str(final / "scene.toml")) for _, t in views]
+    shortest = min(min(c.width, c.height) for c in cameras)
+    if not 0 <= blur_sigma <= shortest / 4:  # what load_scene will accept
+        raise PSMLError(f"blur_sigma {blur_sigma:g} is outside [0, {shortest / 4:g}] "
                         "(a quarter of the image's shorter side)", file="<synth>")  # fmt: skip
     model = g.derive(truth)
     labels = (BACKGROUND, *model.labels)
     ids = {lab: k for k, lab in enumerate(labels)}
     renderer = PyrenderLabelRenderer()
-    truth_map = renderer.render(model, camera, ids)
+    truth_maps = [renderer.render(model, c, ids) for c in cameras]
     renderer.close()
     with result_set(final) as out:
-        write_image_atomic(out / "input.png", shaded_image(model, camera, rng))
-        write_image_atomic(out / "truth_labels.png", label_image(truth_map, labels))
-        for k, img in enumerate(paint(truth_map, len(labels), noise, rng)):
-            write_image_atomic(child(out, "likelihood", f"{labels[k]}.png"), img)
+        for (name, _), camera, truth_map in zip(views, cameras, truth_maps):
+            d = child(out, name) if name else out
+            write_image_atomic(d / "input.png", shaded_image(model, camera, rng))
+            write_image_atomic(d / "truth_labels.png", label_image(truth_map, labels))
+            for k, img in enumerate(paint(truth_map, len(labels), noise, rng)):
+                write_image_atomic(child(d, "likelihood", f"{labels[k]}.png"), img)
         write_text_atomic(out / "truth.properties",
                           format_properties(ps.with_values(truth), "truth θg"))  # fmt: skip
         if init is None:
@@ -132,24 +142,29 @@ def synthesize(grammar_path: str | os.PathLike, truth: dict[str, float], camera_
             init_v = ps.from_unit(np.clip(u + rng.uniform(-0.2, 0.2, len(u)), 0.02, 0.98))
             init = ps.as_dict(np.where(ps.free, init_v, ps.values))
         write_text_atomic(out / "init.properties", format_properties(ps.with_values(init), "θ0"))
-        write_text_atomic(out / "scene.toml", _scene_toml(grammar_path, final, labels, camera_table, blur_sigma, seed))
+        write_text_atomic(out / "scene.toml", _scene_toml(grammar_path, final, labels, views, blur_sigma, seed))
     return final / "scene.toml"
 
 
-def _scene_toml(grammar_path, final: Path, labels, camera_table: dict, blur_sigma: float, seed: int) -> str:
+def _scene_toml(grammar_path, final: Path, labels, views: list[tuple[str, dict]], blur_sigma: float, seed: int) -> str:
     rel = os.path.relpath(Path(grammar_path).resolve(), final.resolve())
-    lik = "\n".join(f'{lab} = "likelihood/{lab}.png"' for lab in labels)
-    return f'''# synthetic scene made by `workbench synth` (seed {seed})
+    head = f'''# synthetic scene made by `workbench synth` (seed {seed})
 grammar = "{rel}"
 properties = "init.properties"
-image = "input.png"
 blur_sigma = {blur_sigma}
-
-{camera_toml(camera_table)}
-[likelihoods]
-{lik}
-
+'''
+    truth = '''
 [truth]
 properties = "truth.properties"
-labels = "truth_labels.png"
 '''
+    if len(views) == 1:
+        lik = "\n".join(f'{lab} = "likelihood/{lab}.png"' for lab in labels)
+        return (f'{head}image = "input.png"\n\n{camera_toml(views[0][1])}\n[likelihoods]\n{lik}\n{truth}'
+                'labels = "truth_labels.png"\n')  # fmt: skip
+    parts = [head]
+    for name, table in views:
+        lik = "\n".join(f'{lab} = "{name}/likelihood/{lab}.png"' for lab in labels)
+        cam = camera_toml(table).replace("[camera]", "[views.camera]", 1)
+        parts.append(f'\n[[views]]\nname = "{name}"\nimage = "{name}/input.png"\n{cam}'
+                     f'[views.likelihoods]\n{lik}\n[views.truth]\nlabels = "{name}/truth_labels.png"\n')  # fmt: skip
+    return "".join(parts) + truth

@@ -152,6 +152,23 @@ class CoarseToFineCMA:
                 break
             u_best, e_best = u_fine, e
 
+    def propose(self, objective: Objective, theta0: np.ndarray) -> np.ndarray:
+        """The coarse global stage alone (CMA-ES at ``coarse_scale`` from θ0, and the restarts
+        from random points): a cheap guess of the basin, e.g. one view's guess for a joint fit."""
+        ps = objective.params
+        free = np.flatnonzero(ps.free)
+        coarse = objective.scaled(self.coarse_scale)
+        rng = np.random.default_rng(self.seed)
+        u0 = np.clip(ps.to_unit(np.asarray(theta0, float)), 0, 1)
+        best = (coarse.energy(ps.from_unit(u0)), u0)
+        for restart in range(self.restarts + 1 if len(free) else 0):
+            start = u0 if restart == 0 else self._embed(u0, free, rng.random(len(free)))
+            u = self._cma_end(coarse, start, self.sigma0, self.coarse_evals, self.seed + restart, free)
+            e = coarse.energy(ps.from_unit(u))
+            if e < best[0]:
+                best = (e, u)
+        return ps.from_unit(best[1])
+
     def _sweep(self, obj: Objective, u: np.ndarray, free: np.ndarray) -> np.ndarray:
         """Scan each free coordinate over a grid of its whole range, keep the best, repeat: global
         along every axis, so repeat counts and band positions jump straight to their basin."""

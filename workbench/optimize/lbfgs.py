@@ -86,6 +86,8 @@ class LBFGS:
 
         e0 = objective.energy(theta(u0[free]))
         yield Iteration(0, theta(u0[free]), e0, objective.evaluations, objective.renders)
+        if not len(free):  # everything held: nothing to search (SciPy refuses an empty problem)
+            return
         worker = threading.Thread(target=run, daemon=True, name="lbfgs")
         worker.start()
         index = 0

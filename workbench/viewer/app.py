@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -19,14 +20,15 @@ import numpy as np
 import viser
 
 from ..camera import Camera
-from ..fit import objective_for
+from ..fit import objective_for, shots
+from ..joint import JointObjective, combined
 from ..likelihood import from_probabilities
 from ..model import Model
 from ..objective import Objective
 from ..psml import DerivationCancelled, Limits, PSMLError
 from ..scene import Scene, load_scene
 from .brush import Brush
-from .drawing import ModelNodes, draw_frustum, draw_grid, look_through, photo_depth, place_cameras, view_image
+from .drawing import ModelNodes, ViewFrusta, draw_frustum, draw_grid, look_through, photo_depth, place_cameras, view_image
 from .files import Files
 from .fitting import FitRequest, Fitter
 from .guard import Access, check_bindable, guarded_server
@@ -46,9 +48,25 @@ class Session:
     work started on the old one (an Apply, an upload) is dropped instead of applied to the new."""
 
     scene: Scene
-    objective: Objective
+    objective: Objective | JointObjective
     theta0: np.ndarray
     serial: int
+    active: int = 0  # the view on screen in a multi-view scene
+
+    @property
+    def shown(self) -> Scene:
+        """The view on screen as a one-view scene: its camera, photo and likelihoods."""
+        return self.scene.view(self.active) if self.scene.others else self.scene
+
+    @property
+    def shown_objective(self) -> Objective:
+        """The shown view's own objective (its energy function scores the overlay's views)."""
+        obj = self.objective
+        return obj.parts[self.active] if isinstance(obj, JointObjective) else obj
+
+    def with_shown(self, view: Scene) -> Scene:
+        """The scene with the shown view replaced (new photo, likelihoods or camera)."""
+        return self.scene.with_view(self.active, view) if self.scene.others else view
 
 
 def scenes_available(root: Path | None = None) -> dict[str, Path]:
@@ -105,6 +123,7 @@ class Workbench:
             name = name if name not in self.scenes else f"{name} ({start.parent})"
             self.scenes = {name: start, **self.scenes}
         self.nodes = ModelNodes(self.server)
+        self.frusta = ViewFrusta(self.server)
         self.fitter = Fitter(self)
         self.files = Files(self)
         self._renderer = Newest(self._render_safely, "workbench-render")
@@ -143,7 +162,7 @@ class Workbench:
         if old.serial != serial:
             return False
         theta0 = old.theta0 if theta0 is None else theta0
-        self.state = Session(scene, objective_for(scene, old.objective.renderer), theta0, serial)
+        self.state = Session(scene, objective_for(scene, old.objective.renderer), theta0, serial, old.active)
         self.fitter.session_changed()  # a fit on the old objective stops and publishes no more
         return True
 
@@ -177,7 +196,8 @@ class Workbench:
                 self.fitter.history, self.fitter.last, self.fitter.seconds = (), None, 0.0
                 self.fitter.session_changed()  # a Run clicked while the scene loaded
                 self.model = self.label_map = self.last_energy = None
-                self.camera0 = scene.camera  # Reset returns to it after a fitted view
+                self.camera0 = scene.camera  # Reset returns to them after a fitted view
+                self.cameras0 = tuple(v.camera for v in scene.views)
                 self.theta = self.theta0.copy()
                 self.source = scene.grammar.source
                 self.scenes.setdefault(name, path)
@@ -192,10 +212,23 @@ class Workbench:
             draw_grid(self.server, model0)
         self.request(self.theta)
 
+    def show_view(self, name: str) -> None:
+        """Show another view of a multi-view scene: its photo, overlay and painting (strokes
+        belong to one photo: the last view's are dropped, the likelihoods they made stay)."""
+        with self.lock:
+            st = self.state
+            names = st.scene.view_names
+            if name not in names:
+                raise InputError(f"no view {shown(name)!r} in this scene (views: {', '.join(names)})")
+            self.state = replace(st, active=names.index(name))
+            self.photo_depth = photo_depth(self.state.shown.camera, self.model or st.scene.grammar.derive())
+            self.brush.reset(st.serial, self.state.shown.image.shape[:2])
+        self.request(self.theta)
+
     def look_through(self, client: viser.ClientHandle) -> None:
-        """Set this browser's camera to the scene camera (for painting and comparing); an opaque
-        model is made see-through, or it would hide the photo behind it."""
-        look_through(client, self.scene.camera, self.photo_depth)
+        """Set this browser's camera to the shown view's camera (for painting and comparing); an
+        opaque model is made see-through, or it would hide the photo behind it."""
+        look_through(client, self.state.shown.camera, self.photo_depth)
         if self.panels.see_through():
             self.request(self.theta)
 
@@ -263,19 +296,24 @@ class Workbench:
         strokes belonged to the old one and are dropped. False if the scene changed since."""
         with self.lock:
             st = self.state
-            if st.serial != serial or image.shape[:2] != st.scene.image.shape[:2]:
+            if st.serial != serial or image.shape[:2] != st.shown.image.shape[:2]:
                 return False
-            self._commit(replace(st.scene, image=image), serial)
+            self._commit(st.with_shown(replace(st.shown, image=image)), serial)
             self.brush.reset(serial, image.shape[:2])
         self.request(self.theta)
         return True
 
-    def set_camera(self, camera: Camera, serial: int) -> bool:
-        """Make ``camera`` the scene's (a fitted view); False if the scene changed since."""
+    def set_camera(self, camera: Camera | Sequence[Camera], serial: int) -> bool:
+        """Make ``camera`` the scene's (a fitted view; one per view in a multi-view scene);
+        False if the scene changed since."""
+        cameras = (camera,) if isinstance(camera, Camera) else tuple(camera)
         with self.lock:
-            if not self._commit(replace(self.state.scene, camera=camera), serial):
+            scene = self.state.scene
+            for i, cam in enumerate(cameras[: len(scene.views)]):
+                scene = scene.with_view(i, replace(scene.view(i), camera=cam))
+            if not self._commit(scene, serial):
                 return False
-            self.photo_depth = photo_depth(camera, self.model or self.scene.grammar.derive())
+            self.photo_depth = photo_depth(self.state.shown.camera, self.model or self.scene.grammar.derive())
         self.request(self.theta)
         return True
 
@@ -285,10 +323,11 @@ class Workbench:
         with self.lock:
             if self.state.serial != serial:
                 return False
-            s = self.state.scene
+            st = self.state
+            s = st.shown
             prob = s.likelihood.prob.copy()
             prob[s.labels.index(label)] = from_probabilities(layer[None], (label,), blur_sigma=s.blur_sigma).prob[0]
-            self._commit(s.with_likelihood(from_probabilities(prob, s.labels)), serial)
+            self._commit(st.with_shown(s.with_likelihood(from_probabilities(prob, s.labels))), serial)
         self.request(self.theta)
         return True
 
@@ -298,8 +337,10 @@ class Workbench:
         with self.lock:
             if self.state.serial != serial:
                 return False
-            s = self.state.scene
-            self._commit(s.with_likelihood(from_probabilities(prob, s.labels, blur_sigma=s.blur_sigma)), serial)
+            st = self.state
+            s = st.shown
+            self._commit(st.with_shown(s.with_likelihood(from_probabilities(prob, s.labels, blur_sigma=s.blur_sigma))),
+                         serial)  # fmt: skip
             if not scribbles:
                 self.brush.reset(serial, s.image.shape[:2])
         self.request(self.theta)
@@ -325,30 +366,34 @@ class Workbench:
         obj = st.objective
         t0 = time.perf_counter()
         model = obj.model(theta)
-        lm = obj.label_map(theta, model)
-        rep = obj.energy_fn.report(lm)
+        found = shots(st.scene, obj, theta, model)  # every view's label map and energy
+        rep = combined([f.report for f in found])
         ms = (time.perf_counter() - t0) * 1e3
         with self.lock:
             if self.state is not st:  # a newer session asked for its own render
                 return
+            lm = found[st.active].label_map
             self.model, self.label_map, self.last_energy = model, lm, rep.total
             self.renders_done += 1
+        pooled = np.concatenate([f.label_map.ravel() for f in found]) if st.scene.others else lm
+        per_view = {f.name: f.report.total for f in found} if st.scene.others else None
         with self.server.atomic():
             self.nodes.draw(model, st.scene.labels, obj.label_ids, self.panels.show_void, self.panels.model_opacity)
             self._draw_images(st)
-            self.panels.show_energy(rep, ms, st.objective.params.as_dict(theta), lm)
+            self.panels.show_energy(rep, ms, st.objective.params.as_dict(theta), pooled, per_view)
 
     # -- drawing --------------------------------------------------------------------------------
     def view_image(self, st: Session | None = None) -> np.ndarray:
         """The image the overlay shows now: labels, one label's mask, the per-pixel cost, the
         classifier's argmax or uncertainty; with the painted strokes on top."""
         st = st or self.state
-        img = view_image(st.scene, st.objective.energy_fn, self.label_map, self.view_mode)
+        img = view_image(st.shown, st.shown_objective.energy_fn, self.label_map, self.view_mode)
         return self.brush.decorate(img, st.scene.labels)
 
     def _draw_images(self, st: Session) -> None:
         self.current_view = img = self.view_image(st)
-        draw_frustum(self.server, st.scene.camera, img, self.photo_depth)
+        draw_frustum(self.server, st.shown.camera, img, self.photo_depth)
+        self.frusta.draw(st.scene, st.active, self.photo_depth)
         self.panels.show_image(img)
 
     # -- fitting (the page's Fit tab) -----------------------------------------------------------

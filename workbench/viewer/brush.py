@@ -81,12 +81,12 @@ class Brush:
         label, radius = self.app.panels.brush_settings()
         st = self.app.state
         o, d = finite(event.ray_origin, 3, "ray origin"), finite(event.ray_direction, 3, "ray direction")
-        xy = pixel_of_ray(st.scene.camera, self.app.photo_depth, o, d)
+        xy = pixel_of_ray(st.shown.camera, self.app.photo_depth, o, d)
         self.paint(Stroke(label, self._checked(xy), radius=radius), t0=time.perf_counter())
 
     def _rect(self, event) -> None:
         label, _ = self.app.panels.brush_settings()
-        cam, c = self.app.state.scene.camera, event.client.camera
+        cam, c = self.app.state.shown.camera, event.client.camera
         corners = []
         pose = finite(c.position, 3, "camera position"), finite(c.wxyz, 4, "camera rotation")
         fov, aspect = finite([c.fov, c.aspect], 2, "camera fov and aspect")
@@ -160,7 +160,7 @@ class Brush:
                                          "label to classify.")  # fmt: skip
             return
         kind = self.app.panels.classifier_kind()
-        image = st.scene.image
+        image = st.shown.image
         feats = self.features(image, kind)
         prob, _ = classify_strokes(image, t, st.scene.labels, kind, features=feats)
         if self.app.set_likelihood(prob, serial, scribbles=True):

@@ -128,13 +128,39 @@ def view_image(scene: Scene, energy: EnergyFunction, label_map: np.ndarray | Non
     return overlay(scene.image, lm, scene.labels)
 
 
-def draw_frustum(server: viser.ViserServer, cam: Camera, image: np.ndarray, depth: float) -> None:
-    """The scene camera's frustum reaching to the photo plane ``depth`` in front of it, with
-    ``image`` (at most 320 pixels wide) on that plane."""
+def draw_frustum(server: viser.ViserServer, cam: Camera, image: np.ndarray, depth: float, *,
+                 name: str = "/camera", color=(230, 60, 60), visible: bool = True):  # fmt: skip
+    """The camera's frustum reaching to the photo plane ``depth`` in front of it, with ``image``
+    (at most 320 pixels wide) on that plane."""
     R = cam.pose[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # OpenGL camera → viser's OpenCV frame
     small = image[:: max(1, cam.width // 320), :: max(1, cam.width // 320)]
     t = np.tan(cam.yfov / 2)
     aspect = cam.width / cam.height
     scale = depth * np.cbrt(t * t * aspect / 3.0)  # viser normalises the frustum to unit volume
-    server.scene.add_camera_frustum("/camera", fov=cam.yfov, aspect=aspect, scale=float(scale), image=small,
-                                    wxyz=vtf.SO3.from_matrix(R).wxyz, position=cam.eye, color=(230, 60, 60))  # fmt: skip
+    return server.scene.add_camera_frustum(name, fov=cam.yfov, aspect=aspect, scale=float(scale), image=small,
+                                           wxyz=vtf.SO3.from_matrix(R).wxyz, position=cam.eye, color=color,
+                                           visible=visible)  # fmt: skip
+
+
+class ViewFrusta:
+    """The other views of a multi-view scene: a grey frustum each (``/views/NAME``) with its own
+    photo; the shown view is the red ``/camera``. Redrawn only when the scene or the shown view
+    changes, so a slider move sends one image, not one per view."""
+
+    def __init__(self, server: viser.ViserServer) -> None:
+        self.server = server
+        self._nodes: dict[str, object] = {}
+        self._key = None
+
+    def draw(self, scene: Scene, active: int, depth: float) -> None:
+        key = (scene, active, depth)  # holding the scene: its identity is never reused
+        if key == self._key:
+            return
+        self._key = key
+        views = scene.views if scene.others else ()
+        for name in [n for n in self._nodes if n not in {v.name for v in views}]:
+            self._nodes.pop(name).remove()
+        for i, v in enumerate(views):
+            far = photo_depth(v.camera, scene.grammar.derive()) if i != active else depth
+            self._nodes[v.name] = draw_frustum(self.server, v.camera, v.image, far, name=f"/views/{v.name}",
+                                               color=(110, 110, 110), visible=i != active)  # fmt: skip

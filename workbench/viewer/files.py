@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..fit import FitResult, write_fit
-from ..io import write_text_atomic
+from ..io import child, write_text_atomic
 from ..optimize import Iteration
 from ..psml import format_properties, parse_properties, write_properties
 from .inputs import MAX_UPLOAD_BYTES, InputError, inside, shown
@@ -102,15 +102,18 @@ class Files:
         res = self.result()
         how = {"manual": "sliders set by hand", "steps": "Step clicks"}.get(res.method, f"Run with --method {res.method}")
         write_fit(st.scene, st.objective, res, out, command=f"the browser workbench ({how})")
-        cam = st.scene.camera
-        if cam is not self.app.camera0:  # a fitted view: the camera to paste into scene.toml
-            from ..synth import camera_toml
+        from ..synth import camera_toml
 
+        for v, cam0 in zip(st.scene.views, self.app.cameras0):
+            cam = v.camera
+            if cam is cam0:
+                continue  # a fitted view: the camera to paste into scene.toml (per view: NAME/camera.toml)
             table = {"width": cam.width, "height": cam.height, "eye": cam.eye.tolist(),
                      "target": (cam.eye - cam.pose[:3, 2] * self.app.photo_depth).tolist(),
                      "up": cam.pose[:3, 1].tolist(), "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
                      "znear": cam.znear, "zfar": cam.zfar}  # fmt: skip
-            write_text_atomic(out / "camera.toml", f"# the view fitted in the browser workbench\n{camera_toml(table)}")
+            where = child(out, v.name, "camera.toml") if st.scene.others else out / "camera.toml"
+            write_text_atomic(where, f"# the view fitted in the browser workbench\n{camera_toml(table)}")
         return out
 
     def results_zip(self) -> bytes:

@@ -20,12 +20,22 @@ ITERATION_LIMITED = ("gd", "lbfgs")  # the methods whose iteration limit bounds 
 
 @dataclass(frozen=True)
 class Entry:
-    """One point of the history: θg, total E, the camera it was scored with, and what made it."""
+    """One point of the history: θg, total E, the cameras it was scored with (one per view), and
+    what made it."""
 
     theta: np.ndarray
     energy: float
-    camera: Camera
+    cameras: tuple[Camera, ...]
     what: str
+
+    @property
+    def camera(self) -> Camera:
+        return self.cameras[0]
+
+
+def cameras_at(obj, theta: np.ndarray) -> tuple[Camera, ...]:
+    """Every view's camera at θ (one for a one-view objective)."""
+    return tuple(obj.cameras_at(theta)) if hasattr(obj, "cameras_at") else (obj.camera_at(theta),)
 
 
 @dataclass(frozen=True)
@@ -76,7 +86,7 @@ class Fitter:
 
     def _append(self, st, obj, theta: np.ndarray, energy: float, what: str) -> bool:
         """Add an entry unless the session changed since ``st`` (then the entry is not this one's)."""
-        entry = Entry(np.array(theta[: obj.n_model], float), float(energy), obj.camera_at(theta), what)
+        entry = Entry(np.array(theta[: obj.n_model], float), float(energy), cameras_at(obj, theta), what)
         with self.app.lock:
             if self.app.state is not st:
                 return False
@@ -117,7 +127,7 @@ class Fitter:
             return float(self.app.last_energy or 0.0)  # the scene changed while it ran
         self._publish(step.theta, obj)
         if obj.view is not None:  # the stepped view becomes the scene's camera (the next Step starts there)
-            self.app.set_camera(obj.camera_at(step.theta), st.serial)
+            self.app.set_camera(cameras_at(obj, step.theta), st.serial)
         self.app.panels.fit_status(f"step {len(self.history) - 1} ({req.method})")
         return step.energy * obj.npix
 
@@ -169,7 +179,7 @@ class Fitter:
         self.seconds += res.seconds
         self._publish(res.theta, obj)
         if obj.view is not None:
-            self.app.set_camera(obj.camera_at(res.theta), st.serial)
+            self.app.set_camera(cameras_at(obj, res.theta), st.serial)
         panels.fit_status(f"{req.method}: {ended(req, res)} in {res.seconds:.1f} s, {res.renders} renders")
 
     def stop(self) -> None:
@@ -185,9 +195,9 @@ class Fitter:
         self.join()
         with self.app.lock:
             self.history, self._stepper, self.seconds, self.last = (), None, 0.0, None
-            st, theta0, camera0 = self.app.state, self.app.theta0, self.app.camera0
-        if st.scene.camera is not camera0:
-            self.app.set_camera(camera0, st.serial)
+            st, theta0, cameras0 = self.app.state, self.app.theta0, self.app.cameras0
+        if any(v.camera is not c for v, c in zip(st.scene.views, cameras0)):
+            self.app.set_camera(cameras0, st.serial)
         self.app.panels.fit_status("reset to θ0")
         self._publish(theta0)
 
@@ -198,8 +208,8 @@ class Fitter:
                 raise InputError(f"history: no entry {index} (there are {len(self.history)})")
             entry, st = self.history[index], self.app.state
             self._stepper = None
-        if st.scene.camera is not entry.camera:
-            self.app.set_camera(entry.camera, st.serial)
+        if any(v.camera is not c for v, c in zip(st.scene.views, entry.cameras)):
+            self.app.set_camera(entry.cameras, st.serial)
         self.app.panels.set_slider_values(entry.theta)
         self.app.request(entry.theta)
         self.app.panels.fit_status(f"history entry {index} ({entry.what}): E {entry.energy:.1f}")

@@ -56,6 +56,7 @@ class Panels:
         self._image = gui.add_image(app.scene.image, label="overlay", format="jpeg")
         self._scale = gui.add_html(colour_scale(COST_VMAX, "cost, nats per pixel"), visible=False)
         self._view = gui.add_dropdown("view", ("labels",))
+        self._photo = gui.add_dropdown("photograph", ("-",), visible=False)  # a multi-view scene's views
         b_look = self._button("Look through camera")
         gui.add_html(SHARED_NOTE)
         tabs = gui.add_tab_group()
@@ -128,6 +129,7 @@ class Panels:
 
         g = self._guarded
         self._view.on_update(g(self._set_view, self._show_scene_msg))
+        self._photo.on_update(g(self._set_photo, self._show_scene_msg))
         self._void.on_update(lambda _: self.app.request(self.app.theta))
         self._opacity.on_update(lambda _: self.app.request(self.app.theta))
         b_look.on_click(lambda e: e.client is not None and self.app.look_through(e.client))
@@ -200,6 +202,10 @@ class Panels:
         self._paint_labels = (*labels, ERASER)
         self._paint_label.options = self._paint_labels
         self._paint_label.value = labels[1] if len(labels) > 1 else labels[0]
+        self._photos = app.scene.view_names if app.scene.others else ("-",)
+        self._photo.options = self._photos
+        self._photo.value = self._photos[0]
+        self._photo.visible = bool(app.scene.others)
         self._scene_names = tuple(app.scenes)
         self._scene.options = self._scene_names
         self._scene.value = name
@@ -320,13 +326,17 @@ class Panels:
                 s.value = float(v)
 
     # -- publishing ----------------------------------------------------------------------------
-    def show_energy(self, rep, ms: float, values: dict[str, float], label_map: np.ndarray) -> None:
+    def show_energy(self, rep, ms: float, values: dict[str, float], label_map: np.ndarray,
+                    per_view: dict[str, float] | None = None) -> None:  # fmt: skip
+        """The readout; ``label_map`` is every view's, raveled end to end, in a multi-view scene."""
         scene = self.app.scene
         npix = label_map.size
         delta = "" if self._prev_energy is None else f" · Δ {rep.total - self._prev_energy:+,.1f}"
         self._prev_energy = rep.total
         rows = " · ".join(f"{k} {v:,.0f}" for k, v in rep.per_label.items())
         lines = [f"**Energy** {rep.total:.1f} · {rep.total / npix:.4f} per pixel{delta}", rows]
+        if per_view:
+            lines.append("per view: " + " · ".join(f"{shown(k)} {v:,.0f}" for k, v in per_view.items()))
         truth = truth_summary(scene, values, label_map)  # the numbers `workbench fit` writes
         if truth:
             parts = []
@@ -411,6 +421,11 @@ class Panels:
         self._listing.content = numbered_listing(app.source)
 
     # -- actions -------------------------------------------------------------------------------
+    def _set_photo(self, event) -> None:
+        if event.client is None or not self.app.scene.others:  # our own scene_changed
+            return
+        self.app.show_view(choice(self._photo.value, self._photos, "photograph"))
+
     def _set_view(self, _event) -> None:
         mode = self.app.view_mode = choice(self._view.value, self._views, "view")
         scales = {"cost": (COST_VMAX, "cost, nats per pixel"), "uncertainty": (1.0, "uncertainty (normalised entropy)")}
@@ -449,7 +464,7 @@ class Panels:
 
     def _upload_image(self, f) -> None:
         st = self.app.state
-        cam = st.scene.camera
+        cam = st.shown.camera
         if self.app.set_image(read_upload(f.name, f.content, (cam.height, cam.width), "RGB"), st.serial):
             self._scene_msg.content = f"Input image `{shown(f.name)}` loaded."
 
@@ -461,7 +476,7 @@ class Panels:
         if label not in st.scene.labels:
             raise InputError(f"`{shown(f.name)}`: no label {shown(label)!r} in this scene (labels: "
                              f"{', '.join(st.scene.labels)}); name the file LABEL.png")  # fmt: skip
-        cam = st.scene.camera
+        cam = st.shown.camera
         layer = gray01(upload_image(f.name, f.content, (cam.height, cam.width)), shown(f.name))
         if self.app.set_likelihood_layer(label, layer, st.serial):
             self._scene_msg.content = f"Likelihood for **{label}** loaded from `{shown(f.name)}`."
@@ -470,12 +485,12 @@ class Panels:
         from ..classify import classify_scribbles
 
         st = self.app.state
-        cam = st.scene.camera
+        cam = st.shown.camera
         img = read_upload(f.name, f.content, (cam.height, cam.width), "RGBA")
         kind = self.classifier_kind()
         self._scene_msg.content = f"Training a {kind} classifier on `{shown(f.name)}`…"
         try:
-            prob, clf = classify_scribbles(st.scene.image, img, st.scene.labels, kind)
+            prob, clf = classify_scribbles(st.shown.image, img, st.scene.labels, kind)
         except ValueError as e:
             raise InputError(f"`{shown(f.name)}`: {e}. Paint strokes in the legend's colours.") from None
         if self.app.set_likelihood(prob, st.serial):
