@@ -326,3 +326,24 @@ def test_each_view_proposes_a_start_and_the_joint_energy_picks_it():
         return floors, math.floor((p["facade.width"] - p["window.wallpane"]) / tile)
 
     assert counts(v) == counts(t), (counts(v), counts(t))
+
+
+def test_a_run_goes_on_when_another_photograph_is_shown(tmp_path):
+    """Switching the shown view changes what the page shows, not the problem: a Run keeps
+    publishing and ends with its result (an Apply or an upload would stop it)."""
+    from workbench.viewer import serve
+    from workbench.viewer.fitting import FitRequest
+
+    wb = serve(MUG, port=free_port(), block=False, root=tmp_path)
+    try:
+        req = FitRequest("gd", {"gamma": 0.02, "eps": 0.0, "gradient": "exact", "max_iter": 60})
+        wb.fitter.run(req)
+        wait_for(lambda: len(wb.history) >= 3, timeout=60)
+        assert wb.fit_thread.is_alive()
+        n = len(wb.history)
+        wb.show_view("back")
+        wb.fitter.join()
+        assert wb.last_fit is not None and "the scene changed" not in wb.panels._status.content
+        assert len(wb.history) > n and wb.state.active == 1
+    finally:
+        wb.close()

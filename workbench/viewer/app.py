@@ -64,6 +64,11 @@ class Session:
         obj = self.objective
         return obj.parts[self.active] if isinstance(obj, JointObjective) else obj
 
+    def same_state(self, other: Session) -> bool:
+        """The same scene state, whichever view is shown (switching photos is not a change a
+        running fit must stop for)."""
+        return other.scene is self.scene and other.objective is self.objective
+
     def with_shown(self, view: Scene) -> Scene:
         """The scene with the shown view replaced (new photo, likelihoods or camera)."""
         return self.scene.with_view(self.active, view) if self.scene.others else view

@@ -88,7 +88,7 @@ class Fitter:
         """Add an entry unless the session changed since ``st`` (then the entry is not this one's)."""
         entry = Entry(np.array(theta[: obj.n_model], float), float(energy), cameras_at(obj, theta), what)
         with self.app.lock:
-            if self.app.state is not st:
+            if not self.app.state.same_state(st):
                 return False
             self.history = (*self.history, entry)
             return True
@@ -107,7 +107,7 @@ class Fitter:
         t0 = time.perf_counter()
         with self.app.lock:
             st, theta, stepper = self.app.state, self.app.theta.copy(), self._stepper
-        if stepper is None or stepper[0] != req or stepper[1] is not st:
+        if stepper is None or stepper[0] != req or not stepper[1].same_state(st):
             obj = self.objective(st, req)
             start = np.concatenate([theta, obj.params.values[obj.n_model :]])
             it = make_optimizer(req.method, **req.settings).iterate(obj, start)
@@ -169,7 +169,7 @@ class Fitter:
             return
         done = min(100.0, 100.0 * (len(res.history) - 1) / limit) if limit and res.stopped else 100.0
         panels.progress(done, running=False)
-        if self.app.state is not st:  # an Apply, upload or stroke meanwhile: this fit is of the old one
+        if not self.app.state.same_state(st):  # an Apply, upload or stroke meanwhile: this fit is of the old one
             panels.fit_status(f"{req.method}: stopped at iteration {len(res.history) - 1}: the scene changed "
                               "(an Apply, an upload or a stroke) while it ran")  # fmt: skip
             return
