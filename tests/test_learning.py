@@ -129,14 +129,102 @@ def test_bench_artdeco_cli_on_a_fixture_facade(tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert doc["images"] == 1 and doc["split"] == "test" and doc["settings"]["quick"]
     acc = {v: doc[v]["pixel_accuracy_pooled"] for v in ("classifier", "grammar", "oracle", "perspective")}
-    # the grammar prior helps the forest; fitted to the truth itself it does better still
-    assert acc["oracle"] > acc["grammar"] > acc["classifier"], acc
+    # trained on two photos, auto-context's second stage already beats its first on a held-out
+    # facade; the grammar fitted to the truth itself does better than either (the quick fit to
+    # the likelihoods is a smoke run: no order is claimed for it)
+    assert acc["oracle"] > acc["classifier"] > doc["classifier"]["stage1"]["pixel_accuracy_pooled"], acc
+    assert acc["oracle"] > acc["grammar"] and acc["oracle"] > 0.8, acc
     assert acc["perspective"] > doc["perspective"]["classifier"]["pixel_accuracy_pooled"], acc
-    assert acc["oracle"] > 0.8, acc
     for v in ("classifier", "grammar", "oracle", "perspective"):
         assert set(doc[v]["per_class"]) <= set(A.CLASSES) and 0 <= doc[v]["mean_iou"] <= doc[v]["pixel_accuracy_pooled"]
+        assert doc[v]["class_average"] == pytest.approx(np.mean(list(doc[v]["per_class"].values())))
+        assert doc[v]["seconds_per_image"] > 0
+    # a fit costs more than classifying the photo, and the grammar row pays for both
+    assert doc["grammar"]["seconds_per_image"] > doc["classifier"]["seconds_per_image"]
     side = read_image(tmp_path / "img" / "facade_50.png")
     assert side.shape[1] > 4 * read_image(FIXTURES / "images" / "facade_50.png").shape[1]
     capsys.readouterr()
     assert main(["bench", "artdeco", "--data", str(tmp_path)]) == 1  # no dataset: a message, not a traceback
     assert f"{tmp_path}: no Art-deco dataset here" in capsys.readouterr().err
+
+
+def test_auto_context_features_are_the_posteriors_around_each_pixel():
+    from workbench.autocontext import DIRECTIONS, REACH, context_at, context_features, position_features
+
+    rng = np.random.default_rng(0)
+    prob = rng.random((3, 50, 40)).astype(np.float32)
+    f = context_features(prob)
+    assert f.shape == (50, 40, 3 * (1 + len(REACH) * len(DIRECTIONS) + 2))
+    y, x = 20, 7
+    d = round(REACH[1] * 50)  # the second reach: 3 px at 50 rows
+    k = 1 + len(DIRECTIONS) + DIRECTIONS.index((1, -1))  # that reach's offset right and up
+    np.testing.assert_array_equal(f[y, x, 3 * k : 3 * k + 3], prob[:, y - d, x + d])
+    k = 1 + 2 * len(DIRECTIONS) + DIRECTIONS.index((-1, 0))  # the third reach, to the left: clamped
+    np.testing.assert_array_equal(f[y, x, 3 * k : 3 * k + 3], prob[:, y, 0])
+    np.testing.assert_allclose(f[y, x, -6:-3], prob[:, y, :].mean(1), rtol=1e-6)  # the row's mean
+    np.testing.assert_allclose(f[y, x, -3:], prob[:, :, x].mean(1), rtol=1e-6)  # the column's mean
+    np.testing.assert_array_equal(context_at(prob, np.array([y * 40 + x])), f[y, x][None])
+    pos = position_features((50, 40))
+    np.testing.assert_allclose(pos[49, 0], [0.5 / 40, 49.5 / 50])
+
+
+def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
+    # train on fixture facade 1 (a small auto-context forest), store it, and parse facade 2 with it
+    from workbench.parse import load_classifier
+
+    clf_path = tmp_path / "c.joblib"
+    assert main(["classify", "--dataset", str(FIXTURES), "--facades", "1-2", "--save", str(clf_path)]) == 0
+    clf = load_classifier(clf_path)
+    img, lab = A.load_facade(FIXTURES, 2)
+    p = clf.predict_proba(img)
+    assert p.shape == (len(A.LABELS), *lab.shape) and tuple(clf.labels) == A.LABELS
+    acc = (A.to_classes(p.argmax(0)) == lab)[lab < 255].mean()
+    assert acc > 0.8, acc  # a facade it was trained on
+    out = tmp_path / "parsed"
+    photo = FIXTURES / "images" / "facade_50.png"
+    assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "artdeco.psml"), "--classifier",
+                 str(clf_path), "--quick", "--out", str(out)]) == 0  # fmt: skip
+    for name in ("labels.png", "overlay.png", "model.glb", "params.properties", "result.json"):
+        assert (out / name).is_file(), name
+    truth = read_image(FIXTURES / "labels" / "facade_50.png")
+    fitted = read_image(out / "labels.png")
+    assert fitted.shape[:2] == truth.shape
+    doc = json.loads((out / "result.json").read_text())
+    W, H = A.facade_size(truth.shape[1], truth.shape[0])
+    assert doc["params"]["facade.width"] == pytest.approx(W) and doc["params"]["facade.height"] == pytest.approx(H)
+    capsys.readouterr()
+    (tmp_path / "bad.joblib").write_bytes(b"not a pickle")
+    assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "artdeco.psml"), "--classifier",
+                 str(tmp_path / "bad.joblib"), "--out", str(out)]) == 1  # fmt: skip
+    assert f"{tmp_path / 'bad.joblib'}: not a classifier file" in capsys.readouterr().err
+    assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "mug.psml"), "--classifier",
+                 str(clf_path), "--out", str(out)]) == 1  # fmt: skip
+    err = capsys.readouterr().err
+    assert "mug.psml" in err and "facade.width" in err
+    assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "artdeco.psml"), "--out", str(out)]) == 1
+    assert "give --classifier FILE" in capsys.readouterr().err
+
+
+def test_classify_save_and_dataset_mistakes_are_one_line_each(three_blocks, tmp_path, capsys):
+    from PIL import Image
+
+    _, scr = three_blocks
+    Image.fromarray(scr, "RGBA").save(tmp_path / "s.png")
+    photo = str(DATASETS / "three_blocks" / "input.png")
+    cases = [
+        (["--scribbles", str(tmp_path / "s.png"), "--scene", str(DATASETS / "three_blocks"), "--save",
+          str(tmp_path / "c.pkl")], "a classifier file ends in .joblib"),
+        (["--scribbles", str(tmp_path / "s.png"), "--scene", str(DATASETS / "three_blocks")], "give --out DIR"),
+        (["--scribbles", str(tmp_path / "s.png"), "--scene", str(DATASETS / "three_blocks"), "--classifier",
+          "autocontext", "--out", str(tmp_path / "o")], "autocontext learns from labelled photos"),
+    ]  # fmt: skip
+    for extra, message in cases:
+        assert main(["classify", photo, *extra]) == 1
+        assert message in capsys.readouterr().err
+    assert main(["classify", "--dataset", str(FIXTURES), "--facades", "1-x", "--save", str(tmp_path / "c.joblib")]) == 1
+    assert "--facades '1-x': write ranges" in capsys.readouterr().err
+    assert main(["classify", "--dataset", str(tmp_path), "--save", str(tmp_path / "c.joblib")]) == 1
+    assert "no facade_N.png photos with labels" in capsys.readouterr().err
+    assert main(["classify", photo, "--dataset", str(FIXTURES), "--save", str(tmp_path / "c.joblib")]) == 1
+    assert "give no photo" in capsys.readouterr().err
+    assert not (tmp_path / "c.joblib").exists() and not (tmp_path / "c.pkl").exists()

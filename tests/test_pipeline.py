@@ -83,6 +83,47 @@ def test_gl_backend_matches_pyrender_scene_render(grammar):
         default_renderer("vulkan")
 
 
+def test_a_batch_of_frames_is_each_frame_rendered_alone(monkeypatch):
+    # K models through K cameras in one pass are the K maps each gives alone; the silo has
+    # curved pieces (meshed one by one) beside its boxes, so the batch's draw order is tested
+    from workbench.render import gl_backend
+
+    g = Grammar.from_file(GRAMMARS / "silo.psml")
+    ps = g.parameters
+    rng = np.random.default_rng(3)
+    thetas = [ps.lower + rng.uniform(0.3, 0.7, len(ps)) * (ps.upper - ps.lower) for _ in range(7)]
+    models = g.derive_many([ps.as_dict(t) for t in thetas])
+    models.append(derive('Axiom::i("box", {1, 1, 1}){a}; a::void(){j3d.terminal};'))  # nothing drawn
+    lo, hi = models[0].bounds()
+    cams = [Camera.look_at(hi + (hi - lo) * [0.6 + 0.1 * k, 0.3, 1.2], (lo + hi) / 2, width=96, height=72)
+            for k in range(len(models))]  # fmt: skip
+    ids = {lab: k + 1 for k, lab in enumerate(models[0].labels)}
+    r = default_renderer("gl")
+    alone = np.stack([r.render(m, c, ids) for m, c in zip(models, cams)])
+    assert len(np.unique(alone[0])) == len(ids) + 1 and not alone[-1].any()
+    np.testing.assert_array_equal(r.render_models(models, cams, ids), alone)
+    # a batch longer than the layers that fit is drawn in chunks, with the same maps
+    monkeypatch.setattr(gl_backend, "_MAX_BATCH_BYTES", 3 * 8 * 96 * 72)
+    np.testing.assert_array_equal(r.render_models(models, cams, ids), alone)
+    # and the gradient's id pass, another target, shows the same labels
+    np.testing.assert_array_equal(r.render_ids(models[2], cams[2], ids)[0], alone[2])
+    with pytest.raises(ValueError, match="one image size"):
+        r.render_models(models[:2], [cams[0], cams[1].scaled(0.5)], ids)
+    r.close()
+
+
+def test_energies_of_a_batch_are_each_energy(tmp_path):
+    # Objective.energies renders the batch in one pass: the same E as one θ at a time, to the bit
+    for name in ("three_blocks", "mug_views"):
+        obj = objective_for(load_scene(DATASETS / name / "scene.toml"))
+        ps = obj.params
+        thetas = [ps.values + 0.01 * np.sin(k + np.arange(len(ps))) * (ps.upper - ps.lower) for k in range(5)]
+        renders = obj.renders
+        batch = obj.energies(thetas)
+        assert obj.renders - renders == 5 * len(getattr(obj, "parts", [obj]))
+        assert list(batch) == [obj.energy(t) for t in thetas]
+
+
 def test_camera_errors_and_intrinsics():
     with pytest.raises(PSMLError, match="same point"):
         camera_from_dict({"width": 10, "height": 10, "eye": [1, 1, 1], "target": [1, 1, 1]})
@@ -163,6 +204,50 @@ def test_closing_lbfgs_stops_its_thread(three_blocks):
         closer.join(timeout=20)
         assert not closer.is_alive(), f"close after {keep} of {n} iterations hangs"
         assert not any(t.name == "lbfgs" for t in threading.enumerate())
+
+
+def _serial_compass(obj, u, e, free, seed, step, step_min):
+    """The compass search written out one evaluation at a time (the searcher evaluates each
+    step's moves as one batch and must take the same path)."""
+    ps, rng, path, diagonal = obj.params, np.random.default_rng(seed + 7), [], 0
+    while step >= step_min:
+        improved = False
+        for i in free:
+            for sign in (1.0, -1.0):
+                v = u.copy()
+                v[i] = np.clip(v[i] + sign * step, 0.0, 1.0)
+                if not improved and v[i] != u[i] and (ev := obj.energy(ps.from_unit(v))) < e - 1e-12:
+                    u, e, improved = v, ev, True
+        if not improved:
+            for _ in range(2 * len(free)):
+                d = rng.choice([-1.0, 0.0, 1.0], len(free))
+                v = u.copy()
+                v[free] = np.clip(v[free] + step * d, 0.0, 1.0)
+                if (ev := obj.energy(ps.from_unit(v))) < e - 1e-12:
+                    u, e, improved, diagonal = v, ev, True, diagonal + 1
+                    break
+        step = min(2 * step, 0.02) if improved else step / 2
+        path.append((u, e))
+    return path, diagonal
+
+
+def test_batched_compass_search_takes_the_serial_path(three_blocks):
+    from workbench.optimize.cmaes import CoarseToFineCMA
+
+    obj = objective_for(three_blocks).scaled(0.25)
+    ps = obj.params
+    free = np.flatnonzero(ps.free)
+    u0 = np.clip(ps.to_unit(ps.values) + 0.08 * np.sin(np.arange(len(ps))), 0, 1)
+    e0 = obj.energy(ps.from_unit(u0))
+    searcher = CoarseToFineCMA(seed=3, pattern_min=2e-3)
+    emit = lambda u, e: (type("R", (), {"theta": ps.from_unit(u), "energy": e})(), e)  # noqa: E731
+    got = [(ps.to_unit(r.theta), r.energy) for r in searcher._pattern(obj, u0, e0, free, emit)]
+    want, diagonal = _serial_compass(obj, u0, e0, free, 3, 0.02, 2e-3)
+    # two diagonal moves succeed on the way: the random directions after the first must match
+    assert len(got) == len(want) > 5 and want[-1][1] < e0 and diagonal == 2
+    for (ug, eg), (uw, ew) in zip(got, want):
+        np.testing.assert_allclose(ug, uw, rtol=0, atol=1e-15)
+        assert eg == ew
 
 
 def test_fit_command_recovers_three_blocks(tmp_path):

@@ -319,3 +319,39 @@ def test_a_symlink_loop_under_the_root_is_refused_not_a_traceback(wb):
     assert "loop" not in scenes_available(wb.root)
     with pytest.raises(InputError, match="cannot be resolved"):
         wb.open_folder("loop/scene.toml")
+
+
+def test_a_stored_classifier_under_the_root_gives_the_shown_photo_its_likelihoods(wb):
+    from conftest import scribbles_from
+
+    from workbench.classify import classify_scribbles
+    from workbench.parse import save_classifier
+    from workbench.viewer.inputs import InputError
+
+    wb.open_scene("three_blocks")
+    scene = wb.state.scene
+    _, clf = classify_scribbles(scene.image, scribbles_from(scene.truth_labels, scene.labels), scene.labels, "gmm")
+    save_classifier(clf, wb.root / "models" / "blocks.joblib")
+    _, other = classify_scribbles(scene.image, scribbles_from(scene.truth_labels, scene.labels),
+                                  ("background", "a", "b", "c"), "gmm")  # fmt: skip
+    save_classifier(other, wb.root / "other.joblib")
+    (wb.root / "junk.joblib").write_bytes(b"not a pickle")
+    assert set(wb.stored_classifiers()) == {"models/blocks.joblib", "other.joblib", "junk.joblib"}
+    wb.panels._stored.value = "models/blocks.joblib"
+    before = wb.state.shown.likelihood.prob.copy()
+    wb.panels._apply_stored()  # the button's handler: the page's choice checked against the listing
+    after = wb.state.shown.likelihood.prob
+    assert "models/blocks.joblib" in wb.panels._paint_msg.content
+    assert not np.allclose(before, after)
+    agree = (after.argmax(0) == scene.truth_labels).mean()
+    assert agree > 0.9, agree  # a classifier of this photo's own strokes
+    with pytest.raises(InputError, match="the classifier knows background, a, b, c"):
+        wb.apply_classifier("other.joblib")
+    with pytest.raises(InputError, match="not a classifier file"):
+        wb.apply_classifier("junk.joblib")
+    with pytest.raises(InputError, match="no stored classifier"):
+        wb.apply_classifier("../outside.joblib")
+    wb.panels._stored.value = "../outside.joblib"
+    with pytest.raises(InputError, match="not one of the offered choices"):
+        wb.panels._apply_stored()
+    wb.open_scene("three_blocks")

@@ -79,7 +79,8 @@ def cmd_artdeco(args) -> int:
         raise ValueError(f"{args.data or '../shared/datasets/artdeco'}: no Art-deco dataset here (expected "
                          "images/facade_N.png and labels/facade_N.png); pass --data DIR")  # fmt: skip
     doc = artdeco_bench.run(data, args.split, workers=args.workers, out=Path(args.out), limit=args.limit,
-                            yaw=args.yaw, pitch=args.pitch, quick=args.quick, scheduler=args.scheduler)  # fmt: skip
+                            yaw=args.yaw, pitch=args.pitch, quick=args.quick, scheduler=args.scheduler,
+                            classifier=args.classifier)  # fmt: skip
     print(artdeco_bench.table(doc))
     _write(doc, args.json)
     return 0
@@ -142,6 +143,8 @@ def register(sub) -> None:
     c.add_argument("--pitch", type=FINITE, default=10.0, help="perspective variant: camera pitch (degrees)")
     c.add_argument("--quick", action="store_true",
                    help="about a fifth of the fitting work (a smoke run; not for reported numbers)")
+    c.add_argument("--classifier", choices=("autocontext", "forest"), default="autocontext",
+                   help="the likelihoods: the auto-context forest (default) or the pixel forest alone")
     c.add_argument("--out", default="artdeco_bench", metavar="DIR", help="side-by-side images")
     c.add_argument("--json", metavar="F")
     c.set_defaults(func=cmd_artdeco)

@@ -101,7 +101,19 @@ class PixelClassifier:
             f = self.features(img) if features is None else features[i]
             X.append(f.reshape(-1, f.shape[-1])[idx])
             y.append(t.ravel()[idx])
-        X, y = np.concatenate(X), np.concatenate(y)
+        return self.fit_samples(np.concatenate(X), np.concatenate(y), targets, rng)
+
+    def sample(self, targets: list[np.ndarray]) -> list[np.ndarray]:
+        """The flat pixel indices :meth:`fit` would train on in each image (for a caller that
+        builds the features of those pixels only, then calls :meth:`fit_samples`)."""
+        rng = np.random.default_rng(self.seed)
+        return [_sample(t, self.per_class, rng, self.balanced) for t in targets]
+
+    def fit_samples(self, X: np.ndarray, y: np.ndarray, targets: list[np.ndarray],
+                    rng: np.random.Generator | None = None) -> PixelClassifier:  # fmt: skip
+        """Train on feature rows ``X`` with labels ``y``; ``targets`` (every image's) set the
+        prior. A fifth of the rows is held out to fit the temperature."""
+        rng = rng if rng is not None else np.random.default_rng(self.seed + 1)
         present = np.unique(y)
         if len(present) < 2:
             raise ValueError("scribbles must mark at least two labels (found "

@@ -1,4 +1,5 @@
-"""The pipeline's sub-commands (check, derive, render, fit, synth, classify, serve)."""
+"""The pipeline's sub-commands (check, derive, render, fit, synth, fit-many, serve; classify and parse
+are in :mod:`workbench.learning_cli`)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import math
 import sys
 from pathlib import Path
 
+from . import learning_cli
 from .psml import PSMLError
 
 DEFAULT_SCENE = Path(__file__).resolve().parent.parent / "datasets" / "three_blocks" / "scene.toml"
@@ -339,68 +341,11 @@ def register(sub) -> None:
     c.add_argument("--quiet", action="store_true", help="no progress bar or table")
     c.set_defaults(func=cmd_fit_many)
 
-    register_classify(sub)
+    learning_cli.register(sub)
     register_serve(sub)
 
 
 __all__ = ["DEFAULT_SCENE", "register"]
-
-
-def _labels_option(text: str) -> tuple[str, ...]:
-    """``--labels a,b,…`` → (background, a, b, …); each an identifier (labels name files)."""
-    from .model import BACKGROUND, MAX_LABELS, label_error
-
-    names = [x.strip() for x in text.split(",") if x.strip()]
-    for name in names:
-        if err := label_error(name):
-            raise PSMLError(f"--labels: {err}", file="<command line>")
-    low = [BACKGROUND if n.lower() == "bg" else n.lower() for n in names]
-    if len(low) > MAX_LABELS:
-        raise PSMLError(f"--labels names {len(low)} labels; at most {MAX_LABELS}", file="<command line>")
-    if len(set(low)) < len(low):
-        raise PSMLError(f"--labels {text!r} names a label twice (labels compare case-insensitively)",
-                        file="<command line>")  # fmt: skip
-    return tuple(dict.fromkeys([BACKGROUND, *low]))
-
-
-def cmd_classify(args) -> int:
-    from .classify import classify_scribbles, write_probabilities
-    from .io import read_image, result_set, write_image_atomic, write_json_atomic
-    from .overlay import label_image
-
-    if args.scene:
-        from .scene import load_scene
-
-        labels = load_scene(args.scene).labels
-    elif args.labels:
-        labels = _labels_option(args.labels)
-    else:
-        raise ValueError("give the labels: --labels wall,window,... or --scene scene.toml")
-    image = read_image(args.image, mode="RGB")
-    scribbles = read_image(args.scribbles, mode="RGBA")
-    prob, clf = classify_scribbles(image, scribbles, labels, args.classifier)
-    with result_set(args.out) as out:
-        write_probabilities(prob, labels, out)
-        write_image_atomic(out / "argmax.png", label_image(prob.argmax(0), labels))
-        write_json_atomic(out / "classifier.json", {
-            "classifier": args.classifier, "labels": list(labels), "scribbled_pixels": clf.trained_on,
-            "temperature": clf.temperature, "image": str(args.image), "scribbles": str(args.scribbles)})  # fmt: skip
-    print(f"{len(labels)} likelihood images ({', '.join(labels)}) → {args.out}")
-    return 0
-
-
-def register_classify(sub) -> None:
-    from .classify import CLASSIFIERS
-
-    c = sub.add_parser("classify", help="per-label likelihood images from a photo and user scribbles")
-    c.add_argument("image")
-    c.add_argument("--scribbles", required=True, metavar="S.png",
-                   help="strokes in each label's legend colour, the rest transparent or black")
-    c.add_argument("--labels", help="comma-separated labels (background is added first)")
-    c.add_argument("--scene", help="take the labels from this scene")
-    c.add_argument("--classifier", choices=tuple(CLASSIFIERS), default="forest")
-    c.add_argument("--out", required=True, metavar="DIR", help="LABEL.png per label (a scene's likelihood/)")
-    c.set_defaults(func=cmd_classify)
 
 
 def cmd_serve(args) -> int:

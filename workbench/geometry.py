@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import threading
+from collections.abc import Sequence
 
 import numpy as np
 import trimesh
@@ -141,33 +142,44 @@ def indexed_triangles(model: Model, label_ids: dict[str, int] | None = None
     shows."""
     if label_ids is None:
         label_ids = {lab: i + 1 for i, lab in enumerate(model.labels)}
-    index = [k for k, t in enumerate(model.terminals) if not t.void]
-    vis = [model.terminals[k] for k in index]
+    return indexed_triangles_many([model], label_ids)[:3]
+
+
+def indexed_triangles_many(models: Sequence[Model], label_ids: dict[str, int]
+                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:  # fmt: skip
+    """:func:`indexed_triangles` of many models in one batched transform: the triangles of
+    model 0, then model 1 …, and how many each has."""
+    index, vis, owner = [], [], []
+    for m, model in enumerate(models):
+        for k, t in enumerate(model.terminals):
+            if not t.void:
+                index.append(k), vis.append(t), owner.append(m)
+    empty = np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
     if not vis:
-        return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
+        return (*empty, [0] * len(models))
     O, A, S = (np.stack([getattr(t, k) for t in vis]) for k in ("origin", "axes", "size"))
     lo = np.maximum(np.stack([t.prim_lo for t in vis]), np.stack([t.clip_lo for t in vis]))
     hi = np.minimum(np.stack([t.prim_hi for t in vis]), np.stack([t.clip_hi for t in vis]))
     keep = (hi - lo > 1e-12).all(1) & (S > 0).all(1)  # Terminal.is_empty, for all at once
     box = keep & np.array([t.is_box for t in vis])
     lab = np.array([label_ids.get(t.label, 0) for t in vis])
-    index = np.array(index)
-    parts, ids, terms = [], [], []
+    index, owner = np.array(index), np.array(owner)
+    w = np.zeros((len(vis), 12, 3, 3))
     if box.any():
         u = lo[box, None, None] + _BOX[None] * (hi - lo)[box, None, None]  # (b, 12, 3, 3)
-        w = O[box, None, None] + np.einsum("btvk,bkj->btvj", u * S[box, None, None], A[box])
-        parts.append(w.reshape(-1, 3, 3))
-        ids.append(np.repeat(lab[box], 12))
-        terms.append(np.repeat(index[box], 12))
-    for i in np.flatnonzero(keep & ~box):
-        tri = terminal_triangles(vis[i])
-        parts.append(tri)
-        ids.append(np.full(len(tri), lab[i]))
-        terms.append(np.full(len(tri), index[i]))
-    if not parts:
-        return np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
-    return (np.concatenate(parts).astype(np.float32), np.concatenate(ids).astype(np.int32),
-            np.concatenate(terms).astype(np.int32))  # fmt: skip
+        w[box] = O[box, None, None] + np.einsum("btvk,bkj->btvj", u * S[box, None, None], A[box])
+    # per model its boxes, then its other primitives (meshed one by one): the draw order, which
+    # settles ties in depth, is the one a model rendered alone gets
+    kept = np.flatnonzero(keep)
+    kept = kept[np.lexsort((~box[kept], owner[kept]))]
+    if box[kept].all():
+        tris, n = w[kept].reshape(-1, 3, 3), np.full(len(kept), 12)
+    else:
+        parts = [w[i] if box[i] else terminal_triangles(vis[i]) for i in kept]
+        tris, n = (np.concatenate(parts) if parts else np.zeros((0, 3, 3))), np.array([len(p) for p in parts], int)
+    counts = np.bincount(owner[kept], weights=n, minlength=len(models)).astype(int).tolist()
+    return (tris.astype(np.float32), np.repeat(lab[kept], n).astype(np.int32),
+            np.repeat(index[kept], n).astype(np.int32), counts)  # fmt: skip
 
 
 def terminal_mesh(t: Terminal, color=None) -> trimesh.Trimesh:

@@ -108,6 +108,9 @@ class JointObjective(Problem):
         model = model or self.model(theta)
         return sum(p.total(self.part_theta(theta, i), model) for i, p in enumerate(self.parts)) / self.npix
 
+    def _totals(self, thetas, models: list[Model]) -> np.ndarray:
+        return sum(p._totals([self.part_theta(t, i) for t in thetas], models) for i, p in enumerate(self.parts))
+
     def energy_and_gradient(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         """E and dE/dθ from one render per view; θg's derivations are shared by every view."""
         theta = np.asarray(theta, dtype=np.float64)

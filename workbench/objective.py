@@ -37,7 +37,8 @@ class Problem:
     """What every E(θ) shares, one view or many: parameters, derivation, counters, batches.
 
     A subclass sets ``grammar``, ``model_params``, ``params``, ``n_model``, ``npix``, ``factor``,
-    ``pool`` and ``_counts``, and defines ``_energy_of(theta, model)``.
+    ``pool`` and ``_counts``, and defines ``_energy_of(theta, model)`` and
+    ``_totals(thetas, models)`` (the summed cost at many θ, the models derived).
     """
 
     @property
@@ -66,10 +67,13 @@ class Problem:
 
     def energies(self, thetas: list[np.ndarray]) -> np.ndarray:
         """E at many θ: in the worker pool when there is one, else derived as one batch
-        (:meth:`models`) and rendered one after another."""
-        if self.pool is None or len(thetas) < 2:
-            models = self.models(thetas) if len(thetas) > 1 else [None] * len(thetas)
-            return np.array([self._energy_of(t, m) for t, m in zip(thetas, models)])
+        (:meth:`models`) and rendered as one batch (one vertex upload, one wait)."""
+        if len(thetas) < 2:
+            return np.array([self._energy_of(t, None) for t in thetas])
+        if self.pool is None:
+            models = self.models(thetas)
+            self._counts.add(evaluations=len(thetas))
+            return self._totals(thetas, models) / self.npix
         out = self.pool.energies(self.factor, thetas)
         self._counts.add(len(out), sum(r for _, r in out))
         return np.array([e for e, _ in out])
@@ -211,6 +215,15 @@ class Objective(Problem):
     def _energy_of(self, theta: np.ndarray, model: Model | None) -> float:
         self._counts.add(evaluations=1)
         return self.total(theta, model) / self.npix
+
+    def _totals(self, thetas, models: list[Model]) -> np.ndarray:
+        """The paper's E at many θ of known models: one batched render when the renderer has
+        ``render_models``, each label map the one :meth:`label_map` gives (tested)."""
+        if not hasattr(self.renderer, "render_models"):
+            return np.array([self.total(t, m) for t, m in zip(thetas, models)])
+        maps = self.renderer.render_models(models, [self.camera_at(t) for t in thetas], self.label_ids)
+        self._counts.add(renders=len(maps))
+        return np.array([self.energy_fn.total(lm) for lm in maps])
 
     def energy_and_gradient(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         """E(θ) and dE/dθ (mean cost per pixel, per unit of each parameter) from one render.

@@ -190,33 +190,48 @@ class CoarseToFineCMA:
         """Compass search: try ±step on each free coordinate; when none helps, try as many random
         diagonal directions (coupled parameters, e.g. a part's size and offset, often only
         improve together on a pixel-quantised energy); double the step after a success, halve it
-        after a failure."""
-        ps = objective.params
+        after a failure.
+
+        The first move that lowers E is taken, as in a serial search, but all moves of a step
+        are evaluated at once (:meth:`_first_better`): a batch of close θ derives and renders in
+        one pass, so the moves a serial search would not have tried cost less than the serial
+        evaluations they replace. The path is the serial search's, to the bit.
+        """
         rng = np.random.default_rng(self.seed + 7)
         step = self.pattern_step
         while step >= self.pattern_min:
-            improved = False
-            moves = [(i, sign) for i in free for sign in (1.0, -1.0)]
-            for i, sign in moves:
-                v = u.copy()
-                v[i] = np.clip(v[i] + sign * step, 0.0, 1.0)
-                if v[i] == u[i]:
-                    continue
-                ev = objective.energy(ps.from_unit(v))
-                if ev < e - 1e-12:
-                    u, e, improved = v, ev, True
-                    break
-            if not improved and len(free) > 1:
-                for _ in range(len(moves)):
-                    d = rng.choice([-1.0, 0.0, 1.0], len(free))
+            moves = []
+            for i in free:
+                for sign in (1.0, -1.0):
                     v = u.copy()
-                    v[free] = np.clip(v[free] + step * d, 0.0, 1.0)
-                    ev = objective.energy(ps.from_unit(v))
-                    if ev < e - 1e-12:
-                        u, e, improved = v, ev, True
-                        break
+                    v[i] = np.clip(v[i] + sign * step, 0.0, 1.0)
+                    if v[i] != u[i]:
+                        moves.append(v)
+            k, ev = self._first_better(objective, moves, e)
+            if k is None and len(free) > 1:
+                state = rng.bit_generator.state
+                n = 2 * len(free)
+                d = [rng.choice([-1.0, 0.0, 1.0], len(free)) for _ in range(n)]
+                moves = [self._embed(u, free, u[free] + step * dj) for dj in d]
+                k, ev = self._first_better(objective, moves, e)
+                rng.bit_generator.state = state  # draw only the directions a serial search draws
+                for _ in range(n if k is None else k + 1):
+                    rng.choice([-1.0, 0.0, 1.0], len(free))
+            if k is not None:
+                u, e = moves[k], ev
             # expand after a success (a crawl at a step too small to move a pixel edge ends early
             # on a quantised energy), contract after a failure
-            step = min(2 * step, self.pattern_step) if improved else step / 2
+            step = min(2 * step, self.pattern_step) if k is not None else step / 2
             rec, _ = emit(u, e)
             yield rec
+
+    @staticmethod
+    def _first_better(objective, moves: list[np.ndarray], e: float) -> tuple[int | None, float]:
+        """The first move, in order, whose E is below ``e``, and its E (all moves are evaluated
+        as one batch: on the facade that was faster than batches of 4 or 8 growing, 10.2 s
+        against 12.7 s and 11.9 s of compass search)."""
+        if not moves:
+            return None, e
+        es = objective.energies([objective.params.from_unit(v) for v in moves])
+        better = np.flatnonzero(es < e - 1e-12)
+        return (int(better[0]), float(es[better[0]])) if len(better) else (None, e)

@@ -15,6 +15,10 @@ from ..model import Model
 
 
 class LabelRenderer(Protocol):
+    """What the objective needs. A renderer may also offer ``render_models(models, cameras,
+    label_ids) -> (K, H, W)`` (a batch in one pass; :class:`Objective` uses it for
+    ``energies``) and ``render_ids`` (terminal ids and depth, for the exact gradient)."""
+
     def render(self, model: Model, camera: Camera, label_ids: dict[str, int]) -> np.ndarray:
         """Label map (H, W) uint8: ``label_ids[label]`` where a visible terminal is nearest,
         0 (background) where none is. Void terminals are never drawn."""
@@ -30,7 +34,7 @@ BACKENDS = ("gl", "pyrender")
 
 
 def default_renderer(backend: str = "gl") -> LabelRenderer:
-    """A fresh renderer: ``"gl"`` (one draw call, ids read in place; the default, ~3× faster)
+    """A fresh renderer: ``"gl"`` (one draw call a frame, batches in one pass; the default, ~3× faster)
     or ``"pyrender"`` (a pyrender scene render, the reference it is tested against)."""
     if backend == "gl":
         from .gl_backend import GLLabelRenderer

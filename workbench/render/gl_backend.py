@@ -1,20 +1,22 @@
 """Label-id rendering with a minimal OpenGL 3.3 pipeline on pyrender's OSMesa context.
 
 pyrender's scene renderer spends most of a frame on work a label pass does not need (lights,
-material uniforms, a depth read-back). This backend keeps one VAO, one vertex buffer and a
-ten-line shader on the same OSMesa context and reads the id straight out of OSMesa's own colour
-buffer, which is a numpy array: no ``glReadPixels`` copy. Output is identical to
-:class:`~workbench.render.pyrender_backend.PyrenderLabelRenderer` (tested).
+material uniforms). This backend keeps one VAO, one vertex buffer and a ten-line shader on the
+same OSMesa context, and draws into the layers of one framebuffer object: a batch of K frames
+(a CMA-ES generation, a gradient's stencil) is one vertex upload, K draw calls and one wait,
+not K. Output matches :class:`~workbench.render.pyrender_backend.PyrenderLabelRenderer` up to
+z-fighting of coplanar faces (tested).
 """
 
 from __future__ import annotations
 
 import ctypes
+from collections.abc import Sequence
 
 import numpy as np
 
 from ..camera import Camera
-from ..geometry import indexed_triangles
+from ..geometry import indexed_triangles, indexed_triangles_many
 from ..model import Model
 from .pyrender_backend import _GL_LOCK, _import_pyrender
 
@@ -55,18 +57,26 @@ def projection(camera: Camera) -> np.ndarray:
     return P
 
 
+_MAX_BATCH_BYTES = 256 << 20  # colour + depth layers held at once; a longer batch is drawn in chunks
+_TARGETS = 6  # framebuffers kept (kind × image size)
+
+
 class GLLabelRenderer:
-    """:class:`~workbench.render.LabelRenderer`: one draw call per frame, ids read in place."""
+    """:class:`~workbench.render.LabelRenderer`: one draw call per frame, into the layers of a
+    framebuffer object.
+
+    Every frame, alone or one of a batch (:meth:`render_many`), is drawn the same way into a
+    layer of the same size, so a θ gets the same label map whichever way it is rendered (a
+    frame tiled into a larger buffer does not: its window coordinates round differently).
+    """
 
     def __init__(self) -> None:
         self._platform = None
-        self._size: tuple[int, int] | None = None
-        self._buffer = None
         self._capacity = 0  # vertices the buffer can hold
         self.renders = 0
         self.uploads = 0
 
-    def _current(self, width: int, height: int) -> None:
+    def _make_current(self) -> None:
         from OpenGL import GL, arrays
         from OpenGL.osmesa import OSMesaMakeCurrent
 
@@ -74,16 +84,29 @@ class GLLabelRenderer:
             _import_pyrender()
             from pyrender.platforms.osmesa import OSMesaPlatform
 
-            self._platform = OSMesaPlatform(width, height)
+            self._platform = OSMesaPlatform(1, 1)
             self._platform.init_context()
-        if self._size != (width, height):
-            self._buffer = arrays.GLubyteArray.zeros((height, width, 4))
-            self._size = (width, height)
-        if not OSMesaMakeCurrent(self._platform._context, self._buffer, GL.GL_UNSIGNED_BYTE, width, height):
+            self._window = arrays.GLubyteArray.zeros((1, 1, 4))  # OSMesa needs one; frames go to the FBOs
+        if not OSMesaMakeCurrent(self._platform._context, self._window, GL.GL_UNSIGNED_BYTE, 1, 1):
             raise RuntimeError("OSMesaMakeCurrent failed")
         if not hasattr(self, "_program"):
             self._setup()
+
+    def _current(self, kind: str, width: int, height: int, layers: int) -> _Target:
+        from OpenGL import GL
+
+        self._make_current()
+        target = self._targets.pop((kind, width, height), None)
+        if target is None:
+            fmt = (GL.GL_R8, GL.GL_RED) if kind == "labels" else (GL.GL_RGBA8, GL.GL_RGBA)
+            target = _Target(*fmt)
+            if len(self._targets) >= _TARGETS:  # the least recently used size goes
+                self._targets.pop(next(iter(self._targets))).delete()
+        self._targets[(kind, width, height)] = target  # most recent last
+        target.fit(width, height, layers)
+        GL.glBindFramebuffer(GL.GL_FRAMEBUFFER, target.fbo)
         GL.glViewport(0, 0, width, height)
+        return target
 
     def _setup(self) -> None:
         from OpenGL import GL
@@ -107,6 +130,18 @@ class GLLabelRenderer:
         GL.glDepthFunc(GL.GL_LESS)
         GL.glDisable(GL.GL_CULL_FACE)
         GL.glClearColor(0.0, 0.0, 0.0, 0.0)
+        GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
+        # one target per kind and image size, kept: a searcher alternates resolutions (¼, ½, full)
+        # and reallocating layers on each switch cost more than the frames. Label-only frames go
+        # into one-byte layers (a third less fill time than RGBA on llvmpipe); the gradient's
+        # pass, which also writes terminal ids, into RGBA
+        self._targets: dict[tuple[str, int, int], _Target] = {}
+
+    def _layer(self, target: _Target, k: int) -> None:
+        from OpenGL import GL
+
+        GL.glFramebufferTextureLayer(GL.GL_FRAMEBUFFER, GL.GL_COLOR_ATTACHMENT0, target.color, 0, k)
+        GL.glFramebufferTextureLayer(GL.GL_FRAMEBUFFER, GL.GL_DEPTH_ATTACHMENT, target.depth, 0, k)
 
     def _upload(self, tris: np.ndarray, ids: np.ndarray, terminals: np.ndarray | None) -> int:
         from OpenGL import GL
@@ -127,56 +162,81 @@ class GLLabelRenderer:
 
     def render_triangles(self, tris: np.ndarray, ids: np.ndarray, camera: Camera) -> np.ndarray:
         """Label map (H, W) uint8 of triangles (n, 3, 3) with ids (n,) in 1..255."""
-        return self._draw(tris, ids, None, camera, depth=False)[0]
+        return self.render_many(tris, ids, [len(tris)], [camera])[0]
 
     def render(self, model: Model, camera: Camera, label_ids: dict[str, int]) -> np.ndarray:
         tris, ids, _ = indexed_triangles(model, label_ids)
         return self.render_triangles(tris, ids, camera)
+
+    def render_models(self, models: Sequence[Model], cameras: Sequence[Camera],
+                      label_ids: dict[str, int]) -> np.ndarray:  # fmt: skip
+        """Label maps (K, H, W) uint8 of K models, model k seen by camera k (same image size)."""
+        tris, ids, _, counts = indexed_triangles_many(models, label_ids)
+        return self.render_many(tris, ids, counts, cameras)
+
+    def render_many(self, tris: np.ndarray, ids: np.ndarray, counts: Sequence[int],
+                    cameras: Sequence[Camera]) -> np.ndarray:  # fmt: skip
+        """Label maps (K, H, W) uint8: frame k draws the next ``counts[k]`` triangles through
+        ``cameras[k]``. One vertex upload and one wait for the whole batch."""
+        w, h = cameras[0].width, cameras[0].height
+        if any((c.width, c.height) != (w, h) for c in cameras):
+            raise ValueError("a batch of frames must share one image size")
+        out = np.empty((len(counts), h, w), np.uint8)
+        starts = np.concatenate([[0], np.cumsum(counts)]).astype(int)
+        step = max(1, _layers_that_fit(w, h))
+        for a in range(0, len(counts), step):
+            b = min(a + step, len(counts))
+            sel = slice(starts[a], starts[b])
+            self._draw("labels", tris[sel], ids[sel], None, starts[a : b + 1] - starts[a], cameras[a:b], out[a:b])
+        return out
 
     def render_ids(self, model: Model, camera: Camera, label_ids: dict[str, int]
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
         """One pass: the label map (H, W) uint8, the index in ``model.terminals`` each pixel shows
         (H, W) int32, −1 for background, and the window depth (H, W) float32 in 0..1."""
         tris, ids, terms = indexed_triangles(model, label_ids)
-        lm, rgba, depth = self._draw(tris, ids, terms, camera, depth=True)
+        rgba, depth = self._draw("ids", tris, ids, terms, np.array([0, len(tris)]), [camera], None)
         t = rgba[..., 1].astype(np.int32) | (rgba[..., 2].astype(np.int32) << 8) | (rgba[..., 3].astype(np.int32) << 16)
-        return lm, t - 1, depth
+        return np.ascontiguousarray(rgba[..., 0]), t - 1, depth
 
-    def _draw(self, tris, ids, terminals, camera: Camera, depth: bool):
+    def _draw(self, kind: str, tris, ids, terminals, starts, cameras, labels_out):
+        """Frames k = 0 … K−1 into layers k; their label maps into ``labels_out`` (K, H, W), or,
+        when it is None, frame 0's RGBA and depth."""
         from OpenGL import GL
 
         ids = np.asarray(ids)
         if len(ids) and (ids.min() < 0 or ids.max() > 255):
             raise ValueError("label ids must be in 0..255")
-        # y flipped in clip space: OSMesa's buffer then holds rows top first, as the label map does
-        mvp = np.diag([1.0, -1.0, 1.0, 1.0]) @ projection(camera) @ camera.view
+        w, h = cameras[0].width, cameras[0].height
         with _GL_LOCK:
-            self._current(camera.width, camera.height)
-            GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
+            target = self._current(kind, w, h, len(cameras))
             GL.glUseProgram(self._program)
             GL.glBindVertexArray(self._vao)
-            nv = self._upload(np.asarray(tris, np.float32), ids, terminals)
-            GL.glUniformMatrix4fv(self._mvp, 1, GL.GL_TRUE, mvp.astype(np.float32))
-            if nv:
-                GL.glDrawArrays(GL.GL_TRIANGLES, 0, nv)
-            GL.glFinish()
-            self.renders += 1
-            if not depth:  # a copy: the buffer is drawn over next time
-                return np.array(self._buffer[:, :, 0]), None, None
-            w, h = camera.width, camera.height
-            z = GL.glReadPixels(0, 0, w, h, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT)
-            z = np.frombuffer(z, np.float32) if isinstance(z, bytes) else np.asarray(z, np.float32)
-            z = z.reshape(h, w)
-            rgba = np.array(self._buffer)
-            return np.ascontiguousarray(rgba[..., 0]), rgba, z.copy()
+            self._upload(np.asarray(tris, np.float32), ids, terminals)
+            for k, camera in enumerate(cameras):
+                # y flipped in clip space: a layer's rows run top first, as the label map's do
+                mvp = np.diag([1.0, -1.0, 1.0, 1.0]) @ projection(camera) @ camera.view
+                self._layer(target, k)
+                GL.glClear(GL.GL_COLOR_BUFFER_BIT | GL.GL_DEPTH_BUFFER_BIT)
+                GL.glUniformMatrix4fv(self._mvp, 1, GL.GL_TRUE, mvp.astype(np.float32))
+                if starts[k + 1] > starts[k]:
+                    GL.glDrawArrays(GL.GL_TRIANGLES, int(3 * starts[k]), int(3 * (starts[k + 1] - starts[k])))
+            self.renders += len(cameras)
+            if labels_out is not None:
+                for k in range(len(cameras)):
+                    self._layer(target, k)
+                    labels_out[k] = _pixels(GL.glReadPixels(0, 0, w, h, GL.GL_RED, GL.GL_UNSIGNED_BYTE), np.uint8, (h, w))
+                return None
+            rgba = _pixels(GL.glReadPixels(0, 0, w, h, GL.GL_RGBA, GL.GL_UNSIGNED_BYTE), np.uint8, (h, w, 4))
+            z = _pixels(GL.glReadPixels(0, 0, w, h, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT), np.float32, (h, w))
+            return rgba, z
 
     def close(self) -> None:
         """Free the GL context (also on garbage collection, from whichever thread runs it)."""
         with _GL_LOCK:
             if self._platform is not None and self._platform._context is not None:
                 # Mesa wants a context current when it is destroyed (pyrender does the same)
-                if self._size:
-                    self._current(*self._size)
+                self._make_current()
                 self._platform.delete_context()
             self._platform = None
 
@@ -185,3 +245,46 @@ class GLLabelRenderer:
             self.close()
         except Exception:
             pass
+
+
+class _Target:
+    """A framebuffer object over a colour and a depth 2D-array texture, grown on demand."""
+
+    def __init__(self, color_format: int, read_format: int) -> None:
+        from OpenGL import GL
+
+        self.fbo = GL.glGenFramebuffers(1)
+        self.color, self.depth = GL.glGenTextures(2)
+        self.color_format, self.read_format = color_format, read_format
+        self.size: tuple[int, int, int] | None = None  # width, height, layers
+
+    def fit(self, width: int, height: int, layers: int) -> None:
+        from OpenGL import GL
+
+        s = self.size
+        if s is not None and s[:2] == (width, height) and s[2] >= layers:
+            return
+        grow = layers if s is None or s[:2] != (width, height) else max(layers, 2 * s[2])
+        n = min(grow, max(layers, _layers_that_fit(width, height)))
+        for tex, fmt, kind, typ in ((self.color, self.color_format, self.read_format, GL.GL_UNSIGNED_BYTE),
+                                    (self.depth, GL.GL_DEPTH_COMPONENT24, GL.GL_DEPTH_COMPONENT, GL.GL_FLOAT)):  # fmt: skip
+            GL.glBindTexture(GL.GL_TEXTURE_2D_ARRAY, tex)
+            GL.glTexImage3D(GL.GL_TEXTURE_2D_ARRAY, 0, fmt, width, height, n, 0, kind, typ, None)
+        GL.glBindTexture(GL.GL_TEXTURE_2D_ARRAY, 0)
+        self.size = (width, height, n)
+
+    def delete(self) -> None:
+        from OpenGL import GL
+
+        GL.glDeleteFramebuffers(1, [self.fbo])
+        GL.glDeleteTextures([self.color, self.depth])
+
+
+def _layers_that_fit(width: int, height: int) -> int:
+    return max(1, _MAX_BATCH_BYTES // (8 * width * height))
+
+
+def _pixels(data, dtype, shape) -> np.ndarray:
+    """glReadPixels' result (bytes or an array, by PyOpenGL version) as an owned array."""
+    a = np.frombuffer(data, dtype) if isinstance(data, bytes) else np.asarray(data, dtype)
+    return a.reshape(shape).copy()

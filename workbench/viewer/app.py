@@ -74,22 +74,39 @@ class Session:
         return self.scene.with_view(self.active, view) if self.scene.others else view
 
 
+def _found_under(root: Path, patterns: tuple[str, ...], limit: int) -> list[tuple[Path, Path]]:
+    """(as found, resolved) for files matching ``patterns`` below ``root``, resolved inside it
+    (no symlink out, no loop), at most ``limit``."""
+    root = root.resolve()
+    out: list[tuple[Path, Path]] = []
+    for pattern in patterns:
+        for p in sorted(root.glob(pattern)):
+            try:
+                r = p.resolve()
+            except (OSError, RuntimeError):  # a symlink loop
+                continue
+            if len(out) < limit and r.is_relative_to(root) and r not in (x for _, x in out):
+                out.append((p, r))
+    return out
+
+
 def scenes_available(root: Path | None = None) -> dict[str, Path]:
     """The scenes the page may open: name → scene file. The shipped datasets, then every
     ``scene.toml`` one or two folders below ``root`` (resolved inside it: no symlink out)."""
     found = {p.parent.name: p for p in sorted(DATASETS.glob("*/scene.toml"))}
     if root is not None:
-        root = root.resolve()
-        for pattern in ("*/scene.toml", "*/*/scene.toml"):
-            for p in sorted(root.glob(pattern)):
-                try:
-                    r = p.resolve()
-                except (OSError, RuntimeError):  # a symlink loop: not a scene
-                    continue
-                if len(found) >= MAX_SCENES_LISTED or not r.is_relative_to(root) or r in found.values():
-                    continue
-                found.setdefault(str(p.parent.relative_to(root)), r)
+        for p, r in _found_under(root, ("*/scene.toml", "*/*/scene.toml"), MAX_SCENES_LISTED):
+            if len(found) < MAX_SCENES_LISTED and r not in found.values():
+                found.setdefault(str(p.parent.relative_to(root.resolve())), r)
     return found
+
+
+def classifiers_available(root: Path) -> dict[str, Path]:
+    """Stored classifiers (``workbench classify --save``) the page may apply: name (the path
+    under ``root``) → file. Only files already under the root, never an upload: a classifier
+    file is a pickle, and unpickling runs code."""
+    pats = ("*.joblib", "*/*.joblib", "*/*/*.joblib")
+    return {str(p.relative_to(root.resolve())): r for p, r in _found_under(root, pats, MAX_SCENES_LISTED)}
 
 
 class Workbench:
@@ -335,6 +352,28 @@ class Workbench:
             self._commit(st.with_shown(s.with_likelihood(from_probabilities(prob, s.labels))), serial)
         self.request(self.theta)
         return True
+
+    def stored_classifiers(self) -> tuple[str, ...]:
+        return tuple(classifiers_available(self.root))
+
+    def apply_classifier(self, name: str) -> str:
+        """Likelihoods of the shown photo from the stored classifier ``name`` (one of
+        :func:`classifiers_available`'s, looked up again now); returns what the page shows."""
+        from ..parse import classifier_likelihoods, load_classifier
+
+        found = classifiers_available(self.root)
+        if name not in found:
+            raise InputError(f"no stored classifier `{shown(name)}` under the root (put a `.joblib` file "
+                             "from `workbench classify --save` there)")  # fmt: skip
+        st = self.state
+        try:
+            clf = load_classifier(found[name])
+            prob = classifier_likelihoods(clf, st.shown.image, st.scene.labels)
+        except ValueError as e:
+            raise InputError(f"`{shown(name)}`: {e}") from None
+        if not self.set_likelihood(prob, st.serial):
+            return "The scene changed meanwhile: nothing applied."
+        return f"Likelihoods from the stored classifier `{shown(name)}` ({type(clf).__name__})."
 
     def set_likelihood(self, prob: np.ndarray, serial: int, scribbles: bool = False) -> bool:
         """Score against new probabilities (L, H, W) from now on; False if the scene changed.

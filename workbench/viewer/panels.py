@@ -19,6 +19,8 @@ from .brush import ERASE
 from .inputs import InputError, choice, fenced, number, read_upload, shown, upload_image, vector
 from .page import PAGE_HEAD, SHARED_NOTE, colour_scale, error_position, legend, numbered_listing
 
+NONE_STORED = "(none under the root)"
+
 CLASSIFIERS = ("forest", "gmm")
 ERASER = "(erase)"
 COST_VMAX = 7.0  # nats per pixel at which the cost view saturates
@@ -109,6 +111,10 @@ class Panels:
             self._radius = gui.add_slider("brush radius (px)", min=1, max=40, step=1, initial_value=6)
             self._classifier = gui.add_dropdown("classifier", CLASSIFIERS, initial_value="forest")
             b_undo, b_clear = self._button("Undo stroke"), self._button("Clear strokes")
+            self._stored = gui.add_dropdown("stored classifier", app.stored_classifiers() or (NONE_STORED,))
+            b_stored = self._button("Apply stored classifier")
+            gui.add_markdown("A classifier from `workbench classify --save`, a `.joblib` file under the root "
+                             "(never uploaded: such a file runs code when loaded; keep only your own there).")  # fmt: skip
             self._paint_msg = gui.add_markdown("")
         with tabs.add_tab("Scene"):
             self._opacity = gui.add_slider("model opacity", min=0.1, max=1.0, step=0.1, initial_value=1.0)
@@ -153,6 +159,7 @@ class Panels:
         b_revert.on_click(lambda _: self._revert())
         b_undo.on_click(lambda _: self.app.brush.undo() or self.paint_status("nothing to undo"))
         b_clear.on_click(lambda _: self.app.brush.clear())
+        b_stored.on_click(g(lambda _: self._apply_stored(), self.paint_status))
         b_open.on_click(g(lambda _: self.app.open_scene(choice(self._scene.value, tuple(self.app.scenes), "scene")),
                           self._show_scene_msg))  # fmt: skip
         b_open_folder.on_click(g(lambda _: self.app.open_folder(self._folder.value), self._show_scene_msg))
@@ -496,6 +503,16 @@ class Panels:
         if self.app.set_likelihood(prob, st.serial):
             self._scene_msg.content = (f"Likelihoods from **{kind}** on `{shown(f.name)}` ({clf.trained_on} "
                                        f"scribbled pixels, T = {clf.temperature:.2f}).")  # fmt: skip
+
+    def _apply_stored(self) -> None:
+        picked, names = self._stored.value, self.app.stored_classifiers()
+        self._stored.options = names or (NONE_STORED,)  # files saved since the page opened
+        if not names:
+            raise InputError("no `.joblib` classifier under the root: save one with `workbench classify --save`")
+        name = choice(picked, names, "stored classifier")  # the page's value, before the options reset it
+        self._stored.value = name
+        self.paint_status("Classifying the photo…")
+        self.paint_status(self.app.apply_classifier(name))
 
     def _upload_properties(self, f) -> None:
         theta = self.app.files.load_properties(f.name, f.content)

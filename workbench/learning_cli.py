@@ -1,0 +1,154 @@
+"""The learned-likelihood sub-commands: ``classify`` (likelihoods, a stored classifier) and
+``parse`` (a user's photo fitted end to end). Thin layers over :mod:`workbench.classify`,
+:mod:`workbench.autocontext` and :mod:`workbench.parse`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from .psml import PSMLError
+
+
+def _labels_option(text: str) -> tuple[str, ...]:
+    """``--labels a,b,…`` → (background, a, b, …); each an identifier (labels name files)."""
+    from .model import BACKGROUND, MAX_LABELS, label_error
+
+    names = [x.strip() for x in text.split(",") if x.strip()]
+    for name in names:
+        if err := label_error(name):
+            raise PSMLError(f"--labels: {err}", file="<command line>")
+    low = [BACKGROUND if n.lower() == "bg" else n.lower() for n in names]
+    if len(low) > MAX_LABELS:
+        raise PSMLError(f"--labels names {len(low)} labels; at most {MAX_LABELS}", file="<command line>")
+    if len(set(low)) < len(low):
+        raise PSMLError(f"--labels {text!r} names a label twice (labels compare case-insensitively)",
+                        file="<command line>")  # fmt: skip
+    return tuple(dict.fromkeys([BACKGROUND, *low]))
+
+
+def cmd_classify(args) -> int:
+    from .classify import write_probabilities
+    from .io import result_set, write_image_atomic, write_json_atomic
+    from .overlay import label_image
+    from .parse import CLASSIFIER_SUFFIX, save_classifier
+
+    if args.save and not str(args.save).endswith(CLASSIFIER_SUFFIX):
+        raise ValueError(f"--save {args.save}: a classifier file ends in {CLASSIFIER_SUFFIX}")
+    if args.dataset:
+        clf, about = _train_on_dataset(args)
+        labels, prob = clf.labels, None
+    else:
+        clf, prob, labels, about = _train_on_scribbles(args)
+    if args.save:
+        save_classifier(clf, args.save)
+        print(f"classifier ({about['classifier']}, {len(labels)} labels) → {args.save}")
+    if prob is not None and args.out:
+        with result_set(args.out) as out:
+            write_probabilities(prob, labels, out)
+            write_image_atomic(out / "argmax.png", label_image(prob.argmax(0), labels))
+            write_json_atomic(out / "classifier.json", {**about, "labels": list(labels), "temperature": clf.temperature})
+        print(f"{len(labels)} likelihood images ({', '.join(labels)}) → {args.out}")
+    return 0
+
+
+def _train_on_scribbles(args):
+    from .classify import classify_scribbles
+    from .io import read_image
+
+    if not args.image or not args.scribbles:
+        raise ValueError("give a photo and its --scribbles S.png (or --dataset DIR to train on labelled photos)")
+    if not args.out and not args.save:
+        raise ValueError("give --out DIR (the likelihood images), --save FILE.joblib (the classifier), or both")
+    if args.classifier == "autocontext":
+        raise ValueError("autocontext learns from labelled photos (--dataset DIR); for scribbles use forest or gmm")
+    if args.scene:
+        from .scene import load_scene
+
+        labels = load_scene(args.scene).labels
+    elif args.labels:
+        labels = _labels_option(args.labels)
+    else:
+        raise ValueError("give the labels: --labels wall,window,... or --scene scene.toml")
+    image = read_image(args.image, mode="RGB")
+    scribbles = read_image(args.scribbles, mode="RGBA")
+    prob, clf = classify_scribbles(image, scribbles, labels, args.classifier)
+    about = {"classifier": args.classifier, "scribbled_pixels": clf.trained_on, "image": str(args.image),
+             "scribbles": str(args.scribbles)}  # fmt: skip
+    return clf, prob, labels, about
+
+
+def _train_on_dataset(args):
+    """The Art-deco layout (images/facade_N.png, labels/facade_N.png, the dataset's 7 classes)."""
+    from . import artdeco as A
+    from .artdeco_bench import available, train_classifier
+
+    if args.image or args.scribbles:
+        raise ValueError("--dataset trains on labelled photos: give no photo or --scribbles with it")
+    if not args.save:
+        raise ValueError("--dataset needs --save FILE.joblib (where the trained classifier goes)")
+    indices = available(Path(args.dataset), _facade_range(args.facades))
+    if not indices:
+        raise ValueError(f"{args.dataset}: no facade_N.png photos with labels for --facades {args.facades}")
+    kind = "autocontext" if args.classifier == "forest" else args.classifier
+    clf = train_classifier(Path(args.dataset), indices, kind=kind)
+    return clf, {"classifier": kind, "dataset": str(args.dataset), "facades": list(indices),
+                 "classes": list(A.CLASSES)}  # fmt: skip
+
+
+def _facade_range(text: str) -> tuple[int, ...]:
+    """``1-49`` or ``1-10,12`` → the facade numbers."""
+    out: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.strip().partition("-")
+        try:
+            a, b = int(lo), int(hi or lo)
+        except ValueError:
+            raise ValueError(f"--facades {text!r}: write ranges of facade numbers, e.g. 1-49 or 1-10,12") from None
+        out += range(a, b + 1)
+    return tuple(dict.fromkeys(out))
+
+
+def cmd_parse(args) -> int:
+    from .artdeco_bench import FIT, QUICK_FIT
+    from .fit import write_fit
+    from .parse import parse
+
+    if not Path(args.photo).is_file():
+        raise ValueError(f"{args.photo}: no such photo")
+    scene, obj, result = parse(args.photo, args.grammar, classifier=args.classifier, scribbles=args.scribbles,
+                               settings=QUICK_FIT if args.quick else FIT)  # fmt: skip
+    doc = write_fit(scene, obj, result, args.out, command=f"workbench parse {args.photo} --grammar {args.grammar}")
+    print(f"parse: {result.method} fit in {result.seconds:.1f} s, E {doc['energy']:.1f}; "
+          f"labels.png, overlay.png, model.glb, params.properties, result.json → {args.out}")  # fmt: skip
+    return 0
+
+
+def register(sub) -> None:
+    from .classify import CLASSIFIERS
+
+    c = sub.add_parser("classify", help="per-label likelihoods from a photo and scribbles, or a classifier "
+                       "trained on labelled photos (--save)")  # fmt: skip
+    c.add_argument("image", nargs="?")
+    c.add_argument("--scribbles", metavar="S.png",
+                   help="strokes in each label's legend colour, the rest transparent or black")
+    c.add_argument("--labels", help="comma-separated labels (background is added first)")
+    c.add_argument("--scene", help="take the labels from this scene")
+    c.add_argument("--classifier", choices=(*CLASSIFIERS, "autocontext"), default="forest",
+                   help="forest (with --dataset: the auto-context forest), gmm, or autocontext")
+    c.add_argument("--dataset", metavar="DIR", help="train on labelled photos in the Art-deco layout "
+                   "(images/facade_N.png, labels/facade_N.png)")  # fmt: skip
+    c.add_argument("--facades", default="1-49", help="with --dataset: which facades (default 1-49, the "
+                   "Art-deco training split)")  # fmt: skip
+    c.add_argument("--save", metavar="FILE.joblib", help="store the trained classifier (parse --classifier loads it)")
+    c.add_argument("--out", metavar="DIR", help="LABEL.png per label (a scene's likelihood/)")
+    c.set_defaults(func=cmd_classify)
+
+    c = sub.add_parser("parse", help="a rectified facade photo → grammar fit → labels, overlay, model")
+    c.add_argument("photo")
+    c.add_argument("--grammar", required=True, metavar="G.psml", help="a facade grammar with facade.width "
+                   "and facade.height (e.g. grammars/artdeco.psml)")  # fmt: skip
+    c.add_argument("--classifier", metavar="FILE.joblib", help="a classifier from `workbench classify --save`")
+    c.add_argument("--scribbles", metavar="S.png", help="strokes on the photo in each label's legend colour")
+    c.add_argument("--quick", action="store_true", help="about a fifth of the search (a smoke run; coarser fits)")
+    c.add_argument("--out", required=True, metavar="DIR")
+    c.set_defaults(func=cmd_parse)

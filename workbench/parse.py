@@ -1,0 +1,127 @@
+"""A user's own rectified facade photo → likelihoods → the grammar fitted → labels and a model.
+
+``workbench parse PHOTO --grammar G.psml [--classifier F.joblib] [--scribbles S.png] --out DIR``
+is this module's :func:`parse` followed by :func:`workbench.fit.write_fit`. The photo is seen by
+the frontal camera of :mod:`workbench.artdeco`: the grammar's frame (``facade.width`` ×
+``facade.height``) is set to span the photo exactly, 10 units high, whatever its size.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from . import artdeco as A
+from .psml import Grammar, PSMLError, parse_properties
+
+CLASSIFIER_SUFFIX = ".joblib"
+FRAME = ("facade.width", "facade.height")  # what the photo's size sets
+
+
+def save_classifier(clf, path) -> Path:
+    """Store a trained classifier (joblib; atomically). Load it only from files you trust:
+    unpickling runs code, which is why the browser never loads an uploaded one."""
+    import io
+
+    import joblib
+
+    from .io import write_bytes_atomic
+
+    path = Path(path)
+    if path.suffix != CLASSIFIER_SUFFIX:
+        raise ValueError(f"{path}: a classifier file ends in {CLASSIFIER_SUFFIX}")
+    buf = io.BytesIO()
+    joblib.dump({"format": "workbench-classifier", "version": 1, "classifier": clf}, buf, compress=3)
+    write_bytes_atomic(path, buf.getvalue())
+    return path
+
+
+def load_classifier(path):
+    """A classifier :func:`save_classifier` wrote (a trusted, local file)."""
+    import joblib
+
+    path = Path(path)
+    if path.suffix != CLASSIFIER_SUFFIX or not path.is_file():
+        raise ValueError(f"{path}: no classifier file there (expected a {CLASSIFIER_SUFFIX} file written by "
+                         "`workbench classify --save`)")  # fmt: skip
+    try:
+        doc = joblib.load(path)
+    except Exception as e:  # a truncated or foreign file
+        raise ValueError(f"{path}: not a classifier file ({type(e).__name__}: {e})") from None
+    if not isinstance(doc, dict) or doc.get("format") != "workbench-classifier":
+        raise ValueError(f"{path}: not a classifier written by `workbench classify --save`")
+    return doc["classifier"]
+
+
+def grammar_for_photo(grammar_path, width_px: int, height_px: int) -> Grammar:
+    """The grammar with its frame set to the photo (``facade.width`` = 10 · w / h, height 10)."""
+    g = Grammar.from_file(grammar_path)
+    missing = [k for k in FRAME if k not in g.parameters.names]
+    if missing:
+        raise PSMLError(f"the grammar has no {' or '.join(missing)} parameter: parse sets the facade's frame "
+                        "to the photo through them", file=str(grammar_path),
+                        hint="declare `attr facade.width = …` and `attr facade.height = …` and build the "
+                             "facade inside them")  # fmt: skip
+    W, H = A.facade_size(width_px, height_px)
+    return Grammar.from_file(grammar_path, parse_properties(f"facade.width = {W!r}\nfacade.height = {H!r}\n"))
+
+
+def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...],
+                           posterior: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    """p(x | L) ∝ p(L | x) / p(L) (len(labels), H, W) float32 from a trained classifier whose
+    labels must be ``labels``: the posteriors (``posterior`` when already computed) divided by
+    the label frequencies it learned, which the grammar's layout would otherwise count twice."""
+    if tuple(classifier.labels) != tuple(labels):
+        raise ValueError(f"the classifier knows {', '.join(classifier.labels)}; the scene's labels are "
+                         f"{', '.join(labels)}")  # fmt: skip
+    p = classifier.predict_proba(image) if posterior is None else posterior
+    q = p / np.maximum(np.asarray(classifier.prior), 1e-12)[:, None, None]
+    return (q / np.maximum(q.sum(0, keepdims=True), 1e-12)).astype(np.float32)
+
+
+def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=None, scribbles=None) -> np.ndarray:
+    """p(x | L) (len(labels), H, W) from a stored classifier, the photo's scribbles, or both
+    (their likelihoods multiplied: independent evidence)."""
+    from .classify import classify_scribbles
+
+    if classifier is None and scribbles is None:
+        raise ValueError("give --classifier FILE (trained by `workbench classify --save`) or --scribbles S.png")
+    q = np.ones((len(labels), *image.shape[:2]), np.float64)
+    if classifier is not None:
+        q *= classifier_likelihoods(classifier, image, labels)
+    if scribbles is not None:
+        prob, clf = classify_scribbles(image, scribbles, labels)
+        q *= classifier_likelihoods(clf, image, labels, prob)
+    q[0] = 0.0  # the facade fills the photo: background is never likely
+    return (q / np.maximum(q.sum(0, keepdims=True), 1e-300)).astype(np.float32)
+
+
+def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple[str, ...] = A.LABELS,
+          settings: dict | None = None):  # fmt: skip
+    """Fit ``grammar_path`` to ``photo`` (a path or an (H, W, 3) array); returns (scene, objective,
+    FitResult). ``classifier``: a classifier or the path of one; ``scribbles``: an RGBA array or path."""
+    from .artdeco_bench import FIT
+    from .fit import fit, objective_for
+    from .io import read_image
+    from .likelihood import from_probabilities
+    from .scene import Scene
+
+    image = read_image(photo, mode="RGB") if isinstance(photo, (str, Path)) else np.asarray(photo)
+    if isinstance(classifier, (str, Path)):
+        classifier = load_classifier(classifier)
+    if isinstance(scribbles, (str, Path)):
+        scribbles = read_image(scribbles, mode="RGBA")
+    h, w = image.shape[:2]
+    grammar = grammar_for_photo(grammar_path, w, h)
+    extra = sorted(set(grammar.derive().labels) - set(labels))
+    if extra:
+        raise PSMLError(f"the grammar makes labels the likelihoods do not know: {', '.join(extra)}",
+                        file=str(grammar_path), hint=f"the labels are {', '.join(labels[1:])}")  # fmt: skip
+    prob = photo_likelihoods(image, labels, classifier, scribbles)
+    scene = Scene(Path(photo if isinstance(photo, (str, Path)) else "photo"), grammar, A.frontal_camera(w, h),
+                  image, from_probabilities(prob, labels), 0.0)  # fmt: skip
+    settings = settings or FIT
+    full = objective_for(scene)
+    result = fit(scene, settings["method"], objective=full.scaled(settings["scale"]), **settings["settings"])
+    return scene, full, result
