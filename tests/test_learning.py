@@ -128,24 +128,75 @@ def test_bench_artdeco_cli_on_a_fixture_facade(tmp_path, capsys):
     assert rc == 0
     doc = json.loads(out.read_text())
     assert doc["images"] == 1 and doc["split"] == "test" and doc["settings"]["quick"]
-    acc = {v: doc[v]["pixel_accuracy_pooled"] for v in ("classifier", "grammar", "oracle", "perspective")}
+    acc = {v: doc[v]["pixel_accuracy_pooled"] for v in ("classifier", "grammar", "guided", "oracle", "perspective")}
     # trained on two photos, auto-context's second stage already beats its first on a held-out
     # facade; the grammar fitted to the truth itself does better than either (the quick fit to
     # the likelihoods is a smoke run: no order is claimed for it)
     assert acc["oracle"] > acc["classifier"] > doc["classifier"]["stage1"]["pixel_accuracy_pooled"], acc
     assert acc["oracle"] > acc["grammar"] and acc["oracle"] > 0.8, acc
     assert acc["perspective"] > doc["perspective"]["classifier"]["pixel_accuracy_pooled"], acc
-    for v in ("classifier", "grammar", "oracle", "perspective"):
+    for v in ("classifier", "grammar", "guided", "oracle", "perspective"):
         assert set(doc[v]["per_class"]) <= set(A.CLASSES) and 0 <= doc[v]["mean_iou"] <= doc[v]["pixel_accuracy_pooled"]
         assert doc[v]["class_average"] == pytest.approx(np.mean(list(doc[v]["per_class"].values())))
         assert doc[v]["seconds_per_image"] > 0
-    # a fit costs more than classifying the photo, and the grammar row pays for both
-    assert doc["grammar"]["seconds_per_image"] > doc["classifier"]["seconds_per_image"]
+    # a fit costs more than classifying the photo, and the grammar row pays for both; guided
+    # pays for the grammar fit and its own step
+    assert doc["guided"]["seconds_per_image"] > doc["grammar"]["seconds_per_image"] > doc["classifier"]["seconds_per_image"]
     side = read_image(tmp_path / "img" / "facade_50.png")
     assert side.shape[1] > 4 * read_image(FIXTURES / "images" / "facade_50.png").shape[1]
     capsys.readouterr()
     assert main(["bench", "artdeco", "--data", str(tmp_path)]) == 1  # no dataset: a message, not a traceback
     assert f"{tmp_path}: no Art-deco dataset here" in capsys.readouterr().err
+
+
+def test_bench_artdeco_cross_validation_folds(tmp_path, capsys):
+    # the fixture's facades 1, 2 and 50 lie in folds 0, 1 and 4: each is scored by a classifier
+    # trained on the other two; oracle and perspective left out
+    from workbench.artdeco_bench import FOLDS
+
+    assert sorted(i for f in FOLDS for i in f) == list(range(1, 80))
+    assert FOLDS[0][:3] == (1, 6, 11) and FOLDS[4][-1] == 75 and 50 in FOLDS[4]
+    out = tmp_path / "doc.json"
+    rc = main(["bench", "artdeco", "--data", str(FIXTURES), "--limit", "1", "--workers", "1", "--quick",
+               "--classifier", "forest", "--skip", "oracle,perspective", "--cv5", "--json", str(out),
+               "--out", str(tmp_path / "img")])  # fmt: skip
+    assert rc == 0
+    doc = json.loads(out.read_text())
+    assert "oracle" not in doc and "perspective" not in doc and doc["settings"]["skipped"] == ["oracle", "perspective"]
+    cv = doc["cv5"]
+    assert [f["facades"] for f in cv["folds"]] == [[1], [2], [50]] and cv["images"] == 3
+    for v in ("classifier", "grammar", "guided"):
+        per_fold = [f[v] for f in cv["folds"]]
+        assert min(per_fold) <= cv[v]["pixel_accuracy_pooled"] <= max(per_fold)
+    # the fold holding facade 50 scores what the fixed split scores: both train on facades 1 and 2
+    assert cv["folds"][2]["classifier"] == pytest.approx(doc["classifier"]["pixel_accuracy_pooled"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:  # argparse's usage error
+        main(["bench", "artdeco", "--data", str(FIXTURES), "--skip", "grammar"])
+    assert e.value.code == 2
+    assert "--skip: grammar: only oracle, perspective can be skipped" in capsys.readouterr().err
+
+
+def test_guided_labels_by_hand():
+    from workbench.guided import grammar_prior, guided_labels
+
+    # one pixel, three labels: the classifier prefers 1 (0.5 against 0.3), the fitted map says 2
+    post = np.array([0.2, 0.5, 0.3]).reshape(3, 1, 1)
+    fitted = np.array([[2]])
+    # p_G = 0.9 · onehot + 0.1 / 3: label 1 scores log 0.5 + w log(1/30), label 2 log 0.3 + w log(0.9 + 1/30)
+    w_even = np.log(0.5 / 0.3) / np.log((0.9 + 0.1 / 3) / (0.1 / 3))  # where the two tie: w ≈ 0.153
+    assert guided_labels(post, fitted, weight=0.0, blur=0.0, floor=0.1)[0, 0] == 1
+    assert guided_labels(post, fitted, weight=w_even * 0.95, blur=0.0, floor=0.1)[0, 0] == 1
+    assert guided_labels(post, fitted, weight=w_even * 1.05, blur=0.0, floor=0.1)[0, 0] == 2
+    # the blur is a fraction of the photo's height: a one-row strip of label 1 in a 100-row map of
+    # label 2, blurred by σ = 5 rows, keeps 1/(√(2π)·5) ≈ 0.0798 of its weight at its centre
+    lm = np.full((100, 4), 2)
+    lm[50] = 1
+    prior = grammar_prior(lm, 3, blur=0.05, floor=0.0)
+    assert prior[1, 50, 0] == pytest.approx(1 / (np.sqrt(2 * np.pi) * 5), rel=0.01)
+    np.testing.assert_allclose(prior.sum(0), 1.0, rtol=1e-5)
+    with pytest.raises(ValueError, match=r"likelihoods \(1, 1\) and label map \(100, 4\) differ in size"):
+        guided_labels(post, lm)
 
 
 def test_auto_context_features_are_the_posteriors_around_each_pixel():
@@ -184,11 +235,18 @@ def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
     photo = FIXTURES / "images" / "facade_50.png"
     assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "artdeco.psml"), "--classifier",
                  str(clf_path), "--quick", "--out", str(out)]) == 0  # fmt: skip
-    for name in ("labels.png", "overlay.png", "model.glb", "params.properties", "result.json"):
+    for name in ("labels.png", "guided.png", "overlay.png", "model.glb", "params.properties", "result.json"):
         assert (out / name).is_file(), name
     truth = read_image(FIXTURES / "labels" / "facade_50.png")
     fitted = read_image(out / "labels.png")
     assert fitted.shape[:2] == truth.shape
+    # guided.png: the photo's likelihoods (made again here) with the written labels as the prior
+    from workbench.guided import guided_labels
+    from workbench.likelihood import from_probabilities
+    from workbench.parse import photo_likelihoods
+
+    q = from_probabilities(photo_likelihoods(read_image(photo, mode="RGB"), A.LABELS, clf), A.LABELS).prob
+    np.testing.assert_array_equal(read_image(out / "guided.png"), guided_labels(q, fitted))
     doc = json.loads((out / "result.json").read_text())
     W, H = A.facade_size(truth.shape[1], truth.shape[0])
     assert doc["params"]["facade.width"] == pytest.approx(W) and doc["params"]["facade.height"] == pytest.approx(H)

@@ -129,13 +129,16 @@ def likelihood_from(prob: np.ndarray, valid: np.ndarray | None = None) -> Likeli
     return from_probabilities(p, LABELS)
 
 
-def pixel_likelihoods(posterior: np.ndarray, prior: np.ndarray) -> np.ndarray:
+def pixel_likelihoods(posterior: np.ndarray, prior, background: bool = False) -> np.ndarray:
     """Classifier posteriors p(L | x) → likelihoods p(x | L) ∝ p(L | x) / p(L), the paper's
     −log p(x, y | L), renormalised per pixel (which adds a per-pixel constant to E and does not
     move its minimum). Without the division the label frequencies count twice — once in the
-    classifier, once in the grammar's layout — and thin, rare windows and balconies shrink."""
-    q = posterior / np.maximum(prior, 1e-12)[:, None, None]
-    q[0] = 0.0  # background is never trained; off-facade pixels are set by likelihood_from
+    classifier, once in the grammar's layout — and thin, rare windows and balconies shrink.
+    ``background``: keep label 0's likelihood (a scene's own classifier); else it is zero (a
+    facade fills its photo; off-facade pixels are set by :func:`likelihood_from`)."""
+    q = posterior / np.maximum(np.asarray(prior), 1e-12)[:, None, None]
+    if not background:
+        q[0] = 0.0
     return q / np.maximum(q.sum(0, keepdims=True), 1e-12)
 
 

@@ -2,14 +2,19 @@
 
 The likelihoods (the auto-context forest, :mod:`workbench.autocontext`; ``--classifier forest``
 for the pixel forest alone) are trained on facades 1–49 only. For each facade of the split it
-scores four label maps against the ground truth (unlabelled pixels left out):
+scores these label maps against the ground truth (unlabelled pixels left out):
 
 - ``classifier``: the argmax of the likelihoods alone (and, for auto-context, of its stage 1 in
   ``classifier.stage1``);
 - ``grammar``: artdeco.psml fitted to those likelihoods (frontal camera), divided by the label
-  frequencies first (:func:`~workbench.artdeco.pixel_likelihoods`);
+  frequencies first (:func:`~workbench.artdeco.pixel_likelihoods`) — the paper's output;
+- ``guided``: those likelihoods with the fitted label map as a prior (:mod:`workbench.guided`),
+  in its own row;
 - ``oracle``: the grammar fitted to likelihoods made from the truth — what the grammar can express;
 - ``perspective``: photo and truth warped to a turned camera, classified and fitted there.
+
+``cv5`` (on request) repeats classifier, grammar and guided in a 5-fold cross-validation over
+every facade of the dataset, the folds fixed by :data:`FOLDS`.
 """
 
 from __future__ import annotations
@@ -21,9 +26,14 @@ import numpy as np
 
 from . import artdeco as A
 from .cluster import engine
+from .likelihood import EPS
 from .metrics import confusion, scores_from_confusion
 
-VARIANTS = ("classifier", "grammar", "oracle", "perspective")
+VARIANTS = ("classifier", "grammar", "guided", "oracle", "perspective")
+OPTIONAL = ("oracle", "perspective")  # what ``skip`` may leave out (each a fit per facade)
+CV5 = ("classifier", "grammar", "guided")  # the variants that depend on the training facades
+# the cross-validation's folds, fixed: facade i is in fold (i − 1) mod 5 (1, 6, 11, … in fold 0)
+FOLDS = tuple(tuple(range(k + 1, 80, 5)) for k in range(5))
 # the searcher for these problems: coordinate sweeps find bands and counts, CMA-ES and a compass
 # search refine; at half the photo's resolution (scored at full resolution)
 FIT = {"method": "robust", "scale": 0.5,
@@ -71,36 +81,47 @@ def available(data: Path, indices) -> tuple[int, ...]:
 
 
 def fit_labels(problem: A.Problem, prob: np.ndarray, settings: dict = FIT) -> tuple[np.ndarray, dict]:
-    """The fitted grammar's label map (dataset ids) at the problem's full resolution."""
+    """The fitted grammar's label map (indices into LABELS) at the problem's full resolution."""
     from .fit import fit, objective_for
 
     scene = problem.scene(prob)
     full = objective_for(scene)
     res = fit(scene, settings["method"], objective=full.scaled(settings["scale"]), **settings["settings"])
     info = {"seconds": res.seconds, "evaluations": res.evaluations, "params": full.params.as_dict(res.theta)}
-    return A.to_classes(full.label_map(res.theta)), info
+    return full.label_map(res.theta), info
 
 
-def _facade(job: tuple[str, int, float, float, dict], clf) -> dict:
-    data, i, yaw, pitch, settings = job
+def _facade(job: tuple, clf) -> dict:
+    from .guided import guided_labels
+
+    data, i, yaw, pitch, settings, skip = job
     n = len(A.CLASSES)
     out: dict = {"index": i, "cm": {}, "maps": {}, "fits": {}, "seconds": {}}
     front = A.problem(Path(data), i)
     t = time.perf_counter()
-    prob = clf.predict_proba(front.image)
+    prob, stage1 = clf.predict_stages(front.image) if hasattr(clf, "predict_stages") else (
+        clf.predict_proba(front.image), None)  # fmt: skip
     out["seconds"]["classifier"] = time.perf_counter() - t
     out["maps"]["classifier"] = A.to_classes(prob.argmax(0))
-    if hasattr(clf, "stage1_proba"):  # auto-context: its first stage alone too
-        out["maps"]["classifier_stage1"] = A.to_classes(clf.stage1_proba(front.image).argmax(0))
-    out["maps"]["grammar"], out["fits"]["grammar"] = fit_labels(front, A.pixel_likelihoods(prob, clf.prior), settings)
-    out["maps"]["oracle"], out["fits"]["oracle"] = fit_labels(front, A.oracle_probabilities(front.truth), settings)
-    turned = A.problem(Path(data), i, perspective=True, yaw=yaw, pitch=pitch)
-    t = time.perf_counter()
-    tprob = clf.predict_proba(turned.image)
-    out["seconds"]["perspective_classifier"] = time.perf_counter() - t
-    out["maps"]["perspective"], out["fits"]["perspective"] = fit_labels(
-        turned, A.pixel_likelihoods(tprob, clf.prior), settings)
-    out["maps"]["perspective_classifier"] = A.to_classes(np.where(turned.valid, tprob.argmax(0), 0))
+    if stage1 is not None:  # auto-context: its first stage alone too
+        out["maps"]["classifier_stage1"] = A.to_classes(stage1.argmax(0))
+    lik = A.pixel_likelihoods(prob, clf.prior)
+    fitted, out["fits"]["grammar"] = fit_labels(front, lik, settings)
+    out["maps"]["grammar"] = A.to_classes(fitted)
+    t = time.perf_counter()  # the likelihoods as the fit saw them (clipped below at EPS)
+    out["maps"]["guided"] = A.to_classes(guided_labels(np.clip(lik, EPS, 1.0), fitted))
+    out["seconds"]["guided"] = time.perf_counter() - t
+    if "oracle" not in skip:
+        fitted, out["fits"]["oracle"] = fit_labels(front, A.oracle_probabilities(front.truth), settings)
+        out["maps"]["oracle"] = A.to_classes(fitted)
+    turned = A.problem(Path(data), i, perspective=True, yaw=yaw, pitch=pitch) if "perspective" not in skip else None
+    if turned is not None:
+        t = time.perf_counter()
+        tprob = clf.predict_proba(turned.image)
+        out["seconds"]["perspective_classifier"] = time.perf_counter() - t
+        fitted, out["fits"]["perspective"] = fit_labels(turned, A.pixel_likelihoods(tprob, clf.prior), settings)
+        out["maps"]["perspective"] = A.to_classes(fitted)
+        out["maps"]["perspective_classifier"] = A.to_classes(np.where(turned.valid, tprob.argmax(0), 0))
     for k, m in out["maps"].items():
         truth = turned.truth if k.startswith("perspective") else front.truth
         out["cm"][k] = confusion(m, truth, n)
@@ -125,12 +146,13 @@ def _seconds(r: dict, variant: str) -> float:
     """What a variant costs per facade: its likelihoods, and its fit where it has one."""
     s = r["seconds"]
     fit = r["fits"].get(variant, {}).get("seconds", 0.0)
-    return {"classifier": s["classifier"], "grammar": s["classifier"] + fit, "oracle": fit,
-            "perspective": s["perspective_classifier"] + fit}[variant]  # fmt: skip
+    grammar = s["classifier"] + r["fits"]["grammar"]["seconds"]
+    return {"classifier": s["classifier"], "grammar": grammar, "guided": grammar + s["guided"], "oracle": fit,
+            "perspective": s.get("perspective_classifier", 0.0) + fit}[variant]  # fmt: skip
 
 
 def side_by_side(r: dict) -> np.ndarray:
-    """photo | classifier | grammar fit | truth, one facade."""
+    """photo | classifier | grammar fit | guided | truth, one facade."""
     from .overlay import label_image
 
     def colour(classes):
@@ -138,44 +160,88 @@ def side_by_side(r: dict) -> np.ndarray:
         return np.asarray(label_image(lm, A.LABELS).convert("RGB"))
 
     gap = np.full((r["image"].shape[0], 6, 3), 255, np.uint8)
-    panels = [r["image"], colour(r["maps"]["classifier"]), colour(r["maps"]["grammar"]), colour(r["truth"])]
+    panels = [r["image"], *(colour(r["maps"][k]) for k in ("classifier", "grammar", "guided")), colour(r["truth"])]
     return np.concatenate([x for p in panels for x in (p, gap)][:-1], axis=1)
+
+
+def _fits(client, data: Path, indices, clf, settings: dict, skip, yaw: float, pitch: float, log,
+          on_result=None) -> list[dict]:  # fmt: skip
+    """``_facade`` for each of ``indices`` on the cluster; the results without images and maps."""
+    shared = client.scatter(clf, broadcast=True)  # sent to every worker once
+    jobs = [(str(data), i, yaw, pitch, settings, tuple(skip)) for i in indices]
+    results = []
+    for fut in client.map(_facade, jobs, clf=shared, pure=False):
+        r = fut.result()
+        acc = {k: np.trace(c) / max(c.sum(), 1) for k, c in r["cm"].items()}
+        log(f"facade_{r['index']:<3} " + "  ".join(f"{k} {acc[k]:.3f}" for k in VARIANTS if k in acc)
+            + f"  ({sum(f['seconds'] for f in r['fits'].values()):.0f} s of fitting)")  # fmt: skip
+        if on_result is not None:
+            on_result(r, len(results))
+        results.append({"index": r["index"], "cm": r["cm"], "fits": r["fits"], "seconds": r["seconds"]})
+    return results
+
+
+def _scored(results: list[dict], variants) -> dict:
+    return {v: scores([r["cm"][v] for r in results], [_seconds(r, v) for r in results]) for v in variants}
+
+
+def cross_validate(data: Path, client, *, settings: dict, classifier: str, limit: int | None, log=print) -> dict:
+    """The ``cv5`` block: for each fold of :data:`FOLDS`, likelihoods trained on the other four
+    folds' facades and the fold's facades fitted; classifier, grammar and guided pooled over all."""
+    results, folds = [], []
+    for k, fold in enumerate(FOLDS):
+        test = available(data, fold)[:limit]
+        train = available(data, [i for j, f in enumerate(FOLDS) if j != k for i in f])
+        if not test or len(train) < 2:
+            continue
+        log(f"cv5 fold {k + 1}/5: train on {len(train)} facades, score {len(test)}")
+        clf = train_classifier(data, train, log=log, kind=classifier)
+        fold_results = _fits(client, data, test, clf, settings, OPTIONAL, 0.0, 0.0, log)
+        folds.append({"fold": k, "facades": list(test), **{v: s["pixel_accuracy_pooled"]
+                      for v, s in _scored(fold_results, CV5).items()}})  # fmt: skip
+        results += fold_results
+    if not results:
+        raise ValueError(f"{data}: too few facades for a cross-validation (each fold needs two training photos)")
+    return {"images": len(results), "folds": folds, **_scored(results, CV5)}
 
 
 def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None = None, limit: int | None = None,
         yaw: float = 30.0, pitch: float = 10.0, examples: int = 3, quick: bool = False, scheduler: str | None = None,
-        classifier: str = CLASSIFIER, log=print) -> dict:  # fmt: skip
-    """The benchmark document (see the module docstring); side-by-side PNGs under ``out``."""
+        classifier: str = CLASSIFIER, skip: tuple[str, ...] = (), cv5: bool = False, log=print) -> dict:  # fmt: skip
+    """The benchmark document (see the module docstring); side-by-side PNGs under ``out``.
+    ``skip``: variants of :data:`OPTIONAL` left out; ``cv5``: add the cross-validated block."""
     from .io import write_image_atomic
 
+    bad = sorted(set(skip) - set(OPTIONAL))
+    if bad:
+        raise ValueError(f"cannot skip {', '.join(bad)}: only {', '.join(OPTIONAL)} can be left out")
     t0 = time.perf_counter()
     indices = available(data, {"test": A.TEST, "train": A.TRAIN}[split])[:limit]
     if not indices:
         raise ValueError(f"{data}: no {split} facades there")
     clf = train_classifier(data, log=log, kind=classifier)
     settings = QUICK_FIT if quick else FIT
-    results = []
+
+    def example(r, k):
+        if out is not None and k < examples:
+            write_image_atomic(Path(out) / f"facade_{r['index']}.png", side_by_side(r))
+
     with engine(scheduler, workers) as client:  # one task per facade, on Dask (cluster.py)
-        shared = client.scatter(clf, broadcast=True)  # sent to every worker once
-        jobs = [(str(data), i, yaw, pitch, settings) for i in indices]
-        for fut in client.map(_facade, jobs, clf=shared, pure=False):
-            r = fut.result()
-            acc = {k: np.trace(c) / max(c.sum(), 1) for k, c in r["cm"].items()}
-            log(f"facade_{r['index']:<3} classifier {acc['classifier']:.3f}  grammar {acc['grammar']:.3f}  "
-                f"oracle {acc['oracle']:.3f}  perspective {acc['perspective']:.3f}  "
-                f"({sum(f['seconds'] for f in r['fits'].values()):.0f} s of fitting)")  # fmt: skip
-            if out is not None and len(results) < examples:
-                write_image_atomic(Path(out) / f"facade_{r['index']}.png", side_by_side(r))
-            results.append({"index": r["index"], "cm": r["cm"], "fits": r["fits"], "seconds": r["seconds"]})
+        results = _fits(client, data, indices, clf, settings, skip, yaw, pitch, log, example)
+        block = cross_validate(data, client, settings=settings, classifier=classifier, limit=limit,
+                               log=log) if cv5 else None  # fmt: skip
     doc: dict = {"images": len(results), "split": split, "seconds": time.perf_counter() - t0}
-    for v in VARIANTS:
-        doc[v] = scores([r["cm"][v] for r in results], [_seconds(r, v) for r in results])
-    doc["perspective"]["classifier"] = scores([r["cm"]["perspective_classifier"] for r in results])
+    doc.update(_scored(results, [v for v in VARIANTS if v not in skip]))
+    if "perspective" not in skip:
+        doc["perspective"]["classifier"] = scores([r["cm"]["perspective_classifier"] for r in results])
     if "classifier_stage1" in results[0]["cm"]:
         doc["classifier"]["stage1"] = scores([r["cm"]["classifier_stage1"] for r in results])
+    if block is not None:
+        doc["cv5"] = block
     forest = {"kind": classifier, "temperature": clf.temperature, "pixels": clf.trained_on}
-    doc["settings"] = {"fit": settings, "quick": quick, "yaw_deg": yaw, "pitch_deg": pitch,
-                       "train": [A.TRAIN[0], A.TRAIN[-1]], "classifier": forest}  # fmt: skip
+    doc["settings"] = {"fit": settings, "quick": quick, "yaw_deg": yaw, "pitch_deg": pitch, "skipped": list(skip),
+                       "train": [A.TRAIN[0], A.TRAIN[-1]], "classifier": forest,
+                       "folds": [list(f) for f in FOLDS] if cv5 else None}  # fmt: skip
     doc["per_image"] = {f"facade_{r['index']}": {k: float(np.trace(c) / max(c.sum(), 1)) for k, c in r["cm"].items()}
                         for r in results}  # fmt: skip
     return doc
@@ -184,9 +250,12 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
 def table(doc: dict) -> str:
     lines = ["| variant | pooled acc | mean acc | class avg | mean IoU | " + " | ".join(A.CLASSES) + " |",
              "|---" * (5 + len(A.CLASSES)) + "|"]  # fmt: skip
-    rows = [(v, doc[v]) for v in VARIANTS] + [("perspective classifier", doc["perspective"]["classifier"])]
+    rows = [(v, doc[v]) for v in VARIANTS if v in doc]
+    if "perspective" in doc:
+        rows.append(("perspective classifier", doc["perspective"]["classifier"]))
     if "stage1" in doc["classifier"]:
         rows.insert(1, ("classifier, stage 1", doc["classifier"]["stage1"]))
+    rows += [(f"cv5: {v}", doc["cv5"][v]) for v in CV5 if "cv5" in doc]
     for name, s in rows:
         cells = [s["pixel_accuracy_pooled"], s["pixel_accuracy_mean"], s["class_average"], s["mean_iou"],
                  *(s["per_class"].get(c, float("nan")) for c in A.CLASSES)]  # fmt: skip

@@ -123,7 +123,12 @@ class AutoContextForest:
 
     def predict_proba(self, image: np.ndarray, features: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
         """Calibrated stage-2 probabilities (L, H, W) float32."""
+        return self.predict_stages(image, features, stride)[0]
+
+    def predict_stages(self, image: np.ndarray, features: np.ndarray | None = None,
+                       stride: int = 1) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Both stages' calibrated probabilities (stage 2, stage 1), from one feature pass."""
         f1 = self.stage1.features(image) if features is None else features
         p1 = self.stage1.predict_proba(image, features=f1)
-        return self.stage2.predict_proba(image, features=np.concatenate([f1, context_features(p1)], -1),
-                                         stride=stride)  # fmt: skip
+        p2 = self.stage2.predict_proba(image, features=np.concatenate([f1, context_features(p1)], -1), stride=stride)
+        return p2, p1

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 
 from .commands import COUNT, DEFAULT_SCENE, FINITE, NONNEGATIVE, POSITIVE_COUNT
@@ -80,10 +81,20 @@ def cmd_artdeco(args) -> int:
                          "images/facade_N.png and labels/facade_N.png); pass --data DIR")  # fmt: skip
     doc = artdeco_bench.run(data, args.split, workers=args.workers, out=Path(args.out), limit=args.limit,
                             yaw=args.yaw, pitch=args.pitch, quick=args.quick, scheduler=args.scheduler,
-                            classifier=args.classifier)  # fmt: skip
+                            classifier=args.classifier, skip=tuple(args.skip), cv5=args.cv5)  # fmt: skip
     print(artdeco_bench.table(doc))
     _write(doc, args.json)
     return 0
+
+
+def _variants(text: str) -> tuple[str, ...]:
+    from .artdeco_bench import OPTIONAL
+
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    bad = [n for n in names if n not in OPTIONAL]
+    if bad:
+        raise argparse.ArgumentTypeError(f"{', '.join(bad)}: only {', '.join(OPTIONAL)} can be skipped")
+    return names
 
 
 def register(sub) -> None:
@@ -145,6 +156,10 @@ def register(sub) -> None:
                    help="about a fifth of the fitting work (a smoke run; not for reported numbers)")
     c.add_argument("--classifier", choices=("autocontext", "forest"), default="autocontext",
                    help="the likelihoods: the auto-context forest (default) or the pixel forest alone")
+    c.add_argument("--skip", type=_variants, default=(), metavar="oracle,perspective",
+                   help="leave these variants out (each costs a fit per facade)")
+    c.add_argument("--cv5", action="store_true", help="also a 5-fold cross-validation over every facade "
+                   "(classifier, grammar, guided; five trainings)")  # fmt: skip
     c.add_argument("--out", default="artdeco_bench", metavar="DIR", help="side-by-side images")
     c.add_argument("--json", metavar="F")
     c.set_defaults(func=cmd_artdeco)

@@ -250,13 +250,16 @@ def _render_files(scene: Scene, obj, theta: np.ndarray, out: Path) -> tuple[list
 
 
 def write_fit(scene: Scene, obj: Objective, result: FitResult, out: str | Path, *,
-              command: str | None = None) -> dict:  # fmt: skip
+              command: str | None = None, extra=None) -> dict:  # fmt: skip
     """Every file ``workbench fit`` writes, as one result set; returns the ``result.json`` document.
 
     ``command`` is how the result was made, for the properties header (default: the CLI's
-    ``workbench fit --method M``)."""
+    ``workbench fit --method M``); ``extra(folder)`` writes more files into the same set."""
     with result_set(out) as stage:
-        return _fit_files(scene, obj, result, stage, command or f"workbench fit --method {result.method}")
+        doc = _fit_files(scene, obj, result, stage, command or f"workbench fit --method {result.method}")
+        if extra is not None:
+            extra(stage)
+        return doc
 
 
 def _fit_files(scene: Scene, obj: Objective, result: FitResult, out: Path, command: str) -> dict:

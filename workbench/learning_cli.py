@@ -115,11 +115,21 @@ def cmd_parse(args) -> int:
 
     if not Path(args.photo).is_file():
         raise ValueError(f"{args.photo}: no such photo")
+    from .guided import guided_labels
+    from .io import write_image_atomic
+    from .overlay import label_image
+
     scene, obj, result = parse(args.photo, args.grammar, classifier=args.classifier, scribbles=args.scribbles,
                                settings=QUICK_FIT if args.quick else FIT)  # fmt: skip
-    doc = write_fit(scene, obj, result, args.out, command=f"workbench parse {args.photo} --grammar {args.grammar}")
+
+    def guided(folder: Path) -> None:  # the likelihoods with the fitted labels as a prior
+        lm = guided_labels(scene.likelihood.prob, obj.label_map(result.theta))
+        write_image_atomic(folder / "guided.png", label_image(lm, scene.labels))
+
+    doc = write_fit(scene, obj, result, args.out, command=f"workbench parse {args.photo} --grammar {args.grammar}",
+                    extra=guided)  # fmt: skip
     print(f"parse: {result.method} fit in {result.seconds:.1f} s, E {doc['energy']:.1f}; "
-          f"labels.png, overlay.png, model.glb, params.properties, result.json → {args.out}")  # fmt: skip
+          f"labels.png, guided.png, overlay.png, model.glb, params.properties, result.json → {args.out}")  # fmt: skip
     return 0
 
 

@@ -76,8 +76,7 @@ def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...
         raise ValueError(f"the classifier knows {', '.join(classifier.labels)}; the scene's labels are "
                          f"{', '.join(labels)}")  # fmt: skip
     p = classifier.predict_proba(image) if posterior is None else posterior
-    q = p / np.maximum(np.asarray(classifier.prior), 1e-12)[:, None, None]
-    return (q / np.maximum(q.sum(0, keepdims=True), 1e-12)).astype(np.float32)
+    return A.pixel_likelihoods(p, classifier.prior, background=True).astype(np.float32)
 
 
 def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=None, scribbles=None) -> np.ndarray:
