@@ -102,6 +102,36 @@ def test_frontal_camera_spans_the_facade_and_grammar_renders_every_class():
     assert set(np.unique(A.to_classes(lm))) == set(range(len(A.CLASSES)))
 
 
+def test_artdeco_grammar_puts_continuous_balconies_on_the_chosen_storeys():
+    # worked by hand from artdeco.properties: a 309 × 641 photo is 4.8206 units wide; 5 storeys of
+    # 1.1 above a 1.6 ground floor (the fifth the attic, at 6.0), 3 bays between 0.3 margins; a
+    # storey's balcony runs from 0.1 to 0.3 above its floor (sill 0.3, heights 0.2 and a band's 0.25)
+    g = A.grammar_for(309, 641)
+    W = 10 * 309 / 641
+    bay = (W - 0.6) / 3
+
+    def balconies(lower, upper):
+        out = []
+        for t in g.derive({"band.lower": lower, "band.upper": upper}).terminals:
+            if t.label == "balcony":
+                np.testing.assert_allclose(t.axes, np.eye(3), atol=1e-12)
+                out.append((*t.origin[:2], *(t.origin[:2] + t.size[:2])))
+        return np.array(sorted(out, key=lambda b: (round(b[1], 6), b[0])))
+
+    b = balconies(2, 1)  # the second storey from the bottom and the top one (the attic)
+    floors = 1.6 + 1.1 * np.arange(5)
+    want = []
+    for k, y0 in enumerate(floors):
+        if k in (1, 4):
+            want.append((0.3, y0 + 0.05, W - 0.3, y0 + 0.3))
+        else:
+            want += [(0.3 + (j + 0.5) * bay - 0.325 * bay, y0 + 0.1, 0.3 + (j + 0.5) * bay + 0.325 * bay, y0 + 0.3)
+                     for j in range(3)]  # fmt: skip
+    np.testing.assert_allclose(b, np.array(want), atol=1e-9)
+    assert len(balconies(0, 0)) == 15  # no band: a balcony under every window, the attic's too
+    assert len(balconies(3, 2)) == 2 + 3 * 3  # the third from the bottom and the fourth (second from the top)
+
+
 def test_perspective_warp_is_the_turned_cameras_view_of_the_plane():
     _, lab = A.load_facade(FIXTURES, 2)
     p = A.problem(FIXTURES, 2, perspective=True, yaw=30, pitch=10)

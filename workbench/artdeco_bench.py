@@ -92,6 +92,14 @@ def fit_labels(problem: A.Problem, prob: np.ndarray, settings: dict = FIT) -> tu
 
 
 def _facade(job: tuple, clf) -> dict:
+    import warnings
+
+    with warnings.catch_warnings():  # one facade per worker: its forests run on one core, as meant
+        warnings.filterwarnings("ignore", "Inside a Dask worker", UserWarning)
+        return _one_facade(job, clf)
+
+
+def _one_facade(job: tuple, clf) -> dict:
     from .guided import guided_labels
 
     data, i, yaw, pitch, settings, skip = job
