@@ -182,16 +182,15 @@ def test_bench_artdeco_cli_on_a_fixture_facade(tmp_path, capsys):
 def test_bench_artdeco_cross_validation_folds(tmp_path, capsys):
     # the fixture's facades 1, 2 and 50 lie in folds 0, 1 and 4: each is scored by a classifier
     # trained on the other two; oracle and perspective left out
-    from workbench.artdeco_bench import FOLDS
+    from workbench.artdeco_bench import FOLDS, run
 
     assert sorted(i for f in FOLDS for i in f) == list(range(1, 80))
     assert FOLDS[0][:3] == (1, 6, 11) and FOLDS[4][-1] == 75 and 50 in FOLDS[4]
-    out = tmp_path / "doc.json"
-    rc = main(["bench", "artdeco", "--data", str(FIXTURES), "--limit", "1", "--workers", "1", "--quick",
-               "--classifier", "forest", "--skip", "oracle,perspective", "--cv5", "--json", str(out),
-               "--out", str(tmp_path / "img")])  # fmt: skip
-    assert rc == 0
-    doc = json.loads(out.read_text())
+
+    tiny = {"method": "robust", "scale": 0.25, "settings": {"sweeps": 0, "restarts": 0, "coarse_scale": 0.5,
+            "coarse_evals": 30, "mid_evals": 20, "fine_rounds": 0, "pattern_min": 0.05}}  # a smoke fit
+    doc = run(FIXTURES, limit=1, workers=1, classifier="forest", skip=("oracle", "perspective"), cv5=True,
+              fit=tiny, log=lambda *a: None)  # fmt: skip
     assert "oracle" not in doc and "perspective" not in doc and doc["settings"]["skipped"] == ["oracle", "perspective"]
     cv = doc["cv5"]
     assert [f["facades"] for f in cv["folds"]] == [[1], [2], [50]] and cv["images"] == 3

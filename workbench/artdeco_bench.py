@@ -215,9 +215,11 @@ def cross_validate(data: Path, client, *, settings: dict, classifier: str, limit
 
 def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None = None, limit: int | None = None,
         yaw: float = 30.0, pitch: float = 10.0, examples: int = 3, quick: bool = False, scheduler: str | None = None,
-        classifier: str = CLASSIFIER, skip: tuple[str, ...] = (), cv5: bool = False, log=print) -> dict:  # fmt: skip
+        classifier: str = CLASSIFIER, skip: tuple[str, ...] = (), cv5: bool = False, fit: dict | None = None,
+        log=print) -> dict:  # fmt: skip
     """The benchmark document (see the module docstring); side-by-side PNGs under ``out``.
-    ``skip``: variants of :data:`OPTIONAL` left out; ``cv5``: add the cross-validated block."""
+    ``skip``: variants of :data:`OPTIONAL` left out; ``cv5``: add the cross-validated block;
+    ``fit``: the searcher (default :data:`FIT`, or :data:`QUICK_FIT` when ``quick``)."""
     from .io import write_image_atomic
 
     bad = sorted(set(skip) - set(OPTIONAL))
@@ -228,7 +230,7 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     if not indices:
         raise ValueError(f"{data}: no {split} facades there")
     clf = train_classifier(data, log=log, kind=classifier)
-    settings = QUICK_FIT if quick else FIT
+    settings = fit or (QUICK_FIT if quick else FIT)
 
     def example(r, k):
         if out is not None and k < examples:
