@@ -118,9 +118,6 @@ class AutoContextForest:
         self.stage2 = self._forest(self.seed + 100).fit_samples(X2, y, targets)
         return self
 
-    def stage1_proba(self, image: np.ndarray) -> np.ndarray:
-        return self.stage1.predict_proba(image)
-
     def predict_proba(self, image: np.ndarray, features: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
         """Calibrated stage-2 probabilities (L, H, W) float32."""
         return self.predict_stages(image, features, stride)[0]
