@@ -104,3 +104,29 @@ def test_a_batch_does_what_each_derivation_does(tmp_path, rules, values):
         with pytest.raises(PSMLError) as err:
             g.derive_many(values)
         assert str(err.value) == first_error
+
+
+@pytest.mark.parametrize("name,grammar", _grammars(), ids=lambda x: x if isinstance(x, str) else "")
+def test_a_model_batch_draws_what_its_models_draw(name, grammar):
+    """derive_models keeps a batch as arrays per group of lanes; its triangles (labels, which
+    terminal, how many per model, in model order) are those of the models derived one by one."""
+    from workbench.geometry import indexed_triangles_many
+
+    ps = grammar.parameters
+    rng = np.random.default_rng(11)
+    far = [ps.from_unit(rng.uniform(0, 1, len(ps))) for _ in range(10)]
+    close = [ps.clip(ps.values + 2e-3 * (ps.upper - ps.lower) * rng.standard_normal(len(ps))) for _ in range(6)]
+    values = [ps.as_dict(t) for t in far + close]
+    batch = grammar.derive_models(values)
+    if name in ("three_blocks", "facade", "house", "artdeco"):  # several structures: put back in order
+        assert len(batch.groups) > 1
+    alone = [grammar.derive(v) for v in values]
+    assert [_bits(m) for m in batch] == [_bits(m) for m in alone]
+    ids = {lab: k + 1 for k, lab in enumerate(dict.fromkeys(lab for m in alone for lab in m.labels))}
+    want = [indexed_triangles_many([m], ids) for m in alone]
+    tris, lab, index, counts = indexed_triangles_many(batch, ids)
+    assert counts == [w[3][0] for w in want]
+    starts = np.cumsum([0, *counts])
+    for k, (t, i, j, _) in enumerate(want):
+        sl = slice(starts[k], starts[k + 1])
+        assert tris[sl].tobytes() == t.tobytes() and (lab[sl] == i).all() and (index[sl] == j).all()

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 import trimesh
 
-from .model import Model, Terminal
+from .model import FIELDS, Model, ModelBatch, Terminal
 
 SECTIONS = 32  # segments around curved primitives
 
@@ -148,23 +148,64 @@ def indexed_triangles(model: Model, label_ids: dict[str, int] | None = None
 def indexed_triangles_many(models: Sequence[Model], label_ids: dict[str, int]
                            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:  # fmt: skip
     """:func:`indexed_triangles` of many models in one batched transform: the triangles of
-    model 0, then model 1 …, and how many each has."""
+    model 0, then model 1 …, and how many each has. A :class:`~workbench.model.ModelBatch`
+    goes from its arrays, without building its models."""
+    if isinstance(models, ModelBatch):
+        return _batch_triangles(models, label_ids)
     index, vis, owner = [], [], []
     for m, model in enumerate(models):
         for k, t in enumerate(model.terminals):
             if not t.void:
                 index.append(k), vis.append(t), owner.append(m)
-    empty = np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
     if not vis:
-        return (*empty, [0] * len(models))
-    O, A, S = (np.stack([getattr(t, k) for t in vis]) for k in ("origin", "axes", "size"))
-    lo = np.maximum(np.stack([t.prim_lo for t in vis]), np.stack([t.clip_lo for t in vis]))
-    hi = np.minimum(np.stack([t.prim_hi for t in vis]), np.stack([t.clip_hi for t in vis]))
+        return (*_EMPTY, [0] * len(models))
+    O, A, S, plo, phi, clo, chi = (np.stack([getattr(t, f) for t in vis]) for f in FIELDS)
+    *out, counts = _triangles(O, A, S, np.maximum(plo, clo), np.minimum(phi, chi), np.array([t.is_box for t in vis]),
+                              np.array([label_ids.get(t.label, 0) for t in vis]), np.array(index), np.array(owner),
+                              len(models), vis.__getitem__)  # fmt: skip
+    return (*out, counts.tolist())
+
+
+_EMPTY = np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.int32)
+
+
+def _batch_triangles(batch: ModelBatch, label_ids: dict[str, int]) -> tuple:
+    """Every group's rows at once, each owned by its model's position: sorting by owner (as
+    :func:`_triangles` does) puts the models back in order."""
+    rows, where = [], []  # per group: its (K·n, …) arrays; per row: (group, lane, terminal)
+    for j, (pos, g) in enumerate(batch.groups):
+        vis = np.array([t for t, st in enumerate(g.statics) if not st[4]], dtype=np.intp)
+        k, n = len(g), len(vis)
+        if not n:
+            continue
+        arrays = [g.arrays[f][:, vis].reshape(k * n, *g.arrays[f].shape[2:]) for f in FIELDS]
+        rows.append((*arrays, np.tile([g.statics[t][2] == "box" for t in vis], k),
+                     np.tile([label_ids.get(g.statics[t][0], 0) for t in vis], k), np.tile(vis, k),
+                     np.repeat(pos, n)))  # fmt: skip
+        where.append((j, k, n, vis))
+    if not rows:
+        return (*_EMPTY, [0] * len(batch))
+    starts = np.cumsum([0] + [k * n for _, k, n, _ in where])
+
+    def terminal(i: int) -> Terminal:
+        b = int(np.searchsorted(starts, i, side="right")) - 1
+        j, _, n, vis = where[b]
+        lane, t = divmod(i - int(starts[b]), n)
+        return batch.groups[j][1].terminal(lane, vis[t])
+
+    O, A, S, plo, phi, clo, chi, box, lab, index, owner = (np.concatenate(c) for c in zip(*rows))
+    *out, counts = _triangles(O, A, S, np.maximum(plo, clo), np.minimum(phi, chi), box, lab, index, owner,
+                              len(batch), terminal)  # fmt: skip
+    return (*out, counts.tolist())
+
+
+def _triangles(O, A, S, lo, hi, box, lab, index, owner, n_models: int, terminal) -> tuple:
+    """The triangles of visible terminals given as stacked arrays (one row each, ``owner`` its
+    model, ``index`` its place there); ``terminal(i)`` gives row i as a Terminal when it must be
+    meshed alone (a curved primitive)."""
     keep = (hi - lo > 1e-12).all(1) & (S > 0).all(1)  # Terminal.is_empty, for all at once
-    box = keep & np.array([t.is_box for t in vis])
-    lab = np.array([label_ids.get(t.label, 0) for t in vis])
-    index, owner = np.array(index), np.array(owner)
-    w = np.zeros((len(vis), 12, 3, 3))
+    box = keep & box
+    w = np.zeros((len(O), 12, 3, 3))
     if box.any():
         u = lo[box, None, None] + _BOX[None] * (hi - lo)[box, None, None]  # (b, 12, 3, 3)
         w[box] = O[box, None, None] + np.einsum("btvk,bkj->btvj", u * S[box, None, None], A[box])
@@ -175,9 +216,9 @@ def indexed_triangles_many(models: Sequence[Model], label_ids: dict[str, int]
     if box[kept].all():
         tris, n = w[kept].reshape(-1, 3, 3), np.full(len(kept), 12)
     else:
-        parts = [w[i] if box[i] else terminal_triangles(vis[i]) for i in kept]
+        parts = [w[i] if box[i] else terminal_triangles(terminal(i)) for i in kept]
         tris, n = (np.concatenate(parts) if parts else np.zeros((0, 3, 3))), np.array([len(p) for p in parts], int)
-    counts = np.bincount(owner[kept], weights=n, minlength=len(models)).astype(int).tolist()
+    counts = np.bincount(owner[kept], weights=n, minlength=n_models).astype(int)
     return (tris.astype(np.float32), np.repeat(lab[kept], n).astype(np.int32),
             np.repeat(index[kept], n).astype(np.int32), counts)  # fmt: skip
 

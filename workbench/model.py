@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import functools
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -131,3 +132,66 @@ class Model:
 
 
 _UNIT_CORNERS = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], dtype=np.float64)
+
+
+FIELDS = ("origin", "axes", "size", "prim_lo", "prim_hi", "clip_lo", "clip_hi")  # a terminal's arrays
+
+
+class ModelGroup:
+    """K models of one terminal structure (labels, primitives, order) as stacked arrays: what a
+    batched derivation makes, kept as arrays so a batch reaches the renderer without K × T
+    :class:`Terminal` objects. Read-only.
+
+    ``statics``: per terminal (label, symbol, primitive, color, void, pos); ``arrays``: per name
+    in :data:`FIELDS`, (K, T, 3) or, for ``axes``, (K, T, 3, 3); ``params``: per model.
+    """
+
+    def __init__(self, statics: tuple[tuple, ...], arrays: dict[str, np.ndarray],
+                 params: tuple[dict[str, float], ...]) -> None:  # fmt: skip
+        for a in arrays.values():
+            a.flags.writeable = False
+        self.statics, self.arrays, self.params = statics, arrays, params
+
+    @classmethod
+    def of(cls, model: Model) -> ModelGroup:
+        """One model as a group of one."""
+        ts = model.terminals
+        statics = tuple((t.label, t.symbol, t.primitive, t.color, t.void, t.pos) for t in ts)
+        shapes = {f: (3, 3) if f == "axes" else (3,) for f in FIELDS}
+        arrays = {f: (np.stack([getattr(t, f) for t in ts]) if ts else np.zeros((0, *shapes[f])))[None]
+                  for f in FIELDS}  # fmt: skip
+        return cls(statics, arrays, (dict(model.parameters),))
+
+    def __len__(self) -> int:
+        return len(self.params)
+
+    def terminal(self, k: int, t: int) -> Terminal:
+        label, symbol, primitive, color, void, pos = self.statics[t]
+        return Terminal(label=label, symbol=symbol, primitive=primitive, color=color, void=void, pos=pos,
+                        **{f: self.arrays[f][k, t] for f in FIELDS})  # fmt: skip
+
+    def model(self, k: int) -> Model:
+        return Model(tuple(self.terminal(k, t) for t in range(len(self.statics))), dict(self.params[k]))
+
+
+class ModelBatch(Sequence[Model]):
+    """Models 0 … K−1 stored as groups (:class:`ModelGroup`); ``groups`` pairs each group with
+    the positions its models take. Indexing builds the :class:`Model` (a new object each time)."""
+
+    def __init__(self, groups: Sequence[tuple[np.ndarray, ModelGroup]]) -> None:
+        self.groups = tuple((np.asarray(pos, dtype=np.intp), g) for pos, g in groups)
+        n = sum(len(pos) for pos, _ in self.groups)
+        self._where = np.full((n, 2), -1, np.intp)  # model → (group, lane)
+        for j, (pos, _) in enumerate(self.groups):
+            self._where[pos] = np.stack([np.full(len(pos), j), np.arange(len(pos))], axis=1)
+        if (self._where < 0).any():
+            raise ValueError("the groups must cover positions 0 … K−1 once each")
+
+    def __len__(self) -> int:
+        return len(self._where)
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        j, lane = self._where[i]
+        return self.groups[j][1].model(int(lane))

@@ -6,6 +6,7 @@ This is the only place the boxes meet; each stays unaware of the others.
 from __future__ import annotations
 
 import threading
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,9 +58,10 @@ class Problem:
     def model(self, theta: np.ndarray) -> Model:
         return self.grammar.derive(self.model_params.as_dict(np.asarray(theta)[: self.n_model]))
 
-    def models(self, thetas) -> list[Model]:
-        """The models at many θ, derived as one batch (:meth:`Grammar.derive_many`)."""
-        return self.grammar.derive_many([self.model_params.as_dict(np.asarray(t)[: self.n_model]) for t in thetas])
+    def models(self, thetas) -> Sequence[Model]:
+        """The models at many θ, derived as one batch (:meth:`Grammar.derive_models`: kept as
+        arrays, which the renderer draws without building the models)."""
+        return self.grammar.derive_models([self.model_params.as_dict(np.asarray(t)[: self.n_model]) for t in thetas])
 
     def energy(self, theta: np.ndarray) -> float:
         """Mean −log p per pixel at θ."""

@@ -19,7 +19,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from ..model import Model, Terminal
+from ..model import FIELDS, Model, ModelBatch, ModelGroup, Terminal
 from . import ast
 from .errors import PSMLError
 from .expr import _MATH, _MATH_ARITY, Size, _kind
@@ -178,25 +178,58 @@ class _BatchRun(_Run):
         return r
 
     # -- the K models -----------------------------------------------------------------------------
-    def _finish(self, terminals: list[Terminal], trace: list, applied: dict) -> list[Derivation]:
-        k = self.k
-        fields = ("origin", "axes", "size", "prim_lo", "prim_hi", "clip_lo", "clip_hi")
-        # a field no lane changes is shared by all lanes' terminals (arrays are never written into)
-        per = [[(f, getattr(t, f), getattr(t, f).ndim > (2 if f == "axes" else 1)) for f in fields]
-               for t in terminals]  # fmt: skip
-        base = {n: u.value for n, u in self._params.items()}
+    def _finish(self, terminals: list[Terminal], trace: list, applied: dict) -> _Walk:
+        return _Walk(self, terminals, trace, applied)
+
+
+class _Walk:
+    """One batch walk's outcome: its terminals (fields shared, or one row per lane), as K
+    derivations or as one :class:`~workbench.model.ModelGroup`."""
+
+    def __init__(self, run: _BatchRun, terminals: list[Terminal], trace: list, applied: dict) -> None:
+        self.run, self.terminals, self.trace, self.applied = run, terminals, trace, applied
+
+    def _params(self) -> list[dict[str, float]]:
+        run, k = self.run, self.run.k
+        base = {n: u.value for n, u in run._params.items()}
         out = []
         for i in range(k):
-            ts = tuple(Terminal(label=t.label, symbol=t.symbol, primitive=t.primitive, color=t.color, void=t.void,
-                                pos=t.pos, **{f: a[i] if lane else a for f, a, lane in p})
-                       for t, p in zip(terminals, per))  # fmt: skip
             params = dict(base)
             for name in params:
-                if name in self._values:
-                    params[name] = float(np.broadcast_to(self._values[name], (k,))[i])
-            out.append(Derivation(Model(ts, params), dict(self._params), list(self._warn), list(trace),
-                                  dict(applied)))  # fmt: skip
+                if name in run._values:
+                    params[name] = float(np.broadcast_to(run._values[name], (k,))[i])
+            out.append(params)
         return out
+
+    def derivations(self) -> list[Derivation]:
+        run = self.run
+        # a field no lane changes is shared by all lanes' terminals (arrays are never written into)
+        per = [[(f, getattr(t, f), getattr(t, f).ndim > (2 if f == "axes" else 1)) for f in FIELDS]
+               for t in self.terminals]  # fmt: skip
+        out = []
+        for i, params in enumerate(self._params()):
+            ts = tuple(Terminal(label=t.label, symbol=t.symbol, primitive=t.primitive, color=t.color, void=t.void,
+                                pos=t.pos, **{f: a[i] if lane else a for f, a, lane in p})
+                       for t, p in zip(self.terminals, per))  # fmt: skip
+            out.append(Derivation(Model(ts, params), dict(run._params), list(run._warn), list(self.trace),
+                                  dict(self.applied)))  # fmt: skip
+        return out
+
+    def group(self) -> ModelGroup:
+        k, ts = self.run.k, self.terminals
+        statics = tuple((t.label, t.symbol, t.primitive, t.color, t.void, t.pos) for t in ts)
+        arrays = {}
+        for f in FIELDS:
+            shape = (3, 3) if f == "axes" else (3,)
+            a = np.empty((k, len(ts), *shape))
+            values = [getattr(t, f) for t in ts]
+            laned = np.array([v.ndim > len(shape) for v in values], dtype=bool)
+            if laned.any():  # (K, …) per lane
+                a[:, laned] = np.stack([v for v, lane in zip(values, laned) if lane], axis=1)
+            if not laned.all():  # one value for all lanes
+                a[:, ~laned] = np.stack([v for v, lane in zip(values, laned) if not lane])
+            arrays[f] = a
+        return ModelGroup(statics, arrays, tuple(self._params()))
 
 
 _OPS = {
@@ -211,23 +244,41 @@ def derive_many(interp: Interpreter, values: Sequence[Mapping[str, float]], over
     Lanes that agree on every discrete choice share one walk of the grammar; the others are
     split off and walked again (a group of one is an ordinary derivation).
     """
+    out: list[Derivation | None] = [None] * len(values)
+    for idx, done in _walks(interp, values, overlay):
+        for i, d in zip(idx, done.derivations() if isinstance(done, _Walk) else [done]):
+            out[i] = d
+    return out  # type: ignore[return-value]
+
+
+def derive_models(interp: Interpreter, values: Sequence[Mapping[str, float]], overlay=None) -> ModelBatch:
+    """The models of :func:`derive_many`, kept as arrays per group of lanes (bit for bit the
+    same numbers): what an energy batch renders without building K × T terminals."""
+    return ModelBatch([(idx, done.group() if isinstance(done, _Walk) else ModelGroup.of(done.model))
+                       for idx, done in _walks(interp, values, overlay)])  # fmt: skip
+
+
+def _walks(interp: Interpreter, values: Sequence[Mapping[str, float]], overlay
+           ) -> list[tuple[np.ndarray, _Walk | Derivation]]:  # fmt: skip
+    """The lanes of ``values`` in groups, each walked once: (positions, its walk), or
+    (a position, its own derivation). Raises the error deriving ``values`` in order would."""
     values = [dict(v) for v in values]
     names = sorted(set().union(*values)) if values else []
-    out: list[Derivation | None] = [None] * len(values)
+    out: list[tuple[np.ndarray, _Walk | Derivation]] = []
     errors: dict[int, PSMLError] = {}
 
-    def alone(i):
-        try:
-            out[i] = interp.derive(values[i], overlay)
-        except PSMLError as err:
-            errors[i] = err
+    def alone(idx):
+        for i in idx:
+            try:
+                out.append((np.array([i]), interp.derive(values[i], overlay)))
+            except PSMLError as err:
+                errors[i] = err
 
     groups = [np.arange(len(values))]
     while groups:
         idx = groups.pop()
         if len(idx) <= 1:
-            for i in idx:
-                alone(i)
+            alone(idx)
             continue
         lanes: dict | None = {}
         for n in names:
@@ -237,23 +288,20 @@ def derive_many(interp: Interpreter, values: Sequence[Mapping[str, float]], over
                 break
             lanes[n] = col[0] if (col == col[0]).all() else col
         if lanes is None:
-            for i in idx:
-                alone(i)
+            alone(idx)
             continue
         try:
-            ders = _BatchRun(interp, lanes, len(idx), overlay).derive()
+            walk = _BatchRun(interp, lanes, len(idx), overlay).derive()
         except _Split as split:
             groups += [idx[~split.mask], idx[split.mask]]
             continue
         except Exception:  # an error, or what the batch does not do: each lane's own derivation
-            for i in idx:
-                alone(i)
+            alone(idx)
             continue
-        for i, d in zip(idx, ders):
-            out[i] = d
+        out.append((idx, walk))
     if errors:  # the error deriving them in order would have raised first
         raise errors[min(errors)]
-    return out  # type: ignore[return-value]
+    return out
 
 
-__all__ = ["derive_many"]
+__all__ = ["derive_many", "derive_models"]

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import MAX_TEXT_BYTES, read_bytes_limited
-from ..model import Model
+from ..model import Model, ModelBatch
 from .errors import PSMLError
 from .interp import Derivation, Interpreter, Limits
 from .parser import parse
@@ -92,6 +92,16 @@ class Grammar:
             values = [self.parameters.as_dict(row) for row in arr]
         try:
             return [d.model for d in derive_many(self.interpreter, values, self.overlay)]
+        except RecursionError:
+            raise PSMLError("derivation nested too deeply", file=self.file) from None
+
+    def derive_models(self, values: Sequence[Mapping[str, float]]) -> ModelBatch:
+        """:meth:`derive_many` as a :class:`~workbench.model.ModelBatch`: the same numbers kept
+        as arrays per group of θ, which the renderer draws without building the models."""
+        from .batch import derive_models
+
+        try:
+            return derive_models(self.interpreter, values, self.overlay)
         except RecursionError:
             raise PSMLError("derivation nested too deeply", file=self.file) from None
 
