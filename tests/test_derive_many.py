@@ -11,6 +11,7 @@ import pytest
 from conftest import DATASETS, GRAMMARS
 
 from workbench import load_grammar
+from workbench.model import ModelBatch, ModelGroup
 from workbench.psml import PSMLError
 from workbench.scene import load_scene
 
@@ -118,15 +119,19 @@ def test_a_model_batch_draws_what_its_models_draw(name, grammar):
     close = [ps.clip(ps.values + 2e-3 * (ps.upper - ps.lower) * rng.standard_normal(len(ps))) for _ in range(6)]
     values = [ps.as_dict(t) for t in far + close]
     batch = grammar.derive_models(values)
-    if name in ("three_blocks", "facade", "house", "artdeco"):  # several structures: put back in order
-        assert len(batch.groups) > 1
     alone = [grammar.derive(v) for v in values]
+    if name in ("three_blocks", "facade", "house", "artdeco"):  # one walk, several structures
+        assert len({len(m.terminals) for m in alone}) > 1
     assert [_bits(m) for m in batch] == [_bits(m) for m in alone]
     ids = {lab: k + 1 for k, lab in enumerate(dict.fromkeys(lab for m in alone for lab in m.labels))}
     want = [indexed_triangles_many([m], ids) for m in alone]
-    tris, lab, index, counts = indexed_triangles_many(batch, ids)
-    assert counts == [w[3][0] for w in want]
-    starts = np.cumsum([0, *counts])
-    for k, (t, i, j, _) in enumerate(want):
-        sl = slice(starts[k], starts[k + 1])
-        assert tris[sl].tobytes() == t.tobytes() and (lab[sl] == i).all() and (index[sl] == j).all()
+    # and groups that must be put back in order: the models alone, last first, the walk's group split
+    regrouped = ModelBatch([*((np.array([k]), ModelGroup.of(m)) for k, m in reversed(list(enumerate(alone[:5])))),
+                            (np.arange(5, len(alone)), grammar.derive_models(values[5:]).groups[0][1])])  # fmt: skip
+    for b in (batch, regrouped):
+        tris, lab, index, counts = indexed_triangles_many(b, ids)
+        assert counts == [w[3][0] for w in want]
+        starts = np.cumsum([0, *counts])
+        for k, (t, i, j, _) in enumerate(want):
+            sl = slice(starts[k], starts[k + 1])
+            assert tris[sl].tobytes() == t.tobytes() and (lab[sl] == i).all() and (index[sl] == j).all()

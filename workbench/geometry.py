@@ -72,6 +72,8 @@ def _box_tris() -> np.ndarray:
 
 
 _BOX = _box_tris()
+_CORNERS, _CORNER_OF = np.unique(_BOX.reshape(-1, 3), axis=0, return_inverse=True)  # (8, 3); (36,) into them
+_CORNER_OF = _CORNER_OF.reshape(12, 3)
 _MESH_LOCK = threading.Lock()  # trimesh fills caches inside a shared mesh while it slices
 
 
@@ -172,30 +174,27 @@ _EMPTY = np.zeros((0, 3, 3), np.float32), np.zeros(0, np.int32), np.zeros(0, np.
 def _batch_triangles(batch: ModelBatch, label_ids: dict[str, int]) -> tuple:
     """Every group's rows at once, each owned by its model's position: sorting by owner (as
     :func:`_triangles` does) puts the models back in order."""
-    rows, where = [], []  # per group: its (K·n, …) arrays; per row: (group, lane, terminal)
+    rows = []
     for j, (pos, g) in enumerate(batch.groups):
-        vis = np.array([t for t, st in enumerate(g.statics) if not st[4]], dtype=np.intp)
-        k, n = len(g), len(vis)
-        if not n:
+        k, n = len(g), len(g.statics)
+        lane, term = np.repeat(np.arange(k), n), np.tile(np.arange(n), k)
+        sel = ~np.tile([st[4] for st in g.statics], k).astype(bool)  # not void, and in the model
+        if g.present is not None:
+            sel &= g.present.reshape(-1)
+        if not sel.any():
             continue
-        arrays = [g.arrays[f][:, vis].reshape(k * n, *g.arrays[f].shape[2:]) for f in FIELDS]
-        rows.append((*arrays, np.tile([g.statics[t][2] == "box" for t in vis], k),
-                     np.tile([label_ids.get(g.statics[t][0], 0) for t in vis], k), np.tile(vis, k),
-                     np.repeat(pos, n)))  # fmt: skip
-        where.append((j, k, n, vis))
+        lane, term = lane[sel], term[sel]
+        # a terminal's place in its own model, which lacks the group's terminals absent from it
+        index = term if g.present is None else (np.cumsum(g.present, axis=1) - 1)[lane, term]
+        rows.append((*(g.arrays[f][lane, term] for f in FIELDS),
+                     np.array([st[2] == "box" for st in g.statics], bool)[term],
+                     np.array([label_ids.get(st[0], 0) for st in g.statics], int)[term], index, pos[lane],
+                     np.full(len(lane), j), lane, term))  # fmt: skip
     if not rows:
         return (*_EMPTY, [0] * len(batch))
-    starts = np.cumsum([0] + [k * n for _, k, n, _ in where])
-
-    def terminal(i: int) -> Terminal:
-        b = int(np.searchsorted(starts, i, side="right")) - 1
-        j, _, n, vis = where[b]
-        lane, t = divmod(i - int(starts[b]), n)
-        return batch.groups[j][1].terminal(lane, vis[t])
-
-    O, A, S, plo, phi, clo, chi, box, lab, index, owner = (np.concatenate(c) for c in zip(*rows))
+    O, A, S, plo, phi, clo, chi, box, lab, index, owner, group, lane, term = (np.concatenate(c) for c in zip(*rows))
     *out, counts = _triangles(O, A, S, np.maximum(plo, clo), np.minimum(phi, chi), box, lab, index, owner,
-                              len(batch), terminal)  # fmt: skip
+                              len(batch), lambda i: batch.groups[group[i]][1].terminal(lane[i], term[i]))  # fmt: skip
     return (*out, counts.tolist())
 
 
@@ -205,21 +204,23 @@ def _triangles(O, A, S, lo, hi, box, lab, index, owner, n_models: int, terminal)
     meshed alone (a curved primitive)."""
     keep = (hi - lo > 1e-12).all(1) & (S > 0).all(1)  # Terminal.is_empty, for all at once
     box = keep & box
-    w = np.zeros((len(O), 12, 3, 3))
-    if box.any():
-        u = lo[box, None, None] + _BOX[None] * (hi - lo)[box, None, None]  # (b, 12, 3, 3)
-        w[box] = O[box, None, None] + np.einsum("btvk,bkj->btvj", u * S[box, None, None], A[box])
+    # a box's 8 corners, transformed once, then its 12 triangles picked from them
+    at = np.cumsum(box) - 1  # row → its place among the boxes
+    b = np.flatnonzero(box)
+    u = lo[b, None] + _CORNERS[None] * (hi - lo)[b, None]  # (b, 8, 3)
+    w = (O[b, None] + np.einsum("bvk,bkj->bvj", u * S[b, None], A[b])).astype(np.float32)[:, _CORNER_OF]
     # per model its boxes, then its other primitives (meshed one by one): the draw order, which
     # settles ties in depth, is the one a model rendered alone gets
     kept = np.flatnonzero(keep)
     kept = kept[np.lexsort((~box[kept], owner[kept]))]
     if box[kept].all():
-        tris, n = w[kept].reshape(-1, 3, 3), np.full(len(kept), 12)
+        tris, n = w[at[kept]].reshape(-1, 3, 3), np.full(len(kept), 12)
     else:
-        parts = [w[i] if box[i] else terminal_triangles(terminal(i)) for i in kept]
-        tris, n = (np.concatenate(parts) if parts else np.zeros((0, 3, 3))), np.array([len(p) for p in parts], int)
+        parts = [w[at[i]] if box[i] else terminal_triangles(terminal(i)).astype(np.float32) for i in kept]
+        tris = np.concatenate(parts) if parts else np.zeros((0, 3, 3), np.float32)
+        n = np.array([len(p) for p in parts], int)
     counts = np.bincount(owner[kept], weights=n, minlength=n_models).astype(int)
-    return (tris.astype(np.float32), np.repeat(lab[kept], n).astype(np.int32),
+    return (tris, np.repeat(lab[kept], n).astype(np.int32),
             np.repeat(index[kept], n).astype(np.int32), counts)  # fmt: skip
 
 

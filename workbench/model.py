@@ -143,14 +143,15 @@ class ModelGroup:
     :class:`Terminal` objects. Read-only.
 
     ``statics``: per terminal (label, symbol, primitive, color, void, pos); ``arrays``: per name
-    in :data:`FIELDS`, (K, T, 3) or, for ``axes``, (K, T, 3, 3); ``params``: per model.
+    in :data:`FIELDS`, (K, T, 3) or, for ``axes``, (K, T, 3, 3); ``params``: per model;
+    ``present`` (K, T) bool: which terminals each model has (None: all of them).
     """
 
     def __init__(self, statics: tuple[tuple, ...], arrays: dict[str, np.ndarray],
-                 params: tuple[dict[str, float], ...]) -> None:  # fmt: skip
-        for a in arrays.values():
+                 params: tuple[dict[str, float], ...], present: np.ndarray | None = None) -> None:  # fmt: skip
+        for a in (*arrays.values(), *(() if present is None else (present,))):
             a.flags.writeable = False
-        self.statics, self.arrays, self.params = statics, arrays, params
+        self.statics, self.arrays, self.params, self.present = statics, arrays, params, present
 
     @classmethod
     def of(cls, model: Model) -> ModelGroup:
@@ -171,7 +172,8 @@ class ModelGroup:
                         **{f: self.arrays[f][k, t] for f in FIELDS})  # fmt: skip
 
     def model(self, k: int) -> Model:
-        return Model(tuple(self.terminal(k, t) for t in range(len(self.statics))), dict(self.params[k]))
+        ts = range(len(self.statics)) if self.present is None else np.flatnonzero(self.present[k])
+        return Model(tuple(self.terminal(k, int(t)) for t in ts), dict(self.params[k]))
 
 
 class ModelBatch(Sequence[Model]):

@@ -1,11 +1,17 @@
 """Many derivations in one pass: every number a vector of K lanes (one per θ).
 
-A :class:`_BatchRun` walks the grammar once for a group of θ whose discrete choices agree: every
-decision the interpreter takes on a number (a condition, a repeat count, a split piece that
-vanishes) goes through a hook that asks whether all lanes agree. When they do not, the run stops
-with :class:`_Split` naming the lanes that went one way, and :func:`derive_many` derives the two
-halves again, separately. A run that meets an error falls back to deriving each lane alone, so
-the error is the one that lane's own derivation raises.
+A :class:`_BatchRun` walks the grammar once for all K θ. Every decision the interpreter takes on
+a number (a condition, a repeat count, a split piece that vanishes) goes through a hook that asks
+whether the lanes holding the current shape agree. When they do not, that shape forks: it is
+expanded again once per side, each copy present in its lanes only (:meth:`_BatchRun._expand`),
+as a SIMD machine runs both sides of a branch under a mask. A piece that vanishes in some lanes
+only is kept, absent there. Each terminal and each parameter read remembers its lanes, so lane k
+gets exactly its own derivation's terminals, in its order, and the parameters it read.
+
+A decision before the first shape (a field) stops the run with :class:`_Split`, and
+:func:`derive_models` walks the two halves separately. A run that meets an error (in any lane,
+present or not) falls back to deriving each lane alone, so the error is the one that lane's own
+derivation raises.
 
 Lanes are bit-for-bit the derivations :meth:`Interpreter.derive` gives (tested on every grammar):
 the geometry is computed elementwise in the same order for one lane or many, and functions of
@@ -19,7 +25,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from ..model import FIELDS, Model, ModelBatch, ModelGroup, Terminal
+from ..model import FIELDS, ModelBatch, ModelGroup, Terminal
 from . import ast
 from .errors import PSMLError
 from .expr import _MATH, _MATH_ARITY, Size, _kind
@@ -57,23 +63,78 @@ def _lane_kind(v) -> str:
 
 
 class _BatchRun(_Run):
+    """One walk for K lanes. A decision the lanes that hold the current shape disagree on forks
+    that shape (:meth:`_expand`): it is expanded again for each side, each copy present in its
+    lanes only, so one walk covers every structure; a piece that vanishes in some lanes only is
+    kept, absent there. Terminals and parameter reads carry the lanes they belong to."""
+
     def __init__(self, interp: Interpreter, values: dict[str, np.ndarray], k: int, overlay) -> None:
         super().__init__(interp, values, overlay, None)
         self.k = k
+        self._present: np.ndarray | None = None  # the lanes of the shape being expanded (None: all)
+        self._term_lanes: list[np.ndarray | None] = []  # per terminal made, its lanes
+        self._readers: dict[str, np.ndarray | None] = {}  # per parameter, the lanes that read it
 
-    # -- decisions all lanes must share -----------------------------------------------------------
-    def _flag(self, cond) -> bool:
-        if not _lanes(cond):
-            return bool(cond)
-        first = bool(cond.flat[0])
-        same = cond == first
+    def _expand(self, item, stack, terminals, trace, applied, unruled) -> None:
+        shape = item[0]
+        self._present = shape.present
+        marks = len(stack), len(terminals), len(trace)
+        try:
+            super()._expand(item, stack, terminals, trace, applied, unruled)
+        except _Split as split:  # undo what this shape began, then expand it once per side
+            del stack[marks[0]:], terminals[marks[1]:], self._term_lanes[marks[1]:], trace[marks[2]:]
+            lanes = np.ones(self.k, bool) if shape.present is None else shape.present
+            for side in (lanes & ~split.mask, lanes & split.mask):  # popped in reverse: the first side first
+                s = shape.copy()
+                s.present = side
+                stack.append((s, *item[1:]))
+
+    def _terminal(self, shape, symbol: str, pos: ast.Pos) -> Terminal:
+        t = super()._terminal(shape, symbol, pos)
+        self._term_lanes.append(shape.present)
+        return t
+
+    def _param(self, name: str, pos: ast.Pos, shape):
+        v = super()._param(name, pos, shape)
+        prefix = shape.attrs[1]
+        full = f"{prefix}.{name}" if prefix else name
+        lanes = shape.present
+        if full not in self._readers:
+            self._readers[full] = lanes
+        elif self._readers[full] is not None:
+            self._readers[full] = None if lanes is None else self._readers[full] | lanes
+        return v
+
+    # -- decisions the lanes of the shape must share -----------------------------------------------
+    def _shared(self, v: np.ndarray):
+        """The value every present lane of ``v`` (K,) holds, or a :class:`_Split` whose mask marks
+        the lanes with the first present lane's value (and the absent ones)."""
+        p = self._present
+        if p is None or v.shape != p.shape:
+            first = v.flat[0]
+            same = v == first
+        else:
+            first = v[int(np.argmax(p))]
+            same = (v == first) | ~p
         if not same.all():
             raise _Split(same)
         return first
 
+    def _flag(self, cond) -> bool:
+        if not _lanes(cond):
+            return bool(cond)
+        return bool(self._shared(cond))
+
     def _piece_end(self, start, size, L):
         end = np.minimum(start + size, L)
-        return end, self._flag((size <= 0) | (start >= L - 1e-12) | (end - start <= 1e-12))
+        gone = (size <= 0) | (start >= L - 1e-12) | (end - start <= 1e-12)
+        if not _lanes(gone):
+            return end, bool(gone)
+        p = self._present
+        live = gone if p is None or gone.shape != p.shape else gone[p]
+        if live.all() or not live.any():
+            return end, bool(live.flat[0])
+        return end, gone  # kept, absent in the lanes it vanishes in
 
     def _slabs(self, s, k: int, bounds: list) -> list:
         if not bounds:
@@ -88,12 +149,7 @@ class _BatchRun(_Run):
 
     def _count(self, x) -> int:
         n = np.floor(x)
-        if _lanes(n):
-            same = n == n.flat[0]
-            if not same.all():
-                raise _Split(same)
-            n = n.flat[0]
-        return int(n)
+        return int(self._shared(n) if _lanes(n) else n)
 
     def _uniform(self, v):
         """One value for all lanes (a colour, a number inside a string), or a split."""
@@ -101,10 +157,8 @@ class _BatchRun(_Run):
             raise _Alone
         if not _lanes(v):
             return v
-        same = v == v.flat[0]
-        if not same.all():
-            raise _Split(same)
-        return bool(v.flat[0]) if v.dtype == bool else float(v.flat[0])
+        first = self._shared(v)
+        return bool(first) if v.dtype == bool else float(first)
 
     def _one(self, v, pos: ast.Pos) -> float:
         return self._uniform(v)
@@ -183,36 +237,25 @@ class _BatchRun(_Run):
 
 
 class _Walk:
-    """One batch walk's outcome: its terminals (fields shared, or one row per lane), as K
-    derivations or as one :class:`~workbench.model.ModelGroup`."""
+    """One batch walk's outcome: its terminals (fields shared, or one row per lane, each with
+    the lanes it is in) as one :class:`~workbench.model.ModelGroup`."""
 
     def __init__(self, run: _BatchRun, terminals: list[Terminal], trace: list, applied: dict) -> None:
         self.run, self.terminals, self.trace, self.applied = run, terminals, trace, applied
 
     def _params(self) -> list[dict[str, float]]:
+        """Per lane, the parameters its own derivation reads, with the values it reads."""
         run, k = self.run, self.run.k
-        base = {n: u.value for n, u in run._params.items()}
         out = []
         for i in range(k):
-            params = dict(base)
-            for name in params:
-                if name in run._values:
-                    params[name] = float(np.broadcast_to(run._values[name], (k,))[i])
+            params = {}
+            for name, use in run._params.items():
+                lanes = run._readers.get(name)
+                if lanes is not None and not lanes[i]:
+                    continue
+                v = run._values.get(name)
+                params[name] = use.value if v is None else float(np.broadcast_to(v, (k,))[i])
             out.append(params)
-        return out
-
-    def derivations(self) -> list[Derivation]:
-        run = self.run
-        # a field no lane changes is shared by all lanes' terminals (arrays are never written into)
-        per = [[(f, getattr(t, f), getattr(t, f).ndim > (2 if f == "axes" else 1)) for f in FIELDS]
-               for t in self.terminals]  # fmt: skip
-        out = []
-        for i, params in enumerate(self._params()):
-            ts = tuple(Terminal(label=t.label, symbol=t.symbol, primitive=t.primitive, color=t.color, void=t.void,
-                                pos=t.pos, **{f: a[i] if lane else a for f, a, lane in p})
-                       for t, p in zip(self.terminals, per))  # fmt: skip
-            out.append(Derivation(Model(ts, params), dict(run._params), list(run._warn), list(self.trace),
-                                  dict(self.applied)))  # fmt: skip
         return out
 
     def group(self) -> ModelGroup:
@@ -229,7 +272,11 @@ class _Walk:
             if not laned.all():  # one value for all lanes
                 a[:, ~laned] = np.stack([v for v, lane in zip(values, laned) if not lane])
             arrays[f] = a
-        return ModelGroup(statics, arrays, tuple(self._params()))
+        present = np.ones((k, len(ts)), bool)
+        for t, lanes in enumerate(self.run._term_lanes):
+            if lanes is not None:
+                present[:, t] = lanes
+        return ModelGroup(statics, arrays, tuple(self._params()), None if present.all() else present)
 
 
 _OPS = {
@@ -238,22 +285,13 @@ _OPS = {
 }  # fmt: skip
 
 
-def derive_many(interp: Interpreter, values: Sequence[Mapping[str, float]], overlay=None) -> list[Derivation]:
-    """One :class:`Derivation` per mapping in ``values``, each identical to ``interp.derive``'s.
-
-    Lanes that agree on every discrete choice share one walk of the grammar; the others are
-    split off and walked again (a group of one is an ordinary derivation).
-    """
-    out: list[Derivation | None] = [None] * len(values)
-    for idx, done in _walks(interp, values, overlay):
-        for i, d in zip(idx, done.derivations() if isinstance(done, _Walk) else [done]):
-            out[i] = d
-    return out  # type: ignore[return-value]
-
-
 def derive_models(interp: Interpreter, values: Sequence[Mapping[str, float]], overlay=None) -> ModelBatch:
-    """The models of :func:`derive_many`, kept as arrays per group of lanes (bit for bit the
-    same numbers): what an energy batch renders without building K × T terminals."""
+    """One model per mapping in ``values``, bit for bit what ``interp.derive`` gives, kept as
+    arrays per group of lanes: what an energy batch renders without building K × T terminals.
+
+    Lanes share one walk of the grammar, forking where their discrete choices differ
+    (:class:`_BatchRun`); a walk that cannot go on for all lanes (an error, a decision taken
+    before the first shape) is split, or its lanes are derived alone."""
     return ModelBatch([(idx, done.group() if isinstance(done, _Walk) else ModelGroup.of(done.model))
                        for idx, done in _walks(interp, values, overlay)])  # fmt: skip
 
@@ -304,4 +342,4 @@ def _walks(interp: Interpreter, values: Sequence[Mapping[str, float]], overlay
     return out
 
 
-__all__ = ["derive_many", "derive_models"]
+__all__ = ["derive_models"]

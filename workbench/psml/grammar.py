@@ -82,18 +82,13 @@ class Grammar:
 
     def derive_many(self, values: np.ndarray | Sequence[Mapping[str, float]]) -> list[Model]:
         """Many θg at once: a (K, M) array in :attr:`parameters` order, or K mappings → K models,
-        each bit-for-bit what :meth:`derive` gives. θ whose discrete choices (repeat counts,
-        conditions, vanishing pieces) agree share one walk of the grammar
-        (:mod:`workbench.psml.batch`), the rest are walked per group."""
-        from .batch import derive_many
-
+        each bit-for-bit what :meth:`derive` gives. All θ share one walk of the grammar with
+        vectorised numbers (:mod:`workbench.psml.batch`); where their discrete choices (repeat
+        counts, conditions, vanishing pieces) differ, the walk forks at that shape."""
         if isinstance(values, np.ndarray) or (len(values) and not isinstance(values[0], Mapping)):
             arr = np.atleast_2d(np.asarray(values, dtype=np.float64))
             values = [self.parameters.as_dict(row) for row in arr]
-        try:
-            return [d.model for d in derive_many(self.interpreter, values, self.overlay)]
-        except RecursionError:
-            raise PSMLError("derivation nested too deeply", file=self.file) from None
+        return list(self.derive_models(values))
 
     def derive_models(self, values: Sequence[Mapping[str, float]]) -> ModelBatch:
         """:meth:`derive_many` as a :class:`~workbench.model.ModelBatch`: the same numbers kept

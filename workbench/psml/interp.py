@@ -72,15 +72,17 @@ class Derivation:
 
 
 class _Shape:
+    # ``present``: in a batch (psml/batch.py), the lanes this shape exists in (None: all)
     __slots__ = ("attrs", "axes", "chi", "clo", "color", "kind", "label", "origin",
-                 "phi", "plo", "size", "symbol", "void")  # fmt: skip
+                 "phi", "plo", "present", "size", "symbol", "void")  # fmt: skip
 
     def copy(self) -> _Shape:
         """Shallow: operations replace a shape's arrays and never write into them."""
         s = _Shape.__new__(_Shape)
-        (s.attrs, s.axes, s.chi, s.clo, s.color, s.kind, s.label, s.origin, s.phi, s.plo, s.size, s.symbol,
-         s.void) = (self.attrs, self.axes, self.chi, self.clo, self.color, self.kind, self.label, self.origin,
-                    self.phi, self.plo, self.size, self.symbol, self.void)  # fmt: skip
+        (s.attrs, s.axes, s.chi, s.clo, s.color, s.kind, s.label, s.origin, s.phi, s.plo, s.present, s.size,
+         s.symbol, s.void) = (self.attrs, self.axes, self.chi, self.clo, self.color, self.kind, self.label,
+                              self.origin, self.phi, self.plo, self.present, self.size, self.symbol,
+                              self.void)  # fmt: skip
         return s
 
 
@@ -234,8 +236,8 @@ class _Run(Expressions):
         for f in self.interp.fields:
             self._globals[f.name] = self._eval(f.expr, None, None)
         axiom = _Shape()
-        axiom.symbol, axiom.kind, axiom.color, axiom.attrs, axiom.label, axiom.void = (
-            "Axiom", "box", None, None, None, False,
+        axiom.symbol, axiom.kind, axiom.color, axiom.attrs, axiom.label, axiom.void, axiom.present = (
+            "Axiom", "box", None, None, None, False, None,
         )  # fmt: skip
         axiom.origin, axiom.axes, axiom.size = np.zeros(3), np.eye(3), np.ones(3)
         axiom.plo, axiom.phi = np.zeros(3), np.ones(3)
@@ -247,29 +249,34 @@ class _Run(Expressions):
         stack = [(axiom, frame, 0, -1)]
         unruled: set[str] = set()
         while stack:
-            shape, frame, depth, parent = stack.pop()
-            rule = self._select(frame, shape)
-            if rule is None:
-                if shape.symbol not in unruled and shape.symbol != "parent":
-                    unruled.add(shape.symbol)
-                    self._warn.append(PSMLWarning(
-                        f"symbol {shape.symbol!r} has no applicable rule: it becomes a terminal",
-                        self.program.file, None, None))  # fmt: skip
-                terminals.append(self._terminal(shape, shape.symbol, frame.method.pos))
-                continue
-            self._pos = rule.pos
-            if depth >= self.limits.max_depth:
-                self._raise(f"derivation deeper than {self.limits.max_depth} rules "
-                            f"(at symbol {shape.symbol!r})", rule.pos,
-                            hint="a rule probably rewrites its own symbol forever; "
-                                 "raise Limits.max_depth if the depth is intended")  # fmt: skip
-            node = len(trace)
-            trace.append((parent, shape.symbol, rule.pos[0]))
-            applied[rule.pos] = applied.get(rule.pos, 0) + 1
-            children = self._apply(rule, shape, frame, terminals)
-            for child, child_frame in reversed(children):
-                stack.append((child, child_frame, depth + 1, node))
+            self._expand(stack.pop(), stack, terminals, trace, applied, unruled)
         return self._finish(terminals, trace, applied)
+
+    def _expand(self, item: tuple, stack: list, terminals: list[Terminal], trace: list, applied: dict,
+                unruled: set[str]) -> None:  # fmt: skip
+        """One shape off the stack: its rule applied, its children pushed (or it is a terminal)."""
+        shape, frame, depth, parent = item
+        rule = self._select(frame, shape)
+        if rule is None:
+            if shape.symbol not in unruled and shape.symbol != "parent":
+                unruled.add(shape.symbol)
+                self._warn.append(PSMLWarning(
+                    f"symbol {shape.symbol!r} has no applicable rule: it becomes a terminal",
+                    self.program.file, None, None))  # fmt: skip
+            terminals.append(self._terminal(shape, shape.symbol, frame.method.pos))
+            return
+        self._pos = rule.pos
+        if depth >= self.limits.max_depth:
+            self._raise(f"derivation deeper than {self.limits.max_depth} rules "
+                        f"(at symbol {shape.symbol!r})", rule.pos,
+                        hint="a rule probably rewrites its own symbol forever; "
+                             "raise Limits.max_depth if the depth is intended")  # fmt: skip
+        node = len(trace)
+        trace.append((parent, shape.symbol, rule.pos[0]))
+        applied[rule.pos] = applied.get(rule.pos, 0) + 1
+        children = self._apply(rule, shape, frame, terminals)
+        for child, child_frame in reversed(children):
+            stack.append((child, child_frame, depth + 1, node))
 
     def _finish(self, terminals: list[Terminal], trace: list, applied: dict) -> Derivation:
         model = Model(tuple(terminals), {k: v.value for k, v in self._params.items()})
@@ -284,7 +291,8 @@ class _Run(Expressions):
         return bool(cond)
 
     def _piece_end(self, start: float, size: float, L: float) -> tuple[float, bool]:
-        """Where a split piece ends, and whether it vanishes (no room, or no size)."""
+        """Where a split piece ends, and whether it vanishes (no room, or no size); a batch may
+        answer with the lanes it vanishes in."""
         end = min(start + size, L)
         return end, size <= 0 or start >= L - 1e-12 or end - start <= 1e-12
 
@@ -587,17 +595,23 @@ class _Run(Expressions):
         sizes = self._split_sizes(sizes_v, L, call.args[1].pos)
         keep: list[int] = []
         bounds: list[tuple[float, float]] = []
+        gone_in: list[np.ndarray | None] = []  # the lanes a kept piece vanishes in (a batch's)
         start = 0.0
         for i, size in enumerate(sizes):
             end, gone = self._piece_end(start, size, L)
-            if gone:
-                start += _max0(size)
+            if isinstance(gone, np.ndarray):
+                keep.append(i), bounds.append((start, end)), gone_in.append(gone)
+                start = np.where(gone, start + _max0(size), end)
                 continue
-            keep.append(i)
-            bounds.append((start, end))
+            if gone:
+                start = start + _max0(size)  # a new value: a batch's `end` arrays are in `bounds`
+                continue
+            keep.append(i), bounds.append((start, end)), gone_in.append(None)
             start = end
         pieces: list[_Shape | None] = [None] * len(sizes)
-        for i, p in zip(keep, self._slabs(s, k, bounds)):
+        for i, p, gone in zip(keep, self._slabs(s, k, bounds), gone_in):
+            if gone is not None:
+                p.present = ~gone if s.present is None else s.present & ~gone
             pieces[i] = p
         return pieces
 
