@@ -139,12 +139,12 @@ class _BatchRun(_Run):
     def _slabs(self, s, k: int, bounds: list) -> list:
         if not bounds:
             return []
-        ends = np.broadcast_arrays(*(np.asarray(b, dtype=np.float64) for pair in bounds for b in pair),
-                                   s.size[..., k])[:-1]  # fmt: skip
-        lane = ends[0].shape  # () while no lane differs, (K,) once one does
-        lo = np.zeros((len(bounds), *lane, 3))
-        hi = np.array(np.broadcast_to(s.size, (len(bounds), *lane, 3)))
-        lo[..., k], hi[..., k] = np.stack(ends[0::2]), np.stack(ends[1::2])
+        laned = s.size.ndim > 1 or any(_lanes(b) for pair in bounds for b in pair)
+        shape = (len(bounds), *((self.k,) if laned else ()), 3)  # lanes on axis 1 once one differs
+        lo, hi = np.zeros(shape), np.empty(shape)
+        hi[...] = s.size
+        for i, (start, end) in enumerate(bounds):
+            lo[i, ..., k], hi[i, ..., k] = start, end
         return self._pieces(s, lo, hi)
 
     def _count(self, x) -> int:
