@@ -82,6 +82,20 @@ def test_a_failing_lane_raises_its_own_error(tmp_path):
     # numbers, booleans and lists printed into labels read as one derivation prints them
     ('a::label("w" + (@w > 1)){j3d.terminal};', [{"t.w": 4.0}, {"t.w": 5.0}]),
     ('a::label("w" + {@w, 1}){j3d.terminal};', [{"t.w": 4.0}, {"t.w": 5.0}]),
+    # a piece with no room left in any lane: the piece before it keeps its own end (once, that
+    # end was an array of the batch the vanished piece's size was added to, in place)
+    ('a::split("x", {@w, 1, flt(1)}){b, c, d};', [{"t.w": 4.0}, {"t.w": 5.0}]),
+    # a piece that vanishes in some lanes only: kept, absent there
+    ('a::split("x", {@w - 4, 1, flt(1)}){b, c, d};', [{"t.w": 4.0}, {"t.w": 5.0}, {"t.w": 4.0}]),
+    # lanes that disagree on a rule and on a repeat count: the shape forks, and forks again
+    ('a : @w > 4.5 : repeat("x", 1){b}; a::split("x", {1, flt(1)}){b, c}; b : scope.tx > 1.5 : {d};'
+     'b::repeat("y", 1 / @w){e};', [{"t.w": 4.0}, {"t.w": 5.0}, {"t.w": 6.0}, {"t.w": 4.2}]),
+    # Math functions computed for all lanes at once give one derivation's bits: ±0 from ceil and
+    # floor as float(math.ceil(…)) gives it, min/max keeping the first of equal arguments
+    ('a::s(Math.ceil(@w - 4.5), Math.max(-(@w - 4), 0), Math.floor(-(@w - 4) * 0)){b}; b::{j3d.terminal};',
+     [{"t.w": 4.0}, {"t.w": 5.0}]),
+    ('a::s(Math.min(@w - 4, -(@w - 4)) + 1, Math.round(@w - 4.5) + 1, Math.abs(4 - @w)){b}; b::{j3d.terminal};',
+     [{"t.w": 4.0}, {"t.w": 4.5}, {"t.w": 5.0}]),
     # lanes 1 and 2 fail on different lines: the error is lane 1's, as deriving in order gives
     ('a : @w > 10 : split("x", {1 / (@w - 20), flt(1)}){b, c}; a::split("x", {1 / (@w - 5), flt(1)}){b, c};',
      [{"t.w": 5.0}, {"t.w": 20.0}, {"t.w": 2.0}, {"t.w": 30.0}]),

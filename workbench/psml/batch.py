@@ -201,6 +201,8 @@ class _BatchRun(_Run):
             return super()._call_with(e, low, args)  # its own checks and messages
         nums = [self._num(a, f"{e.name}() argument", e.pos) for a in args]
         cols = np.broadcast_arrays(*(np.asarray(a, dtype=np.float64) for a in nums))
+        if low in _EXACT:  # numpy gives these bit for bit what ``math`` and ``min``/``max`` give
+            return _EXACT[low](cols)
         fn = _MATH[low]
         try:  # per lane, with the very function one derivation uses
             out = np.array([float(fn(*(float(c[i]) for c in cols))) for i in range(self.k)])
@@ -246,17 +248,10 @@ class _Walk:
     def _params(self) -> list[dict[str, float]]:
         """Per lane, the parameters its own derivation reads, with the values it reads."""
         run, k = self.run, self.run.k
-        out = []
-        for i in range(k):
-            params = {}
-            for name, use in run._params.items():
-                lanes = run._readers.get(name)
-                if lanes is not None and not lanes[i]:
-                    continue
-                v = run._values.get(name)
-                params[name] = use.value if v is None else float(np.broadcast_to(v, (k,))[i])
-            out.append(params)
-        return out
+        cols = {name: [use.value] * k if name not in run._values else
+                np.broadcast_to(run._values[name], (k,)).tolist() for name, use in run._params.items()}  # fmt: skip
+        readers = [(name, run._readers.get(name)) for name in run._params]
+        return [{name: cols[name][i] for name, lanes in readers if lanes is None or lanes[i]} for i in range(k)]
 
     def group(self) -> ModelGroup:
         k, ts = self.run.k, self.terminals
@@ -278,6 +273,27 @@ class _Walk:
                 present[:, t] = lanes
         return ModelGroup(statics, arrays, tuple(self._params()), None if present.all() else present)
 
+
+def _fold(better):
+    """Python's ``min``/``max`` over lanes: the first argument, replaced by each later one that
+    is strictly ``better`` (so ties and ±0 come out as ``min``/``max`` give them)."""
+
+    def f(cols):
+        cur = cols[0]
+        for x in cols[1:]:
+            cur = np.where(better(x, cur), x, cur)
+        return np.array(cur, dtype=np.float64)
+
+    return f
+
+
+# exact in IEEE arithmetic, so the same bits per lane as one derivation's ``math`` call; + 0.0
+# turns numpy's −0.0 (floor(−0.0), ceil(−0.5)) into the +0.0 that float(math.floor(…)) gives
+_EXACT = {
+    "math.min": _fold(np.less), "math.max": _fold(np.greater), "math.abs": lambda c: np.abs(c[0]),
+    "math.floor": lambda c: np.floor(c[0]) + 0.0, "math.ceil": lambda c: np.ceil(c[0]) + 0.0,
+    "math.round": lambda c: np.floor(c[0] + 0.5) + 0.0,
+}  # fmt: skip
 
 _OPS = {
     "+": np.add, "-": np.subtract, "*": np.multiply, "/": np.divide,
