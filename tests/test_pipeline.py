@@ -83,6 +83,19 @@ def test_gl_backend_matches_pyrender_scene_render(grammar):
         default_renderer("vulkan")
 
 
+def test_the_gl_renderer_draws_the_faces_that_face_the_camera():
+    # back faces are culled: a box is seen from outside whichever side the camera is on, and a
+    # camera inside it sees out through its walls (a wrong winding would show the walls inside)
+    model = derive('Axiom::i("box", {1, 1, 1}){a}; a::{j3d.terminal};')
+    r = default_renderer("gl")
+    for eye in ([0.5, 0.5, 3.0], [0.5, 0.5, -2.0], [3.0, 0.5, 0.5], [0.5, 4.0, 0.6]):
+        lm = r.render(model, Camera.look_at(eye, [0.5, 0.5, 0.5], width=32, height=24), {"a": 1})
+        assert lm[12, 16] == 1 and lm[0, 0] == 0
+    inside = r.render(model, Camera.look_at([0.5, 0.5, 0.5], [0.5, 0.5, -1.0], width=32, height=24), {"a": 1})
+    assert not inside.any()
+    r.close()
+
+
 def test_a_batch_of_frames_is_each_frame_rendered_alone(monkeypatch):
     # K models through K cameras in one pass are the K maps each gives alone; the silo has
     # curved pieces (meshed one by one) beside its boxes, so the batch's draw order is tested

@@ -128,7 +128,13 @@ class GLLabelRenderer:
         GL.glVertexAttribPointer(2, 1, GL.GL_FLOAT, False, _STRIDE, ctypes.c_void_p(16))
         GL.glEnable(GL.GL_DEPTH_TEST)
         GL.glDepthFunc(GL.GL_LESS)
-        GL.glDisable(GL.GL_CULL_FACE)
+        # terminals are closed volumes seen from outside: their back faces are always behind their
+        # front faces, so skipping them changes no pixel but the rare one a silhouette edge's
+        # rounding gives to a back face alone (24 of 9.8 M facade pixels) and saves a third of the
+        # fill. Clip space's y flip turns the outward (counter-clockwise) faces clockwise
+        GL.glEnable(GL.GL_CULL_FACE)
+        GL.glCullFace(GL.GL_BACK)
+        GL.glFrontFace(GL.GL_CW)
         GL.glClearColor(0.0, 0.0, 0.0, 0.0)
         GL.glPixelStorei(GL.GL_PACK_ALIGNMENT, 1)
         # one target per kind and image size, kept: a searcher alternates resolutions (¼, ½, full)
