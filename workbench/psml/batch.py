@@ -234,27 +234,10 @@ class _BatchRun(_Run):
         return r
 
     # -- the K models -----------------------------------------------------------------------------
-    def _finish(self, terminals: list[Terminal], trace: list, applied: dict) -> _Walk:
-        return _Walk(self, terminals, trace, applied)
-
-
-class _Walk:
-    """One batch walk's outcome: its terminals (fields shared, or one row per lane, each with
-    the lanes it is in) as one :class:`~workbench.model.ModelGroup`."""
-
-    def __init__(self, run: _BatchRun, terminals: list[Terminal], trace: list, applied: dict) -> None:
-        self.run, self.terminals, self.trace, self.applied = run, terminals, trace, applied
-
-    def _params(self) -> list[dict[str, float]]:
-        """Per lane, the parameters its own derivation reads, with the values it reads."""
-        run, k = self.run, self.run.k
-        cols = {name: [use.value] * k if name not in run._values else
-                np.broadcast_to(run._values[name], (k,)).tolist() for name, use in run._params.items()}  # fmt: skip
-        readers = [(name, run._readers.get(name)) for name in run._params]
-        return [{name: cols[name][i] for name, lanes in readers if lanes is None or lanes[i]} for i in range(k)]
-
-    def group(self) -> ModelGroup:
-        k, ts = self.run.k, self.terminals
+    def _finish(self, terminals: list[Terminal], trace: list, applied: dict) -> ModelGroup:
+        """The walk's terminals (fields shared, or one row per lane, each with the lanes it is
+        in) as one :class:`~workbench.model.ModelGroup`."""
+        k, ts = self.k, terminals
         statics = tuple((t.label, t.symbol, t.primitive, t.color, t.void, t.pos) for t in ts)
         arrays = {}
         for f in FIELDS:
@@ -268,10 +251,18 @@ class _Walk:
                 a[:, ~laned] = np.stack([v for v, lane in zip(values, laned) if not lane])
             arrays[f] = a
         present = np.ones((k, len(ts)), bool)
-        for t, lanes in enumerate(self.run._term_lanes):
+        for t, lanes in enumerate(self._term_lanes):
             if lanes is not None:
                 present[:, t] = lanes
-        return ModelGroup(statics, arrays, tuple(self._params()), None if present.all() else present)
+        return ModelGroup(statics, arrays, self._lane_params(), None if present.all() else present)
+
+    def _lane_params(self) -> tuple[dict[str, float], ...]:
+        """Per lane, the parameters its own derivation reads, with the values it reads."""
+        k = self.k
+        cols = {name: [use.value] * k if name not in self._values else
+                np.broadcast_to(self._values[name], (k,)).tolist() for name, use in self._params.items()}  # fmt: skip
+        readers = [(name, self._readers.get(name)) for name in self._params]
+        return tuple({name: cols[name][i] for name, lanes in readers if lanes is None or lanes[i]} for i in range(k))
 
 
 def _fold(better):
@@ -308,17 +299,17 @@ def derive_models(interp: Interpreter, values: Sequence[Mapping[str, float]], ov
     Lanes share one walk of the grammar, forking where their discrete choices differ
     (:class:`_BatchRun`); a walk that cannot go on for all lanes (an error, a decision taken
     before the first shape) is split, or its lanes are derived alone."""
-    return ModelBatch([(idx, done.group() if isinstance(done, _Walk) else ModelGroup.of(done.model))
+    return ModelBatch([(idx, done if isinstance(done, ModelGroup) else ModelGroup.of(done.model))
                        for idx, done in _walks(interp, values, overlay)])  # fmt: skip
 
 
 def _walks(interp: Interpreter, values: Sequence[Mapping[str, float]], overlay
-           ) -> list[tuple[np.ndarray, _Walk | Derivation]]:  # fmt: skip
+           ) -> list[tuple[np.ndarray, ModelGroup | Derivation]]:  # fmt: skip
     """The lanes of ``values`` in groups, each walked once: (positions, its walk), or
     (a position, its own derivation). Raises the error deriving ``values`` in order would."""
     values = [dict(v) for v in values]
     names = sorted(set().union(*values)) if values else []
-    out: list[tuple[np.ndarray, _Walk | Derivation]] = []
+    out: list[tuple[np.ndarray, ModelGroup | Derivation]] = []
     errors: dict[int, PSMLError] = {}
 
     def alone(idx):
