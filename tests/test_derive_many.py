@@ -121,6 +121,43 @@ def test_a_batch_does_what_each_derivation_does(tmp_path, rules, values):
         assert str(err.value) == first_error
 
 
+def test_a_shape_left_in_one_lane_is_derived_as_that_lane_alone(tmp_path, monkeypatch):
+    """Forks that leave a single lane hand its subtree to a plain derivation of that lane: the
+    lane's values of locals, method arguments, fields and geometry must come across, and only
+    the lane that reads a parameter there may list it."""
+    from workbench.psml import Grammar, batch
+
+    (tmp_path / "t.properties").write_text("t.w = 4\nt.d = 0.3\nt.e = 2\n")
+    g = Grammar("""grammar T {
+        k = 0.25;
+        method Cell(double n, z) {
+            double m = n * k + z;
+            parts = {rel(m * 0.1), flt(1)};
+            rules {
+                parent : m > 1.6 : split("x", {m, flt(1)}){a, b};
+                parent::useattributes("t.properties", "t") repeat("y", 1 / @e){a};
+                a::t(0, m * 0.1, 0) r("y", m * 30) s(0.5, 1, 1){j3d.terminal};
+                b::s(1, @d, 1) split("y", parts){j3d.terminal, j3d.terminal};
+            }
+        }
+        method main() { rules {
+            Axiom::useattributes("t.properties", "t") s(@w, 2, 1){top};
+            top : @w > 4.5 : repeat("x", 1 / @w){c};
+            top::split("x", {flt(1), flt(2)}){c, c};
+            c::{Cell(@w, scope.tx)};
+        } } }""", str(tmp_path / "t.psml"))  # fmt: skip
+    values = [{"t.w": w, "t.e": e} for w, e in ((4.0, 2.0), (5.0, 3.0), (4.2, 4.0), (6.0, 2.5), (7.0, 1.0))]
+    handed = []
+    solo = batch._BatchRun._solo
+    monkeypatch.setattr(batch._BatchRun, "_solo", lambda self, item, lane, *a: handed.append(lane) or
+                        solo(self, item, lane, *a))  # fmt: skip
+    many = g.derive_many(values)
+    assert handed  # the forks did leave single lanes
+    assert [_bits(m) for m in many] == [_bits(g.derive(v)) for v in values]
+    assert [("t.d" in m.parameters, "t.e" in m.parameters) for m in many] == [
+        ("t.d" in g.derive(v).parameters, "t.e" in g.derive(v).parameters) for v in values]
+
+
 @pytest.mark.parametrize("name,grammar", _grammars(), ids=lambda x: x if isinstance(x, str) else "")
 def test_a_model_batch_draws_what_its_models_draw(name, grammar):
     """derive_models keeps a batch as arrays per group of lanes; its triangles (labels, which

@@ -6,7 +6,9 @@ whether the lanes holding the current shape agree. When they do not, that shape 
 expanded again once per side, each copy present in its lanes only (:meth:`_BatchRun._expand`),
 as a SIMD machine runs both sides of a branch under a mask. A piece that vanishes in some lanes
 only is kept, absent there. Each terminal and each parameter read remembers its lanes, so lane k
-gets exactly its own derivation's terminals, in its order, and the parameters it read.
+gets exactly its own derivation's terminals, in its order, and the parameters it read. A shape
+left in one lane only is handed, with its whole subtree, to a plain derivation of that lane
+(:meth:`_BatchRun._solo`): a one-lane walk pays numpy's per-call cost for nothing.
 
 A decision before the first shape (a field) stops the run with :class:`_Split`, and
 :func:`derive_models` walks the two halves separately. A run that meets an error (in any lane,
@@ -28,7 +30,7 @@ import numpy as np
 from ..model import FIELDS, ModelBatch, ModelGroup, Terminal
 from . import ast
 from .errors import PSMLError
-from .expr import _MATH, _MATH_ARITY, Size, _kind
+from .expr import _MATH, _MATH_ARITY, Size, _Frame, _kind
 from .interp import Derivation, Interpreter, _Run
 
 
@@ -77,6 +79,8 @@ class _BatchRun(_Run):
 
     def _expand(self, item, stack, terminals, trace, applied, unruled) -> None:
         shape = item[0]
+        if shape.present is not None and np.count_nonzero(shape.present) == 1:
+            return self._solo(item, int(np.argmax(shape.present)), terminals, trace, applied, unruled)
         self._present = shape.present
         marks = len(stack), len(terminals), len(trace)
         try:
@@ -88,6 +92,37 @@ class _BatchRun(_Run):
                 s = shape.copy()
                 s.present = side
                 stack.append((s, *item[1:]))
+
+    def _solo(self, item, lane: int, terminals, trace, applied, unruled) -> None:
+        """A shape present in one lane only: its whole subtree derived by a plain (scalar) run of
+        that lane, whose terminals join the walk's, in the order the walk would make them.
+        Numpy's per-call cost makes a one-lane walk slower than one derivation: a batch of far
+        apart θ (a CMA-ES generation) forks down to single lanes, and pays that on each."""
+        solo = _Run(self.interp, {n: _at(v, lane) for n, v in self._values.items()}, self._overlay, None)
+        solo._steps, solo._next_check, solo._shapes, solo._triangles, solo._pos = (
+            self._steps, self._next_check, self._shapes, self._triangles, self._pos)  # fmt: skip
+        solo._labels_ok, solo._warn, solo._warned = self._labels_ok, self._warn, self._warned
+        solo._globals = self._globals  # fields: read before any parameter, so never laned
+        shape, frame, depth, parent = item
+        s = shape.copy()
+        s.present = None
+        for f, base in _GEOMETRY:
+            v = getattr(s, f)
+            if v.ndim > base:
+                setattr(s, f, v[lane])
+        own = _Frame(frame.method, {n: _at(v, lane) for n, v in frame.vars.items()})
+        own.rules = frame.rules  # filled when the method was entered, read-only since
+        stack, mark, only = [(s, own, depth, parent)], len(terminals), np.arange(self.k) == lane
+        while stack:
+            solo._expand(stack.pop(), stack, terminals, trace, applied, unruled)
+        self._term_lanes += [only] * (len(terminals) - mark)
+        for name, use in solo._params.items():
+            self._params.setdefault(name, use)
+            was = self._readers.get(name, False)
+            if was is not None:
+                self._readers[name] = only if was is False else was | only
+        self._steps, self._next_check, self._shapes, self._triangles, self._pos = (
+            solo._steps, solo._next_check, solo._shapes, solo._triangles, solo._pos)  # fmt: skip
 
     def _terminal(self, shape, symbol: str, pos: ast.Pos) -> Terminal:
         t = super()._terminal(shape, symbol, pos)
@@ -263,6 +298,25 @@ class _BatchRun(_Run):
                 np.broadcast_to(self._values[name], (k,)).tolist() for name, use in self._params.items()}  # fmt: skip
         readers = [(name, self._readers.get(name)) for name in self._params]
         return tuple({name: cols[name][i] for name, lanes in readers if lanes is None or lanes[i]} for i in range(k))
+
+
+# a shape's geometry fields and the number of axes each has without lanes
+_GEOMETRY = (("origin", 1), ("axes", 2), ("size", 1), ("plo", 1), ("phi", 1), ("clo", 1), ("chi", 1))
+
+
+def _at(v, lane: int):
+    """Lane ``lane`` of a value, as a plain derivation holds it (a float, a bool, …)."""
+    if isinstance(v, np.ndarray):
+        if v.ndim == 0:
+            return v.item()
+        return v[lane].item()
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, list):
+        return [_at(x, lane) for x in v]
+    if isinstance(v, Size):
+        return Size(v.kind, _at(v.value, lane))
+    return v
 
 
 def _fold(better):
