@@ -96,6 +96,10 @@ def test_a_failing_lane_raises_its_own_error(tmp_path):
      [{"t.w": 4.0}, {"t.w": 5.0}]),
     ('a::s(Math.min(@w - 4, -(@w - 4)) + 1, Math.round(@w - 4.5) + 1, Math.abs(4 - @w)){b}; b::{j3d.terminal};',
      [{"t.w": 4.0}, {"t.w": 4.5}, {"t.w": 5.0}]),
+    # a parameter read before a fork keeps its first value in the lanes that then derive alone,
+    # though a later useattributes file holds another
+    ('a::s(@w, @d, 1){b}; b : @w > 4.5 : {c}; b::{c}; c::useattributes("u.properties", "t") s(@d, 1, 1){j3d.terminal};',
+     [{"t.w": 4.0}, {"t.w": 5.0}, {"t.w": 6.0}]),
     # lanes 1 and 2 fail on different lines: the error is lane 1's, as deriving in order gives
     ('a : @w > 10 : split("x", {1 / (@w - 20), flt(1)}){b, c}; a::split("x", {1 / (@w - 5), flt(1)}){b, c};',
      [{"t.w": 5.0}, {"t.w": 20.0}, {"t.w": 2.0}, {"t.w": 30.0}]),
@@ -103,7 +107,8 @@ def test_a_failing_lane_raises_its_own_error(tmp_path):
 def test_a_batch_does_what_each_derivation_does(tmp_path, rules, values):
     from workbench.psml import Grammar
 
-    (tmp_path / "t.properties").write_text("t.w = 4\nt.th = 0.1\n")
+    (tmp_path / "t.properties").write_text("t.w = 4\nt.th = 0.1\nt.d = 0.3\n")
+    (tmp_path / "u.properties").write_text("t.d = 0.7\n")
     g = Grammar('grammar T { method main() { rules {\n Axiom::useattributes("t.properties", "t") s(@w, 1, 1){a};\n'
                 + rules + "\n} } }", str(tmp_path / "t.psml"))  # fmt: skip
     alone = []

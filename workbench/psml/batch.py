@@ -103,6 +103,10 @@ class _BatchRun(_Run):
             self._steps, self._next_check, self._shapes, self._triangles, self._pos)  # fmt: skip
         solo._labels_ok, solo._warn, solo._warned = self._labels_ok, self._warn, self._warned
         solo._globals = self._globals  # fields: read before any parameter, so never laned
+        solo._deadline = self._deadline
+        # what the lane has read keeps the value it first read (a later useattributes file may
+        # hold the same key with another value: a derivation reads each parameter once)
+        solo._params = {n: use for n, use in self._params.items() if (r := self._readers.get(n)) is None or r[lane]}
         shape, frame, depth, parent = item
         s = shape.copy()
         s.present = None
