@@ -310,12 +310,8 @@ _GEOMETRY = (("origin", 1), ("axes", 2), ("size", 1), ("plo", 1), ("phi", 1), ("
 
 def _at(v, lane: int):
     """Lane ``lane`` of a value, as a plain derivation holds it (a float, a bool, …)."""
-    if isinstance(v, np.ndarray):
-        if v.ndim == 0:
-            return v.item()
-        return v[lane].item()
-    if isinstance(v, np.generic):
-        return v.item()
+    if isinstance(v, (np.ndarray, np.generic)):
+        return (v[lane] if np.ndim(v) else v).item()
     if isinstance(v, list):
         return [_at(x, lane) for x in v]
     if isinstance(v, Size):
