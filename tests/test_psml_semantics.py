@@ -154,3 +154,51 @@ def test_facade_counts_follow_parameters():
     np.testing.assert_allclose(windows[0].size[:2], [1.2, 1.8])
     m = g.derive({"floor.height": 4.0})
     assert len([t for t in m.terminals if t.label == "window"]) == 16
+
+
+MEMO = """grammar T { method main() { rules {
+    Axiom::useattributes("t.properties", "t") s(4, 2, 1){a};
+    a::repeat("x", 1){cell};
+    cell : scope.tx < 1.5 : useattributes("u.properties", "u"){x};
+    cell::{x};
+    x::split("y", {@w * 0.25, flt(1)}){j3d.terminal, j3d.terminal};
+} } }"""
+
+
+def test_an_argument_kept_for_one_shape_is_not_used_for_a_shape_with_other_attributes(tmp_path):
+    """The operation arguments that do not read the scope are evaluated once per method
+    activation and attributes: two tiles with another properties file must split elsewhere."""
+    from workbench.psml import Grammar
+
+    (tmp_path / "t.properties").write_text("t.w = 4\n")
+    (tmp_path / "u.properties").write_text("u.w = 2\n")
+    m = Grammar(MEMO, str(tmp_path / "t.psml")).derive()
+    # tiles at x = 0, 1 read u.w = 2 (pieces 0.5 and 1.5 high), tiles at x = 2, 3 t.w = 4 (1 and 1)
+    got = sorted((float(t.origin[0]), float(t.origin[1]), float(t.size[1])) for t in m.terminals)
+    want = sorted([(x, 0.0, 0.5) for x in (0, 1)] + [(x, 0.5, 1.5) for x in (0, 1)]
+                  + [(x, 0.0, 1.0) for x in (2, 3)] + [(x, 1.0, 1.0) for x in (2, 3)])  # fmt: skip
+    assert got == want
+
+
+def test_kept_arguments_cost_the_steps_their_evaluation_costs(tmp_path, monkeypatch):
+    """The step budget ends a derivation at the same place whether the arguments were kept or
+    evaluated on every use (the interpreter without its memo)."""
+    from workbench.psml import Grammar, Limits, PSMLError
+
+    (tmp_path / "t.properties").write_text("t.w = 4\n")
+    (tmp_path / "u.properties").write_text("u.w = 2\n")
+
+    def outcome(n, memo):
+        g = Grammar(MEMO, str(tmp_path / "t.psml"), limits=Limits(max_steps=n))
+        if not memo:
+            monkeypatch.setattr(g.interpreter, "shape_free", frozenset())
+        try:
+            return len(g.derive().terminals)
+        except PSMLError as e:
+            return str(e)
+
+    results = [(outcome(n, True), outcome(n, False)) for n in range(20, 140)]
+    assert all(a == b for a, b in results), [(n, a, b) for n, (a, b) in zip(range(20, 140), results) if a != b]
+    # the range covers both: budgets that end the derivation and ones it fits in
+    assert any(isinstance(a, str) and "evaluation steps" in a for a, _ in results)
+    assert any(a == 8 for a, _ in results)

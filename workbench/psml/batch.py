@@ -76,6 +76,7 @@ class _BatchRun(_Run):
         self._present: np.ndarray | None = None  # the lanes of the shape being expanded (None: all)
         self._term_lanes: list[np.ndarray | None] = []  # per terminal made, its lanes
         self._readers: dict[str, np.ndarray | None] = {}  # per parameter, the lanes that read it
+        self._shape_free = frozenset()  # no memo (_Run._arg): a read records the reading lanes
 
     def _expand(self, item, stack, terminals, trace, applied, unruled) -> None:
         shape = item[0]

@@ -122,6 +122,9 @@ class Interpreter:
             raise _error(program, "no main() method: derivation starts from main()", program.grammars[0].pos)
         self.methods: Mapping[str, ast.Method] = methods
         self.fields: tuple[ast.Field, ...] = tuple(fields)
+        self.shape_free: frozenset[int] = frozenset(
+            id(a) for m in methods.values() for st in _statements(m.body) if isinstance(st, ast.RulesBlock)
+            for r in st.rules for c in r.modifiers for a in c.args if not _reads_scope(a))  # fmt: skip
 
     def derive(self, values: Mapping[str, float] | None = None, overlay: Properties | None = None, *,
                cancel: threading.Event | None = None) -> Derivation:  # fmt: skip
@@ -158,6 +161,28 @@ class Interpreter:
         return cached
 
 
+def _statements(body: tuple) -> list:
+    """Every statement of a method body, those inside ``if`` and ``for`` too."""
+    out = []
+    for st in body:
+        out.append(st)
+        if isinstance(st, ast.If):
+            out += _statements(st.then) + _statements(st.other)
+        elif isinstance(st, ast.For):
+            out += _statements(st.body)
+    return out
+
+
+def _reads_scope(e) -> bool:
+    """Whether an expression reads the shape's scope (``scope.*``): the only part of its value
+    that differs between the shapes of one method activation with the same attributes."""
+    if isinstance(e, ast.Name):
+        return e.name.lower().startswith("scope.")
+    kids = [getattr(e, f, None) for f in ("left", "right", "operand", "test", "then", "other")]
+    kids += getattr(e, "args", ()) + getattr(e, "items", ())
+    return any(_reads_scope(c) for c in kids if c is not None)
+
+
 class _Run(Expressions):
     """The state of one derivation: values, parameters read, warnings, the step budget."""
 
@@ -180,6 +205,8 @@ class _Run(Expressions):
         self._warned: set[tuple] = set()
         self._globals: dict = {}
         self._pos: ast.Pos = (1, 1)  # the rule being applied, for errors without a node
+        self._shape_free = interp.shape_free  # operation arguments whose value _memo may keep
+        self._memo: dict[tuple[int, int, int], tuple] = {}
 
     # -- errors and budget ----------------------------------------------------------------------
     def _raise(self, msg: str, pos: ast.Pos, hint: str | None = None):
@@ -446,7 +473,25 @@ class _Run(Expressions):
         if not lo <= len(call.args) <= hi:
             want = str(lo) if lo == hi else f"{lo} to {hi}"
             self._raise(f"{call.name}() takes {want} argument(s), got {len(call.args)}", call.pos)
-        return [self._eval(a, frame, shape) for a in call.args]
+        return [self._arg(a, frame, shape) for a in call.args]
+
+    def _arg(self, a: ast.Expr, frame: _Frame, shape: _Shape):
+        """An operation's argument. One that does not read the scope has one value per method
+        activation and attributes (frames are filled before any rule runs), so it is evaluated
+        once and its steps counted again on each use; not where a check of the budget, clock or
+        cancel flag falls due, which then comes where the evaluation would bring it."""
+        if id(a) not in self._shape_free:
+            return self._eval(a, frame, shape)
+        attrs = shape.attrs
+        key = (id(a), id(frame), id(attrs))
+        hit = self._memo.get(key)
+        if hit is not None and hit[0] is frame and hit[1] is attrs and self._steps + hit[3] < self._next_check:
+            self._steps += hit[3]
+            return list(hit[2]) if type(hit[2]) is list else hit[2]
+        before = self._steps
+        v = self._eval(a, frame, shape)
+        self._memo[key] = (frame, attrs, list(v) if type(v) is list else v, self._steps - before)
+        return v
 
     def _vec3(self, v, what: str, pos: ast.Pos) -> np.ndarray:
         if not isinstance(v, list) or len(v) != 3:
@@ -580,13 +625,43 @@ class _Run(Expressions):
         return out
 
     def _slabs(self, s: _Shape, k: int, bounds: list[tuple[float, float]]) -> list[_Shape]:
-        """Pieces of ``s`` between ``bounds`` along axis ``k``, full size on the other axes."""
+        """Pieces of ``s`` between ``bounds`` along axis ``k``, full size on the other axes.
+
+        :meth:`_pieces` in plain floats: a split makes a few pieces, and numpy's per-call cost
+        was most of it. The same operations in the same order, numpy's ``maximum``/``minimum``
+        included (the second operand when equal, NaN kept), so a batch gets the same bits.
+        """
         if not bounds:
             return []
-        lo = np.zeros((len(bounds), 3))
-        hi = np.repeat(s.size[None], len(bounds), axis=0)
-        lo[:, k], hi[:, k] = np.array(bounds).T
-        return self._pieces(s, lo, hi)
+        self._made(len(bounds))
+        size, o, (a0, a1, a2) = s.size.tolist(), s.origin.tolist(), s.axes.tolist()
+        plo, phi, clo, chi = s.plo.tolist(), s.phi.tolist(), s.clo.tolist(), s.chi.tolist()
+        # the other axes: length = size, scale 1, shift 0, so only the clip box changes there
+        clo = [c if c > 0.0 or c != c else 0.0 for c in clo]
+        chi = [c if c < 1.0 or c != c else 1.0 for c in chi]
+        safe = size[k] if size[k] > 0 else 1.0
+        pk, qk, ck, dk = s.plo.item(k), s.phi.item(k), s.clo.item(k), s.chi.item(k)
+        rows: list[list[float]] = []
+        lo = [0.0, 0.0, 0.0]
+        for start, end in bounds:
+            length = end - start
+            scale = safe / length if length > 0 else 1.0
+            shift = start / safe
+            lo[k] = start
+            sz, pl, ph, cl, ch = size.copy(), plo.copy(), phi.copy(), clo.copy(), chi.copy()
+            sz[k] = length
+            pl[k], ph[k] = (pk - shift) * scale, (qk - shift) * scale
+            c, d = (ck - shift) * scale, (dk - shift) * scale
+            cl[k], ch[k] = c if c > 0.0 or c != c else 0.0, d if d < 1.0 or d != d else 1.0
+            org = [o[j] + ((lo[0] * a0[j] + lo[1] * a1[j]) + lo[2] * a2[j]) for j in range(3)]
+            rows += (org, sz, pl, ph, cl, ch)
+        v = np.array(rows)
+        out = []
+        for i in range(0, len(rows), 6):
+            p = s.copy()
+            p.origin, p.size, p.plo, p.phi, p.clo, p.chi = v[i], v[i + 1], v[i + 2], v[i + 3], v[i + 4], v[i + 5]
+            out.append(p)
+        return out
 
     def _op_split(self, call, s, frame):
         axis_v, sizes_v = self._args(call, frame, s, 2, 2)
@@ -629,7 +704,8 @@ class _Run(Expressions):
         n = max(1, self._count(n_f + 0.5))
         if self._flag(L <= 0):
             return []
-        edges = np.linspace(0.0, L, n + 1)
+        edges = np.linspace(0.0, L, n + 1)  # (n + 1, K) for a batch's laned L
+        edges = edges.tolist() if edges.ndim == 1 else list(edges)
         return self._slabs(s, k, list(itertools.pairwise(edges)))
 
     def _op_comp(self, call, s, frame):
