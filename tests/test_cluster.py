@@ -122,3 +122,22 @@ def test_an_unreachable_scheduler_is_one_line_with_what_to_do(scenes, tmp_path):
     assert rc == 1 and time.monotonic() - t < 90
     (line,) = [x for x in stderr.strip().splitlines() if x]
     assert line.startswith("error: cannot reach the Dask scheduler at tcp://127.0.0.1:") and "dask scheduler" in line
+
+
+def _profiling() -> bool:
+    from distributed import get_worker
+
+    return "profile" in get_worker().periodic_callbacks
+
+
+def test_the_local_cluster_does_not_profile_its_workers():
+    """Dask's statistical profiler (the stack of each running task every 10 ms, for a dashboard
+    the local cluster does not have) slowed an Art-deco fit by a sixth: engine() turns it off."""
+    from workbench.cluster import engine
+
+    with engine(None, 1) as client:
+        assert client.submit(_profiling).result() is False
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=1, processes=True, host="127.0.0.1", dashboard_address=None) as c, Client(c) as cl:
+        assert cl.submit(_profiling).result() is True  # Dask's default, which the test must tell apart

@@ -37,9 +37,15 @@ def engine(scheduler: str | None = None, workers: int | None = None) -> Iterator
         finally:
             client.close()
         return
+    import dask
+
     n = workers or os.cpu_count() or 1
-    with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                      dashboard_address=None) as cluster, Client(cluster) as client:  # fmt: skip
+    # no statistical profiler in the workers (a thread sampling every task's stack each 10 ms,
+    # for a dashboard this cluster does not have): it made an Art-deco fit 28-31 s instead of
+    # 24-27 s in a worker (README, Speed)
+    with dask.config.set({"distributed.worker.profile.enabled": False}), \
+            LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                         dashboard_address=None) as cluster, Client(cluster) as client:  # fmt: skip
         yield client
 
 
