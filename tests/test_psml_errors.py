@@ -45,6 +45,9 @@ CASES = [
     ('Axiom::i("box", {@w, 1, 1}){a};', "@w", "no useattributes"),
     ('Axiom::split("x", {1}){a} color(1,0,0);', "color", "unexpected"),
     ('Axiom::split("x", {1}) color(1, 0, 0){a};', "color", "must be the last operation"),
+    # shares summing to ∞ once made pieces of NaN size and a ValueError at the next repeat()
+    ('Axiom::s(10, 1, 1) split("x", {flt(1e308), flt(1e308)}){a, b}; a::repeat("x", 1){c};', "{flt",
+     "flt() sizes of this split add up beyond the largest number"),
 ]
 
 

@@ -202,3 +202,31 @@ def test_kept_arguments_cost_the_steps_their_evaluation_costs(tmp_path, monkeypa
     # the range covers both: budgets that end the derivation and ones it fits in
     assert any(isinstance(a, str) and "evaluation steps" in a for a, _ in results)
     assert any(a == 8 for a, _ in results)
+
+
+def test_kept_arguments_do_not_keep_the_frames_they_came_from(monkeypatch):
+    """The memo holds the last value per argument, so a frame is freed once its shapes are
+    expanded, as without the memo: a recursive method with big locals peaks at about the same
+    memory either way (keeping every frame's value had it 10× higher)."""
+    import tracemalloc
+
+    from workbench.psml import Grammar
+
+    text = """grammar T { method f(n, s) { t = s + "x"; u = t + n;
+      rules { parent : n > 0 : t(0, 0, 0) split("x", {flt(1), flt(1)}){f(n - 1, s), f(n - 1, s)};
+              parent::t(0.1, 0, 0) s(1, 1, 1){j3d.terminal}; } }
+      method main() { s = "a"; for (i = 0; i < 12; i++) { s = s + s; } rules { Axiom::s(10, 1, 1) {f(9, s)}; } } }"""
+
+    def peak(memo: bool) -> int:
+        g = Grammar(text, "t.psml")
+        if not memo:
+            monkeypatch.setattr(g.interpreter, "shape_free", frozenset())
+        tracemalloc.start()
+        try:
+            assert len(g.derive().terminals) == 2**9
+            return tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+
+    without, kept = peak(False), peak(True)
+    assert kept < 1.5 * without, (kept, without)

@@ -174,13 +174,24 @@ def _statements(body: tuple) -> list:
 
 
 def _reads_scope(e) -> bool:
-    """Whether an expression reads the shape's scope (``scope.*``): the only part of its value
-    that differs between the shapes of one method activation with the same attributes."""
+    """Whether an expression may read the shape's scope (``scope.*``): the only part of its value
+    that differs between the shapes of one method activation with the same attributes. A node
+    type not listed here counts as reading it."""
+    if isinstance(e, (ast.Num, ast.Str, ast.Bool, ast.Param)):
+        return False
     if isinstance(e, ast.Name):
         return e.name.lower().startswith("scope.")
-    kids = [getattr(e, f, None) for f in ("left", "right", "operand", "test", "then", "other")]
-    kids += getattr(e, "args", ()) + getattr(e, "items", ())
-    return any(_reads_scope(c) for c in kids if c is not None)
+    if isinstance(e, ast.Binary):
+        return _reads_scope(e.left) or _reads_scope(e.right)
+    if isinstance(e, ast.Unary):
+        return _reads_scope(e.operand)
+    if isinstance(e, ast.Cond):
+        return _reads_scope(e.test) or _reads_scope(e.then) or _reads_scope(e.other)
+    if isinstance(e, ast.Call):
+        return any(_reads_scope(x) for x in e.args)
+    if isinstance(e, ast.ListExpr):
+        return any(_reads_scope(x) for x in e.items)
+    return True
 
 
 class _Run(Expressions):
@@ -206,7 +217,7 @@ class _Run(Expressions):
         self._globals: dict = {}
         self._pos: ast.Pos = (1, 1)  # the rule being applied, for errors without a node
         self._shape_free = interp.shape_free  # operation arguments whose value _memo may keep
-        self._memo: dict[tuple[int, int, int], tuple] = {}
+        self._memo: dict[int, tuple] = {}  # id(argument) → (frame, attrs, value, steps)
 
     # -- errors and budget ----------------------------------------------------------------------
     def _raise(self, msg: str, pos: ast.Pos, hint: str | None = None):
@@ -477,20 +488,22 @@ class _Run(Expressions):
 
     def _arg(self, a: ast.Expr, frame: _Frame, shape: _Shape):
         """An operation's argument. One that does not read the scope has one value per method
-        activation and attributes (frames are filled before any rule runs), so it is evaluated
-        once and its steps counted again on each use; not where a check of the budget, clock or
-        cancel flag falls due, which then comes where the evaluation would bring it."""
+        activation and attribute file (a method's locals are set before any of its rules runs),
+        so its last value is kept per argument: the pieces of one split or repeat evaluate it
+        once. Keeping only the last one holds at most one frame per argument alive. A kept value
+        still costs the steps its evaluation cost; when a check of the budget, clock or cancel
+        flag would fall due within them, the argument is evaluated again, so that the check
+        comes where it always did."""
         if id(a) not in self._shape_free:
             return self._eval(a, frame, shape)
         attrs = shape.attrs
-        key = (id(a), id(frame), id(attrs))
-        hit = self._memo.get(key)
+        hit = self._memo.get(id(a))
         if hit is not None and hit[0] is frame and hit[1] is attrs and self._steps + hit[3] < self._next_check:
             self._steps += hit[3]
             return list(hit[2]) if type(hit[2]) is list else hit[2]
         before = self._steps
         v = self._eval(a, frame, shape)
-        self._memo[key] = (frame, attrs, list(v) if type(v) is list else v, self._steps - before)
+        self._memo[id(a)] = (frame, attrs, list(v) if type(v) is list else v, self._steps - before)
         return v
 
     def _vec3(self, v, what: str, pos: ast.Pos) -> np.ndarray:
@@ -594,6 +607,9 @@ class _Run(Expressions):
                 weights += _max0(value)
             else:
                 fixed += _max0(value * L if isinstance(it, Size) else value)
+        if not np.all(np.isfinite(weights)):  # flt(1e308) twice: rest · w / ∞ would be NaN
+            self._raise("the flt() sizes of this split add up beyond the largest number", pos,
+                        hint="flt() sizes are shares: keep them small, e.g. flt(1), flt(2)")  # fmt: skip
         rest = _max0(L - fixed)
         out = []
         for it in items:
