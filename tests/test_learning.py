@@ -159,12 +159,15 @@ def test_bench_artdeco_cli_on_a_fixture_facade(tmp_path, capsys):
     doc = json.loads(out.read_text())
     assert doc["images"] == 1 and doc["split"] == "test" and doc["settings"]["quick"]
     acc = {v: doc[v]["pixel_accuracy_pooled"] for v in ("classifier", "grammar", "guided", "oracle", "perspective")}
-    # trained on two photos, auto-context's second stage already beats its first on a held-out
+    # trained on two photos, auto-context's last stage already beats its first on a held-out
     # facade; the grammar fitted to the truth itself does better than either (the quick fit to
     # the likelihoods is a smoke run: no order is claimed for it)
     assert acc["oracle"] > acc["classifier"] > doc["classifier"]["stage1"]["pixel_accuracy_pooled"], acc
     assert acc["oracle"] > acc["grammar"] and acc["oracle"] > 0.8, acc
-    assert acc["perspective"] > doc["perspective"]["classifier"]["pixel_accuracy_pooled"], acc
+    # the perspective fit is a quick one to weak likelihoods too (no order is claimed: on real facades
+    # with auto-context it does not beat the classifier either, README); a camera or warp gone wrong
+    # leaves the model off the labelled facade, every pixel a miss
+    assert acc["perspective"] > 0.3 and doc["perspective"]["classifier"]["pixel_accuracy_pooled"] > 0.3, acc
     for v in ("classifier", "grammar", "guided", "oracle", "perspective"):
         assert set(doc[v]["per_class"]) <= set(A.CLASSES) and 0 <= doc[v]["mean_iou"] <= doc[v]["pixel_accuracy_pooled"]
         assert doc[v]["class_average"] == pytest.approx(np.mean(list(doc[v]["per_class"].values())))
@@ -232,20 +235,98 @@ def test_auto_context_features_are_the_posteriors_around_each_pixel():
     from workbench.autocontext import DIRECTIONS, REACH, context_at, context_features, position_features
 
     rng = np.random.default_rng(0)
-    prob = rng.random((3, 50, 40)).astype(np.float32)
+    prob = rng.random((3, 100, 40)).astype(np.float32)
     f = context_features(prob)
-    assert f.shape == (50, 40, 3 * (1 + len(REACH) * len(DIRECTIONS) + 2))
-    y, x = 20, 7
-    d = round(REACH[1] * 50)  # the second reach: 3 px at 50 rows
-    k = 1 + len(DIRECTIONS) + DIRECTIONS.index((1, -1))  # that reach's offset right and up
-    np.testing.assert_array_equal(f[y, x, 3 * k : 3 * k + 3], prob[:, y - d, x + d])
-    k = 1 + 2 * len(DIRECTIONS) + DIRECTIONS.index((-1, 0))  # the third reach, to the left: clamped
-    np.testing.assert_array_equal(f[y, x, 3 * k : 3 * k + 3], prob[:, y, 0])
+    per_reach = 1 + len(DIRECTIONS)  # the box around the pixel, then around each offset
+    assert f.shape == (100, 40, 3 * (1 + len(REACH) * per_reach + 2))
+
+    def box(cy, cx, d):  # a direct loop: the d × d box's mean, rows and columns clamped at the border
+        rr = np.clip(np.arange(cy - d // 2, cy - d // 2 + d), 0, 99)
+        cc = np.clip(np.arange(cx - d // 2, cx - d // 2 + d), 0, 39)
+        return np.mean([prob[:, r, c] for r in rr for c in cc], 0)
+
+    y, x = 40, 7
+    np.testing.assert_array_equal(f[y, x, :3], prob[:, y, x])
+    d = round(REACH[0] * 100)  # the first reach: 2 px at 100 rows (an even box)
+    np.testing.assert_allclose(f[y, x, 3:6], box(y, x, d), rtol=1e-5)
+    d = round(REACH[1] * 100)  # the second reach: 6 px
+    k = 1 + per_reach + 1 + DIRECTIONS.index((1, -1))  # that reach's offset right and up
+    np.testing.assert_allclose(f[y, x, 3 * k : 3 * k + 3], box(y - d, x + d, d), rtol=1e-5)
+    d = round(REACH[2] * 100)  # the third reach (18 px), to the left: the offset is clamped at column 0
+    k = 1 + 2 * per_reach + 1 + DIRECTIONS.index((-1, 0))
+    np.testing.assert_allclose(f[y, x, 3 * k : 3 * k + 3], box(y, 0, d), rtol=1e-5)
     np.testing.assert_allclose(f[y, x, -6:-3], prob[:, y, :].mean(1), rtol=1e-6)  # the row's mean
     np.testing.assert_allclose(f[y, x, -3:], prob[:, :, x].mean(1), rtol=1e-6)  # the column's mean
     np.testing.assert_array_equal(context_at(prob, np.array([y * 40 + x])), f[y, x][None])
     pos = position_features((50, 40))
     np.testing.assert_allclose(pos[49, 0], [0.5 / 40, 49.5 / 50])
+
+
+def test_facade_features_are_edges_their_profiles_and_colour():
+    from scipy.ndimage import correlate1d
+    from skimage.color import rgb2lab
+
+    from workbench.autocontext import facade_features
+
+    img = np.zeros((40, 30, 3), np.uint8)
+    img[10:20, :] = 255  # a white horizontal band: horizontal edges only, on rows 9–10 and 19–20
+    f = facade_features(img, sigmas=(1.0,))
+    dx, dy = f[..., 0], f[..., 1]
+    assert f.shape == (40, 30, 2 + 2 + 2 + 3 + 3)
+    assert np.abs(dx).max() < 1e-6 and dy[10, 5] > 0.3 and dy[15, 5] < 1e-3
+    # |∂y| against a direct Gaussian-derivative kernel (σ = 1, truncated at 4σ as SciPy does)
+    t = np.arange(-4, 5, dtype=float)
+    g = np.exp(-(t**2) / 2)
+    g /= g.sum()
+    col = correlate1d(img.astype(float).mean(-1) / 255, -t * g, axis=0, mode="reflect")
+    np.testing.assert_allclose(dy[:, 5], np.abs(col[:, 5]), atol=1e-5)
+    np.testing.assert_allclose(f[12, 3, 3], dy[12].mean(), rtol=1e-5)  # |∂y|'s row mean
+    np.testing.assert_allclose(f[12, 3, 5], dy[:, 3].mean(), rtol=1e-5)  # |∂y|'s column mean
+    lab = rgb2lab(img)
+    np.testing.assert_allclose(f[15, 15, 6:9], lab[15, 15] / 100, atol=1e-4)  # inside the band: uniform
+
+
+def test_auto_context_chain_learns_from_held_out_posteriors(tmp_path):
+    # three photos, each its own fold; only photo 2 has label "c". Every held-out posterior of
+    # photo 2 comes from forests trained on photos 0 and 1, which never saw "c": its probability
+    # there is nil (the temperature's floor), while the chain trained on all three finds "c" on photo 2.
+    import joblib
+
+    from workbench.autocontext import AutoContextForest
+    from workbench.classify import ForestClassifier
+    from workbench.parse import load_classifier
+
+    rng = np.random.default_rng(1)
+    imgs, targets = [], []
+    for k in range(3):
+        img = np.zeros((24, 20, 3), np.uint8)
+        img[:12] = 200  # a bright top ("a") over a dark bottom ("b")
+        t = np.zeros((24, 20), np.int64)
+        t[12:] = 1
+        if k == 2:
+            img[:12, :, 2] = 0  # photo 2's top is yellow: "c"
+            t[:12] = 2
+        imgs.append(np.clip(img + rng.integers(0, 30, img.shape), 0, 255).astype(np.uint8))
+        targets.append(t)
+    labels = ("a", "b", "c")
+    clf = AutoContextForest(labels, folds=3, per_class=200, n_estimators=5, stages=3)
+    held = clf.fit_held_out(imgs, targets)
+    assert len(clf.chain) == 3 and len(held) == 3 and clf.later
+    assert held[2][2].max() < 1e-6  # the forests that made photo 2's posteriors never saw "c"
+    assert (held[0].argmax(0) == targets[0]).mean() > 0.9  # photo 0 looks like photo 1: right
+    final = clf.predict_proba(imgs[2])
+    assert (final.argmax(0) == targets[2]).mean() > 0.9
+    with pytest.raises(ValueError, match="two or more stages, not 1"):
+        AutoContextForest(labels, stages=1).fit(imgs, targets)
+    # a version-1 file of an auto-context forest (other features) is refused with what to do;
+    # a version-1 pixel forest still loads
+    old = tmp_path / "old.joblib"
+    joblib.dump({"format": "workbench-classifier", "version": 1, "classifier": clf}, old)
+    with pytest.raises(ValueError, match=r"old\.joblib: an auto-context classifier from an older workbench.*"
+                                         r"classify --dataset DIR --save old\.joblib"):  # fmt: skip
+        load_classifier(old)
+    joblib.dump({"format": "workbench-classifier", "version": 1, "classifier": ForestClassifier(labels)}, old)
+    assert isinstance(load_classifier(old), ForestClassifier)
 
 
 def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):

@@ -44,7 +44,7 @@ QUICK_FIT = {"method": "robust", "scale": 0.25,
                           "fine_rounds": 0, "pattern_min": 4e-3}}  # fmt: skip
 
 
-CLASSIFIER = "autocontext"  # the default likelihoods: stage 2 of the auto-context forest
+CLASSIFIER = "autocontext"  # the default likelihoods: the last stage of the auto-context chain
 
 
 def train_classifier(data: Path, indices=A.TRAIN, seed: int = 0, log=print, kind: str = CLASSIFIER):

@@ -1,12 +1,13 @@
 """Auto-context likelihoods (Tu & Bai, PAMI 2010), the recipe facade parsers use.
 
-Stage 1 is the pixel forest of :mod:`workbench.classify` with the pixel's position in the photo
-added (x / width, y / height). Stage 2 is a second forest that also sees stage 1's posteriors
-around the pixel: at the pixel, at offsets in eight directions at three distances (fractions of
-the photo's height, so nothing depends on a resolution or a city), and averaged over the pixel's
-row and column (facades repeat along both). Stage 2 is trained on *cross-validated* stage-1
-posteriors — for each fold of the training photos, a stage-1 forest trained on the other folds —
-so it learns how much to trust stage 1 on photos stage 1 has not seen.
+Stage 1 is the pixel forest of :mod:`workbench.classify` with edge, colour and position features
+added (:func:`facade_features`, x / width, y / height). Each later stage (three in all by default)
+is a forest that also sees the previous stage's posteriors around the pixel: at the pixel, their
+box means around it and at offsets in eight directions at three distances (fractions of the
+photo's height, so nothing depends on a resolution or a city), and their means over the pixel's
+row and column (facades repeat along both). Each later stage is trained on *cross-validated*
+posteriors of the stage before — for each fold of the training photos, that stage trained on
+the other folds — so it learns how much to trust them on photos they have not seen.
 """
 
 from __future__ import annotations
@@ -30,16 +31,21 @@ def position_features(shape: tuple[int, int]) -> np.ndarray:
 
 def context_at(prob: np.ndarray, flat: np.ndarray, reach=REACH) -> np.ndarray:
     """(n, F) float32 context of the pixels ``flat`` (flat indices) from posteriors (L, H, W):
-    the posteriors at the pixel, at the offsets (clamped at the photo's border) and their means
-    over the pixel's row and column."""
+    the posteriors at the pixel; for each reach d, their means over the d × d box around the
+    pixel and around the eight offsets by d (clamped at the photo's border; a box mean rather
+    than one pixel's value, which is noisy); and their means over the pixel's row and column."""
+    from scipy.ndimage import uniform_filter
+
     h, w = prob.shape[1:]
     p = np.moveaxis(prob, 0, -1).astype(np.float32)  # (H, W, L)
     rows, cols = np.divmod(np.asarray(flat), w)
     out = [p[rows, cols]]
     for r in reach:
         d = max(1, int(round(r * h)))
+        box = uniform_filter(p, size=(d, d, 1), mode="nearest")
+        out.append(box[rows, cols])
         for dx, dy in DIRECTIONS:
-            out.append(p[np.clip(rows + dy * d, 0, h - 1), np.clip(cols + dx * d, 0, w - 1)])
+            out.append(box[np.clip(rows + dy * d, 0, h - 1), np.clip(cols + dx * d, 0, w - 1)])
     out.append(p.mean(1)[rows])  # the row's mean
     out.append(p.mean(0)[cols])  # the column's mean
     return np.concatenate(out, -1)
@@ -51,81 +57,128 @@ def context_features(prob: np.ndarray, reach=REACH) -> np.ndarray:
     return context_at(prob, np.arange(h * w), reach).reshape(h, w, -1)
 
 
+def facade_features(image: np.ndarray, sigmas=(1.0, 2.0, 4.0, 8.0)) -> np.ndarray:
+    """(H, W, F) float32 features a rectified facade's layout shows: the grey image's horizontal
+    and vertical edge strength (|∂x|, |∂y| of a Gaussian of each σ, in pixels) and their means
+    over the pixel's row and column (floors and window columns line up), and the CIELAB colour
+    smoothed at σ = 1 and 4."""
+    from scipy.ndimage import gaussian_filter
+    from skimage.color import rgb2lab
+
+    rgb = np.asarray(image)[..., :3]
+    grey = rgb.astype(np.float32).mean(-1) / 255.0
+    edges = np.stack([np.abs(gaussian_filter(grey, s, order=o)) for s in sigmas for o in ((0, 1), (1, 0))], -1)
+    rows = np.broadcast_to(edges.mean(1, keepdims=True), edges.shape)
+    cols = np.broadcast_to(edges.mean(0, keepdims=True), edges.shape)
+    lab = rgb2lab(rgb).astype(np.float32) / 100.0
+    colour = [gaussian_filter(lab, (s, s, 0)) for s in (1.0, 4.0)]
+    return np.concatenate([edges, rows, cols, *colour], -1).astype(np.float32)
+
+
 @dataclass
 class _PositionForest(ForestClassifier):
-    """Stage 1: multiscale pixel features and the pixel's position."""
+    """Stage 1: multiscale pixel features, :func:`facade_features` and the pixel's position."""
 
     def features(self, image: np.ndarray) -> np.ndarray:
-        return np.concatenate([multiscale_features(image), position_features(image.shape[:2])], -1)
+        return np.concatenate([multiscale_features(image), facade_features(image),
+                               position_features(image.shape[:2])], -1)  # fmt: skip
 
 
 @dataclass
 class AutoContextForest:
-    """Two forests: pixel features and position, then also stage 1's posteriors in context.
+    """Forests in a chain: pixel features and position, then each next one also sees the previous
+    stage's posteriors in context (``stages`` in all, 3 by default).
 
     The interface is :class:`~workbench.classify.PixelClassifier`'s (``fit``, ``predict_proba``,
     ``labels``, ``prior``, ``temperature``), so ``bench artdeco`` and ``parse`` take either.
     """
 
     labels: tuple[str, ...]
-    folds: int = 5  # stage 2 learns from stage-1 posteriors of photos held out of stage 1
+    folds: int = 5  # each later stage learns from posteriors of photos held out of the stage before
     per_class: int = 500
     n_estimators: int = 60
     seed: int = 0
+    stages: int = 3
     stage1: ForestClassifier | None = field(default=None, repr=False)
     stage2: ForestClassifier | None = field(default=None, repr=False)
+    later: tuple[ForestClassifier, ...] = field(default=(), repr=False)  # stages 3, 4, …
 
     def _forest(self, seed: int) -> ForestClassifier:
         return _PositionForest(self.labels, balanced=False, per_class=self.per_class, seed=seed,
                                n_estimators=self.n_estimators)  # fmt: skip
 
     @property
+    def chain(self) -> tuple[ForestClassifier, ...]:
+        return (self.stage1, self.stage2, *self.later)
+
+    @property
     def prior(self) -> np.ndarray:
-        return self.stage2.prior
+        return self.chain[-1].prior
 
     @property
     def temperature(self) -> float:
-        return self.stage2.temperature
+        return self.chain[-1].temperature
 
     @property
     def trained_on(self) -> int:
-        return self.stage1.trained_on + self.stage2.trained_on
+        return sum(c.trained_on for c in self.chain)
 
     def fit(self, images: list[np.ndarray], targets: list[np.ndarray], log=None) -> AutoContextForest:
+        self.fit_held_out(images, targets, log, keep=False)
+        return self
+
+    def fit_held_out(self, images: list[np.ndarray], targets: list[np.ndarray], log=None,
+                     keep: bool = True) -> list[np.ndarray] | None:  # fmt: skip
+        """Train, and return each training photo's last-stage posteriors from forests that did
+        not see it (what a stage after this chain, e.g. a grammar's, must learn from). As in any
+        stacking, the context those forests were trained on came from earlier-stage forests that
+        did see it."""
         if len(images) < 2:
-            raise ValueError("auto-context needs two or more training photos (stage 2 learns from "
-                             "stage 1's posteriors on photos stage 1 did not see)")  # fmt: skip
+            raise ValueError("auto-context needs two or more training photos (each later stage learns "
+                             "from posteriors on photos the stage before did not see)")  # fmt: skip
+        if self.stages < 2:
+            raise ValueError(f"auto-context has two or more stages, not {self.stages}")
+        if not 2 <= self.folds <= 10:  # (a fold forest's seed is seed + 1 + fold + 10 · stage)
+            raise ValueError(f"auto-context splits its photos into 2 to 10 folds, not {self.folds}")
         first = self._forest(self.seed)
         feats = [first.features(img) for img in images]
         picked = first.sample(targets)  # every stage trains on the same pixels
         rows = [f.reshape(-1, f.shape[-1])[i] for f, i in zip(feats, picked)]
         ys = [t.ravel()[i] for t, i in zip(targets, picked)]
+        y = np.concatenate(ys)
         k = min(self.folds, len(images))
         fold = np.arange(len(images)) % k
-        context = [None] * len(images)
-        for f in range(k):
-            rest = np.flatnonzero(fold != f)
-            clf = self._forest(self.seed + 1 + f).fit_samples(
-                np.concatenate([rows[i] for i in rest]), np.concatenate([ys[i] for i in rest]),
-                [targets[i] for i in rest])  # fmt: skip
-            for i in np.flatnonzero(fold == f):
-                context[i] = context_at(clf.predict_proba(images[i], features=feats[i]), picked[i])
-            if log:
-                log(f"auto-context: fold {f + 1}/{k}, stage 1 on {len(rest)} photos")
-        X1, y = np.concatenate(rows), np.concatenate(ys)
-        self.stage1 = first.fit_samples(X1, y, targets)
-        X2 = np.concatenate([np.concatenate([r, c], 1) for r, c in zip(rows, context)])
-        self.stage2 = self._forest(self.seed + 100).fit_samples(X2, y, targets)
-        return self
+        chain, X, held = [], rows, [None] * len(images)  # held: the latest stage's held-out posteriors
+        for s in range(self.stages):
+            if s < self.stages - 1 or keep:  # the next stage's context: this stage's posteriors, held out
+                for f in range(k):
+                    rest = np.flatnonzero(fold != f)
+                    clf = self._forest(self.seed + 1 + f + 10 * s).fit_samples(
+                        np.concatenate([X[i] for i in rest]), np.concatenate([ys[i] for i in rest]),
+                        [targets[i] for i in rest])  # fmt: skip
+                    for i in np.flatnonzero(fold == f):  # each photo's posteriors replaced once per stage
+                        full = feats[i] if s == 0 else np.concatenate([feats[i], context_features(held[i])], -1)
+                        held[i] = clf.predict_proba(images[i], features=full)
+                    if log:
+                        log(f"auto-context: stage {s + 1}, fold {f + 1}/{k}, trained on {len(rest)} photos")
+            chain.append(self._forest(self.seed if s == 0 else self.seed + 100 * s).fit_samples(
+                np.concatenate(X), y, targets))  # fmt: skip
+            if s < self.stages - 1:
+                X = [np.concatenate([r, context_at(h, i)], 1) for r, h, i in zip(rows, held, picked)]
+        self.stage1, self.stage2, self.later = chain[0], chain[1], tuple(chain[2:])
+        return held if keep else None
 
     def predict_proba(self, image: np.ndarray, features: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
-        """Calibrated stage-2 probabilities (L, H, W) float32."""
+        """Calibrated probabilities (L, H, W) float32 of the last stage."""
         return self.predict_stages(image, features, stride)[0]
 
     def predict_stages(self, image: np.ndarray, features: np.ndarray | None = None,
                        stride: int = 1) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        """Both stages' calibrated probabilities (stage 2, stage 1), from one feature pass."""
+        """The last stage's and the first stage's calibrated probabilities, from one feature pass."""
         f1 = self.stage1.features(image) if features is None else features
-        p1 = self.stage1.predict_proba(image, features=f1)
-        p2 = self.stage2.predict_proba(image, features=np.concatenate([f1, context_features(p1)], -1), stride=stride)
-        return p2, p1
+        p1 = p = self.stage1.predict_proba(image, features=f1)
+        chain = self.chain
+        for j, clf in enumerate(chain[1:], 1):
+            p = clf.predict_proba(image, features=np.concatenate([f1, context_features(p)], -1),
+                                  stride=stride if j == len(chain) - 1 else 1)  # fmt: skip
+        return p, p1

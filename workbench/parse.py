@@ -16,6 +16,9 @@ from . import artdeco as A
 from .psml import Grammar, PSMLError, parse_properties
 
 CLASSIFIER_SUFFIX = ".joblib"
+# 2: the auto-context chain of three stages with edge and colour features and box-mean context;
+# a version-1 auto-context file would feed its forests features of another width
+CLASSIFIER_VERSION = 2
 FRAME = ("facade.width", "facade.height")  # what the photo's size sets
 
 
@@ -32,7 +35,7 @@ def save_classifier(clf, path) -> Path:
     if path.suffix != CLASSIFIER_SUFFIX:
         raise ValueError(f"{path}: a classifier file ends in {CLASSIFIER_SUFFIX}")
     buf = io.BytesIO()
-    joblib.dump({"format": "workbench-classifier", "version": 1, "classifier": clf}, buf, compress=3)
+    joblib.dump({"format": "workbench-classifier", "version": CLASSIFIER_VERSION, "classifier": clf}, buf, compress=3)
     write_bytes_atomic(path, buf.getvalue())
     return path
 
@@ -51,6 +54,15 @@ def load_classifier(path):
         raise ValueError(f"{path}: not a classifier file ({type(e).__name__}: {e})") from None
     if not isinstance(doc, dict) or doc.get("format") != "workbench-classifier":
         raise ValueError(f"{path}: not a classifier written by `workbench classify --save`")
+    from .autocontext import AutoContextForest
+
+    version = doc.get("version", 1)
+    if version > CLASSIFIER_VERSION:
+        raise ValueError(f"{path}: written by a newer workbench (classifier file version {version}); update it")
+    if version < 2 and isinstance(doc["classifier"], AutoContextForest):
+        raise ValueError(f"{path}: an auto-context classifier from an older workbench, whose features have "
+                         "changed since; train it again with `workbench classify --dataset DIR --save "
+                         f"{path.name}`")  # fmt: skip
     return doc["classifier"]
 
 
