@@ -311,7 +311,7 @@ def test_auto_context_chain_learns_from_held_out_posteriors(tmp_path):
     labels = ("a", "b", "c")
     clf = AutoContextForest(labels, folds=3, per_class=200, n_estimators=5, stages=3)
     held = clf.fit_held_out(imgs, targets)
-    assert len(clf.chain) == 3 and len(held) == 3 and clf.later
+    assert len(clf.chain) == 3 and len(held) == 3
     assert held[2][2].max() < 1e-6  # the forests that made photo 2's posteriors never saw "c"
     assert (held[0].argmax(0) == targets[0]).mean() > 0.9  # photo 0 looks like photo 1: right
     final = clf.predict_proba(imgs[2])

@@ -99,17 +99,11 @@ class AutoContextForest:
     n_estimators: int = 60
     seed: int = 0
     stages: int = 3
-    stage1: ForestClassifier | None = field(default=None, repr=False)
-    stage2: ForestClassifier | None = field(default=None, repr=False)
-    later: tuple[ForestClassifier, ...] = field(default=(), repr=False)  # stages 3, 4, …
+    chain: tuple[ForestClassifier, ...] = field(default=(), repr=False)  # the trained stages, first to last
 
     def _forest(self, seed: int) -> ForestClassifier:
         return _PositionForest(self.labels, balanced=False, per_class=self.per_class, seed=seed,
                                n_estimators=self.n_estimators)  # fmt: skip
-
-    @property
-    def chain(self) -> tuple[ForestClassifier, ...]:
-        return (self.stage1, self.stage2, *self.later)
 
     @property
     def prior(self) -> np.ndarray:
@@ -165,7 +159,7 @@ class AutoContextForest:
                 np.concatenate(X), y, targets))  # fmt: skip
             if s < self.stages - 1:
                 X = [np.concatenate([r, context_at(h, i)], 1) for r, h, i in zip(rows, held, picked)]
-        self.stage1, self.stage2, self.later = chain[0], chain[1], tuple(chain[2:])
+        self.chain = tuple(chain)
         return held if keep else None
 
     def predict_proba(self, image: np.ndarray, features: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
@@ -175,9 +169,9 @@ class AutoContextForest:
     def predict_stages(self, image: np.ndarray, features: np.ndarray | None = None,
                        stride: int = 1) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """The last stage's and the first stage's calibrated probabilities, from one feature pass."""
-        f1 = self.stage1.features(image) if features is None else features
-        p1 = p = self.stage1.predict_proba(image, features=f1)
         chain = self.chain
+        f1 = chain[0].features(image) if features is None else features
+        p1 = p = chain[0].predict_proba(image, features=f1)
         for j, clf in enumerate(chain[1:], 1):
             p = clf.predict_proba(image, features=np.concatenate([f1, context_features(p)], -1),
                                   stride=stride if j == len(chain) - 1 else 1)  # fmt: skip
