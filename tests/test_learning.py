@@ -316,6 +316,20 @@ def test_auto_context_chain_learns_from_held_out_posteriors(tmp_path):
     assert (held[0].argmax(0) == targets[0]).mean() > 0.9  # photo 0 looks like photo 1: right
     final = clf.predict_proba(imgs[2])
     assert (final.argmax(0) == targets[2]).mean() > 0.9
+    # the stages before the last classify every 2nd pixel: stage 1 there is the forest's own
+    # full-resolution answer, in between interpolated; the last stage sees that context at every pixel
+    from workbench.autocontext import context_features
+
+    f1 = clf.chain[0].features(imgs[2])
+    p1_full = clf.chain[0].predict_proba(imgs[2], features=f1)
+    last, p1 = clf.predict_stages(imgs[2])
+    np.testing.assert_allclose(p1[:, ::2, ::2], p1_full[:, ::2, ::2], atol=1e-5)
+    assert np.abs(p1[:, 1::2] - p1_full[:, 1::2]).max() > 1e-3  # odd rows: interpolated, not classified
+    p2 = clf.chain[1].predict_proba(imgs[2], features=np.concatenate([f1, context_features(p1)], -1), stride=2)
+    want = clf.chain[2].predict_proba(imgs[2], features=np.concatenate([f1, context_features(p2)], -1))
+    np.testing.assert_allclose(last, want, atol=1e-6)
+    full_res, _ = clf.predict_stages(imgs[2], context_stride=1)
+    assert np.abs(full_res - last).max() > 1e-4  # context from every pixel is another answer
     with pytest.raises(ValueError, match="two or more stages, not 1"):
         AutoContextForest(labels, stages=1).fit(imgs, targets)
     # a version-1 file of an auto-context forest (other features) is refused with what to do;

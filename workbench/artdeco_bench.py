@@ -35,9 +35,12 @@ CV5 = ("classifier", "grammar", "guided")  # the variants that depend on the tra
 # the cross-validation's folds, fixed: facade i is in fold (i − 1) mod 5 (1, 6, 11, … in fold 0)
 FOLDS = tuple(tuple(range(k + 1, 80, 5)) for k in range(5))
 # the searcher for these problems: coordinate sweeps find bands and counts, CMA-ES and a compass
-# search refine; at half the photo's resolution (scored at full resolution)
+# search refine; at half the photo's resolution (scored at full resolution). One compass search,
+# no narrow CMA-ES rounds after it (chosen on 40–49: grammar 76.9 → 77.0 %, oracle 83.9 → 83.3 %,
+# 20.4 → 15.5 s a fit; README)
 FIT = {"method": "robust", "scale": 0.5,
-       "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 600, "mid_evals": 300}}  # fmt: skip
+       "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 600, "mid_evals": 300,
+                    "fine_rounds": 0}}  # fmt: skip
 # ``--quick``: about a fifth of the evaluations, for smoke runs and tests, never for reported numbers
 QUICK_FIT = {"method": "robust", "scale": 0.25,
              "settings": {"sweeps": 1, "restarts": 0, "coarse_scale": 0.5, "coarse_evals": 200, "mid_evals": 100,
@@ -237,10 +240,13 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
             write_image_atomic(Path(out) / f"facade_{r['index']}.png", side_by_side(r))
 
     with engine(scheduler, workers) as client:  # one task per facade, on Dask (cluster.py)
+        t_fits = time.perf_counter()
         results = _fits(client, data, indices, clf, settings, skip, yaw, pitch, log, example)
+        wall = (time.perf_counter() - t_fits) / len(results)  # every variant of a facade, all workers
         block = cross_validate(data, client, settings=settings, classifier=classifier, limit=limit,
                                log=log) if cv5 else None  # fmt: skip
-    doc: dict = {"images": len(results), "split": split, "seconds": time.perf_counter() - t0}
+    doc: dict = {"images": len(results), "split": split, "seconds": time.perf_counter() - t0,
+                 "wall_seconds_per_image": wall, "workers": workers}
     doc.update(_scored(results, [v for v in VARIANTS if v not in skip]))
     if "perspective" not in skip:
         doc["perspective"]["classifier"] = scores([r["cm"]["perspective_classifier"] for r in results])

@@ -20,6 +20,9 @@ from .classify import ForestClassifier, multiscale_features
 
 REACH = (0.02, 0.06, 0.18)  # context offsets, as fractions of the photo's height
 DIRECTIONS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
+# the stages before the last classify every 2nd pixel (interpolated between): their posteriors
+# only feed box-mean context. On 40–49 (trained on 1–39): 85.90 → 85.94 %, 7.05 → 4.97 s a photo
+CONTEXT_STRIDE = 2
 
 
 def position_features(shape: tuple[int, int]) -> np.ndarray:
@@ -166,13 +169,16 @@ class AutoContextForest:
         """Calibrated probabilities (L, H, W) float32 of the last stage."""
         return self.predict_stages(image, features, stride)[0]
 
-    def predict_stages(self, image: np.ndarray, features: np.ndarray | None = None,
-                       stride: int = 1) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-        """The last stage's and the first stage's calibrated probabilities, from one feature pass."""
+    def predict_stages(self, image: np.ndarray, features: np.ndarray | None = None, stride: int = 1,
+                       context_stride: int = CONTEXT_STRIDE) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """The last stage's and the first stage's calibrated probabilities, from one feature pass:
+        the last stage at every ``stride``-th pixel, the others at every ``context_stride``-th
+        (interpolated between, :meth:`ForestClassifier.predict_proba`)."""
         chain = self.chain
         f1 = chain[0].features(image) if features is None else features
-        p1 = p = chain[0].predict_proba(image, features=f1)
+        inner = max(stride, context_stride)
+        p1 = p = chain[0].predict_proba(image, features=f1, stride=inner)
         for j, clf in enumerate(chain[1:], 1):
             p = clf.predict_proba(image, features=np.concatenate([f1, context_features(p)], -1),
-                                  stride=stride if j == len(chain) - 1 else 1)  # fmt: skip
+                                  stride=stride if j == len(chain) - 1 else inner)  # fmt: skip
         return p, p1

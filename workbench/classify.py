@@ -139,9 +139,7 @@ class PixelClassifier:
         h, w = f.shape[:2]
         p = _temper(self._proba(f.reshape(h * w, -1)), self.temperature).T.reshape(len(self.labels), h, w)
         if stride > 1:
-            from skimage.transform import resize
-
-            p = resize(p, (len(self.labels), H, W), order=1, mode="edge", anti_aliasing=False)
+            p = _upsample(p, H, W, stride)
             p /= p.sum(0, keepdims=True)
         return p.astype(np.float32)
 
@@ -156,6 +154,21 @@ class PixelClassifier:
 def _temper(p: np.ndarray, T: float) -> np.ndarray:
     q = np.clip(p, EPS, 1.0) ** (1.0 / T)
     return q / q.sum(1, keepdims=True)
+
+
+def _upsample(p: np.ndarray, H: int, W: int, stride: int) -> np.ndarray:
+    """(L, h, w) values at pixels 0, stride, 2·stride, … → (L, H, W), bilinear between them: a
+    classified pixel keeps its value (an image resize would shift them by half a step)."""
+
+    def weights(n, m):
+        x = np.minimum(np.arange(n) / stride, m - 1)
+        i0 = np.floor(x).astype(np.int64)
+        return i0, np.minimum(i0 + 1, m - 1), (x - i0).astype(p.dtype)
+
+    y0, y1, wy = weights(H, p.shape[1])
+    p = p[:, y0] * (1 - wy)[None, :, None] + p[:, y1] * wy[None, :, None]
+    x0, x1, wx = weights(W, p.shape[2])
+    return p[:, :, x0] * (1 - wx) + p[:, :, x1] * wx
 
 
 def _fit_temperature(p: np.ndarray, y: np.ndarray) -> float:
