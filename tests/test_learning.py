@@ -175,6 +175,9 @@ def test_bench_artdeco_cli_on_a_fixture_facade(tmp_path, capsys):
     # a fit costs more than classifying the photo, and the grammar row pays for both; guided
     # pays for the grammar fit and its own step
     assert doc["guided"]["seconds_per_image"] > doc["grammar"]["seconds_per_image"] > doc["classifier"]["seconds_per_image"]
+    # one worker runs the facade's rows one after the other: the wall time covers them all
+    assert doc["workers"] == 1
+    assert doc["wall_seconds_per_image"] > doc["guided"]["seconds_per_image"] + doc["oracle"]["seconds_per_image"]
     side = read_image(tmp_path / "img" / "facade_50.png")
     assert side.shape[1] > 4 * read_image(FIXTURES / "images" / "facade_50.png").shape[1]
     capsys.readouterr()

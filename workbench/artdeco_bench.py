@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from . import artdeco as A
-from .cluster import engine
+from .cluster import engine, n_workers
 from .likelihood import EPS
 from .metrics import confusion, scores_from_confusion
 
@@ -243,6 +243,7 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
         t_fits = time.perf_counter()
         results = _fits(client, data, indices, clf, settings, skip, yaw, pitch, log, example)
         wall = (time.perf_counter() - t_fits) / len(results)  # every variant of a facade, all workers
+        workers = n_workers(client)  # a --scheduler cluster has its own count
         block = cross_validate(data, client, settings=settings, classifier=classifier, limit=limit,
                                log=log) if cv5 else None  # fmt: skip
     doc: dict = {"images": len(results), "split": split, "seconds": time.perf_counter() - t0,

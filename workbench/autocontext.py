@@ -21,7 +21,9 @@ from .classify import ForestClassifier, multiscale_features
 REACH = (0.02, 0.06, 0.18)  # context offsets, as fractions of the photo's height
 DIRECTIONS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))
 # the stages before the last classify every 2nd pixel (interpolated between): their posteriors
-# only feed box-mean context. On 40–49 (trained on 1–39): 85.90 → 85.94 %, 7.05 → 4.97 s a photo
+# only feed box-mean context. On 40–49 (trained on 1–39; measured when the interpolation was an
+# image resize, half a step off): 85.90 → 85.94 %, 7.05 → 4.97 s a photo. Training keeps
+# every pixel's posteriors for the context (fit_held_out)
 CONTEXT_STRIDE = 2
 
 
@@ -172,8 +174,10 @@ class AutoContextForest:
     def predict_stages(self, image: np.ndarray, features: np.ndarray | None = None, stride: int = 1,
                        context_stride: int = CONTEXT_STRIDE) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """The last stage's and the first stage's calibrated probabilities, from one feature pass:
-        the last stage at every ``stride``-th pixel, the others at every ``context_stride``-th
-        (interpolated between, :meth:`ForestClassifier.predict_proba`)."""
+        the last stage at every ``stride``-th pixel, the others at every max(``stride``,
+        ``context_stride``)-th (interpolated between, :meth:`ForestClassifier.predict_proba`)."""
+        if int(stride) < 1 or int(context_stride) < 1:
+            raise ValueError(f"strides are whole numbers ≥ 1, not {stride} and {context_stride}")
         chain = self.chain
         f1 = chain[0].features(image) if features is None else features
         inner = max(stride, context_stride)
