@@ -263,6 +263,23 @@ def test_batched_compass_search_takes_the_serial_path(three_blocks):
         assert eg == ew
 
 
+def test_no_coarse_stage_when_it_has_no_evaluations(three_blocks):
+    # coarse_evals=0 (bench artdeco's FIT: after the sweeps a wide CMA-ES found nothing better):
+    # the first record after θ0 is the mid stage's end, whole; a coarse CMA-ES would report after
+    # its first generation (13 evaluations for 7 parameters and fewer)
+    from workbench.optimize.cmaes import CoarseToFineCMA
+
+    obj = objective_for(three_blocks).scaled(0.25)
+    recs = []
+    for r in CoarseToFineCMA(coarse_evals=0, mid_evals=40, fine_rounds=0, pattern_min=0.01).iterate(
+            obj, obj.params.values):  # fmt: skip
+        recs.append(r)
+        if len(recs) == 2:
+            break
+    assert recs[1].evaluations - recs[0].evaluations >= 40
+    assert recs[1].energy <= recs[0].energy
+
+
 def test_fit_command_recovers_three_blocks(tmp_path):
     out = tmp_path / "fit"
     assert main(["fit", str(DATASETS / "three_blocks"), "--method", "gd", "--quiet",

@@ -35,11 +35,11 @@ CV5 = ("classifier", "grammar", "guided")  # the variants that depend on the tra
 # the cross-validation's folds, fixed: facade i is in fold (i − 1) mod 5 (1, 6, 11, … in fold 0)
 FOLDS = tuple(tuple(range(k + 1, 80, 5)) for k in range(5))
 # the searcher for these problems: coordinate sweeps find bands and counts, CMA-ES and a compass
-# search refine; at half the photo's resolution (scored at full resolution). One compass search,
-# no narrow CMA-ES rounds after it (chosen on 40–49: grammar 76.9 → 77.0 %, oracle 83.9 → 83.3 %,
-# 20.4 → 15.5 s a fit; README)
+# search refine; at half the photo's resolution (scored at full resolution). No wide CMA-ES after
+# the sweeps, one compass search and no narrow CMA-ES rounds after it (chosen on 40–49: grammar
+# 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 10.3 s a fit; README)
 FIT = {"method": "robust", "scale": 0.5,
-       "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 600, "mid_evals": 300,
+       "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 0, "mid_evals": 300,
                     "fine_rounds": 0}}  # fmt: skip
 # ``--quick``: about a fifth of the evaluations, for smoke runs and tests, never for reported numbers
 QUICK_FIT = {"method": "robust", "scale": 0.25,

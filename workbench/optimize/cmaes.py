@@ -28,7 +28,7 @@ from .base import Iteration
 @dataclass
 class CoarseToFineCMA:
     coarse_scale: float = 0.25
-    coarse_evals: int = 800
+    coarse_evals: int = 800  # 0: no stage 1 (after coordinate sweeps it may find nothing better)
     mid_scale: float = 0.5
     mid_evals: int = 400
     sigma0: float = 0.3
@@ -107,7 +107,7 @@ class CoarseToFineCMA:
             u_best = min(ends, key=lambda t: t[:2])[2]
             rec, e_best = emit(u_best)
             yield rec
-        for restart in range(self.restarts + 1):
+        for restart in range(self.restarts + 1 if self.coarse_evals > 0 else 0):  # 0: the sweeps' point goes on
             start = u_best if restart == 0 else self._embed(u_best, free, rng.random(len(free)))
             _, evals, sigma = stages[0]
             u_stage = start
