@@ -37,7 +37,7 @@ FOLDS = tuple(tuple(range(k + 1, 80, 5)) for k in range(5))
 # the searcher for these problems: coordinate sweeps find bands and counts, CMA-ES and a compass
 # search refine; at half the photo's resolution (scored at full resolution). No wide CMA-ES after
 # the sweeps, one compass search and no narrow CMA-ES rounds after it (chosen on 40–49: grammar
-# 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 10.3 s a fit; README)
+# 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 9.4 s a fit; README)
 FIT = {"method": "robust", "scale": 0.5,
        "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 0, "mid_evals": 300,
                     "fine_rounds": 0}}  # fmt: skip

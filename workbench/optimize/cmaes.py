@@ -1,7 +1,8 @@
 """A global-then-local searcher for the paper's fragile descent.
 
 1. CMA-ES (the ``cma`` package) over the unit box at a quarter of the resolution, where each
-   energy costs a fraction of a full render and the pixel-quantised landscape is smoother;
+   energy costs a fraction of a full render and the pixel-quantised landscape is smoother
+   (``coarse_evals=0`` skips it: after coordinate sweeps it may find nothing lower);
 2. CMA-ES again at half resolution from the best point with a smaller step;
 3. a compass (pattern) search at full resolution, with random diagonal moves when no axis move
    helps: derivative-free, so the discrete jumps of repeat counts cannot send it astray, and it
