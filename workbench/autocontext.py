@@ -181,8 +181,11 @@ class AutoContextForest:
         chain = self.chain
         f1 = chain[0].features(image) if features is None else features
         inner = max(stride, context_stride)
+        h, w = image.shape[:2]
         p1 = p = chain[0].predict_proba(image, features=f1, stride=inner)
         for j, clf in enumerate(chain[1:], 1):
-            p = clf.predict_proba(image, features=np.concatenate([f1, context_features(p)], -1),
-                                  stride=stride if j == len(chain) - 1 else inner)  # fmt: skip
+            s = stride if j == len(chain) - 1 else inner
+            rows, cols = np.arange(0, h, s), np.arange(0, w, s)  # the context of these pixels only
+            context = context_at(p, (rows[:, None] * w + cols[None, :]).ravel()).reshape(len(rows), len(cols), -1)
+            p = clf.predict_sampled(np.concatenate([f1[::s, ::s], context], -1), (h, w), s)
         return p, p1

@@ -134,12 +134,16 @@ class PixelClassifier:
         """Calibrated probabilities (L, H, W) float32, summing to 1 over labels. With ``stride``
         > 1 only every stride-th pixel is classified and the rest interpolated (bilinear): for
         immediate feedback while painting, as the energy blurs likelihoods anyway."""
-        H, W = image.shape[:2]
         f = (self.features(image) if features is None else features)[::stride, ::stride]
-        h, w = f.shape[:2]
-        p = _temper(self._proba(f.reshape(h * w, -1)), self.temperature).T.reshape(len(self.labels), h, w)
+        return self.predict_sampled(f, image.shape[:2], stride)
+
+    def predict_sampled(self, features: np.ndarray, shape: tuple[int, int], stride: int) -> np.ndarray:
+        """:meth:`predict_proba` from the features (h, w, F) of every stride-th pixel only (a
+        caller that builds features per pixel need not build the rest), at full size ``shape``."""
+        h, w = features.shape[:2]
+        p = _temper(self._proba(features.reshape(h * w, -1)), self.temperature).T.reshape(len(self.labels), h, w)
         if stride > 1:
-            p = _upsample(p, H, W, stride)
+            p = _upsample(p, *shape, stride)
             p /= p.sum(0, keepdims=True)
         return p.astype(np.float32)
 
