@@ -18,12 +18,13 @@ import numpy as np
 from .camera import Camera
 from .likelihood import EPS, Likelihood, from_probabilities
 from .model import BACKGROUND
-from .psml import Grammar, parse_properties
+from .psml import Grammar, PSMLError, parse_properties
 
 CLASSES = ("door", "shop", "balcony", "window", "wall", "sky", "roof")  # the dataset's ids 0…6
 LABELS = (BACKGROUND, *CLASSES)  # label-map id k ↔ LABELS[k] ↔ dataset id k − 1
 TRAIN, TEST = tuple(range(1, 50)), tuple(range(50, 80))
 GRAMMAR = Path(__file__).resolve().parent.parent / "grammars" / "artdeco.psml"
+FRAME = ("facade.width", "facade.height")  # the parameters a photo's size sets
 UNITS = 10.0  # the photograph's height in grammar units
 THICKNESS = 0.01  # artdeco.psml's slab: every terminal's front face lies at z = THICKNESS
 FOV = 10.0  # frontal camera: a narrow field of view, nearly orthographic
@@ -113,10 +114,23 @@ def warp_to(camera: Camera, image: np.ndarray, labels: np.ndarray) -> tuple[np.n
     return photo, np.where(valid, lab, 255).astype(np.uint8), valid
 
 
-def grammar_for(width_px: int, height_px: int) -> Grammar:
-    """artdeco.psml with facade.width/height set for this photograph."""
+def grammar_for(width_px: int, height_px: int, path: Path | str = GRAMMAR,
+                labels: tuple[str, ...] = LABELS) -> Grammar:  # fmt: skip
+    """A facade grammar (artdeco.psml by default) with its frame set to span the photo:
+    facade.width = 10 · w / h, facade.height = 10. A grammar without those two parameters, or
+    one that makes labels other than ``labels``, is refused (a PSMLError)."""
+    g = Grammar.from_file(path)
+    missing = [k for k in FRAME if k not in g.parameters.names]
+    if missing:
+        raise PSMLError(f"the grammar has no {' or '.join(missing)} parameter: the facade's frame is set "
+                        "to the photo through them", file=str(path),
+                        hint="read `@facade.width` and `@facade.height` and build the facade inside them")  # fmt: skip
+    extra = sorted(set(g.derive().labels) - set(labels))
+    if extra:
+        raise PSMLError(f"the grammar makes labels the likelihoods do not know: {', '.join(extra)}",
+                        file=str(path), hint=f"the labels are {', '.join(labels[1:])}")  # fmt: skip
     W, H = facade_size(width_px, height_px)
-    return Grammar.from_file(GRAMMAR, parse_properties(f"facade.width = {W!r}\nfacade.height = {H!r}\n"))
+    return Grammar.from_file(path, parse_properties(f"facade.width = {W!r}\nfacade.height = {H!r}\n"))
 
 
 def likelihood_from(prob: np.ndarray, valid: np.ndarray | None = None) -> Likelihood:
@@ -165,10 +179,10 @@ class Problem:
     size: tuple[int, int]  # the rectified photograph's width and height (pixels)
     valid: np.ndarray | None = None
 
-    def scene(self, prob: np.ndarray):
+    def scene(self, prob: np.ndarray, grammar: Path | str = GRAMMAR):
         from .scene import Scene
 
-        g = grammar_for(*self.size)
+        g = grammar_for(*self.size, grammar)
         return Scene(Path(f"facade_{self.index}"), g, self.camera, self.image,
                      likelihood_from(prob, self.valid), 0.0)  # fmt: skip
 

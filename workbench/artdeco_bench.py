@@ -83,11 +83,12 @@ def available(data: Path, indices) -> tuple[int, ...]:
                  and (d / "labels" / f"facade_{i}.png").is_file())  # fmt: skip
 
 
-def fit_labels(problem: A.Problem, prob: np.ndarray, settings: dict = FIT) -> tuple[np.ndarray, dict]:
+def fit_labels(problem: A.Problem, prob: np.ndarray, settings: dict = FIT,
+               grammar: Path | str = A.GRAMMAR) -> tuple[np.ndarray, dict]:  # fmt: skip
     """The fitted grammar's label map (indices into LABELS) at the problem's full resolution."""
     from .fit import fit, objective_for
 
-    scene = problem.scene(prob)
+    scene = problem.scene(prob, grammar)
     full = objective_for(scene)
     res = fit(scene, settings["method"], objective=full.scaled(settings["scale"]), **settings["settings"])
     info = {"seconds": res.seconds, "evaluations": res.evaluations, "params": full.params.as_dict(res.theta)}
@@ -105,7 +106,7 @@ def _facade(job: tuple, clf) -> dict:
 def _one_facade(job: tuple, clf) -> dict:
     from .guided import guided_labels
 
-    data, i, yaw, pitch, settings, skip = job
+    data, i, yaw, pitch, settings, skip, grammar = job
     n = len(A.CLASSES)
     out: dict = {"index": i, "cm": {}, "maps": {}, "fits": {}, "seconds": {}}
     front = A.problem(Path(data), i)
@@ -117,20 +118,21 @@ def _one_facade(job: tuple, clf) -> dict:
     if stage1 is not None:  # auto-context: its first stage alone too
         out["maps"]["classifier_stage1"] = A.to_classes(stage1.argmax(0))
     lik = A.pixel_likelihoods(prob, clf.prior)
-    fitted, out["fits"]["grammar"] = fit_labels(front, lik, settings)
+    fitted, out["fits"]["grammar"] = fit_labels(front, lik, settings, grammar)
     out["maps"]["grammar"] = A.to_classes(fitted)
     t = time.perf_counter()  # the likelihoods as the fit saw them (clipped below at EPS)
     out["maps"]["guided"] = A.to_classes(guided_labels(np.clip(lik, EPS, 1.0), fitted))
     out["seconds"]["guided"] = time.perf_counter() - t
     if "oracle" not in skip:
-        fitted, out["fits"]["oracle"] = fit_labels(front, A.oracle_probabilities(front.truth), settings)
+        fitted, out["fits"]["oracle"] = fit_labels(front, A.oracle_probabilities(front.truth), settings, grammar)
         out["maps"]["oracle"] = A.to_classes(fitted)
     turned = A.problem(Path(data), i, perspective=True, yaw=yaw, pitch=pitch) if "perspective" not in skip else None
     if turned is not None:
         t = time.perf_counter()
         tprob = clf.predict_proba(turned.image)
         out["seconds"]["perspective_classifier"] = time.perf_counter() - t
-        fitted, out["fits"]["perspective"] = fit_labels(turned, A.pixel_likelihoods(tprob, clf.prior), settings)
+        fitted, out["fits"]["perspective"] = fit_labels(turned, A.pixel_likelihoods(tprob, clf.prior), settings,
+                                                       grammar)  # fmt: skip
         out["maps"]["perspective"] = A.to_classes(fitted)
         out["maps"]["perspective_classifier"] = A.to_classes(np.where(turned.valid, tprob.argmax(0), 0))
     for k, m in out["maps"].items():
@@ -176,10 +178,10 @@ def side_by_side(r: dict) -> np.ndarray:
 
 
 def _fits(client, data: Path, indices, clf, settings: dict, skip, yaw: float, pitch: float, log,
-          on_result=None) -> list[dict]:  # fmt: skip
+          on_result=None, grammar: Path | str = A.GRAMMAR) -> list[dict]:  # fmt: skip
     """``_facade`` for each of ``indices`` on the cluster; the results without images and maps."""
     shared = client.scatter(clf, broadcast=True)  # sent to every worker once
-    jobs = [(str(data), i, yaw, pitch, settings, tuple(skip)) for i in indices]
+    jobs = [(str(data), i, yaw, pitch, settings, tuple(skip), str(grammar)) for i in indices]
     results = []
     for fut in client.map(_facade, jobs, clf=shared, pure=False):
         r = fut.result()
@@ -196,7 +198,8 @@ def _scored(results: list[dict], variants) -> dict:
     return {v: scores([r["cm"][v] for r in results], [_seconds(r, v) for r in results]) for v in variants}
 
 
-def cross_validate(data: Path, client, *, settings: dict, classifier: str, limit: int | None, log=print) -> dict:
+def cross_validate(data: Path, client, *, settings: dict, classifier: str, limit: int | None, log=print,
+                   grammar: Path | str = A.GRAMMAR) -> dict:  # fmt: skip
     """The ``cv5`` block: for each fold of :data:`FOLDS`, likelihoods trained on the other four
     folds' facades and the fold's facades fitted; classifier, grammar and guided pooled over all."""
     results, folds = [], []
@@ -207,7 +210,7 @@ def cross_validate(data: Path, client, *, settings: dict, classifier: str, limit
             continue
         log(f"cv5 fold {k + 1}/5: train on {len(train)} facades, score {len(test)}")
         clf = train_classifier(data, train, log=log, kind=classifier)
-        fold_results = _fits(client, data, test, clf, settings, OPTIONAL, 0.0, 0.0, log)
+        fold_results = _fits(client, data, test, clf, settings, OPTIONAL, 0.0, 0.0, log, grammar=grammar)
         folds.append({"fold": k, "facades": list(test), **{v: s["pixel_accuracy_pooled"]
                       for v, s in _scored(fold_results, CV5).items()}})  # fmt: skip
         results += fold_results
@@ -219,10 +222,11 @@ def cross_validate(data: Path, client, *, settings: dict, classifier: str, limit
 def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None = None, limit: int | None = None,
         yaw: float = 30.0, pitch: float = 10.0, examples: int = 3, quick: bool = False, scheduler: str | None = None,
         classifier: str = CLASSIFIER, skip: tuple[str, ...] = (), cv5: bool = False, fit: dict | None = None,
-        log=print) -> dict:  # fmt: skip
+        grammar: Path | str = A.GRAMMAR, log=print) -> dict:  # fmt: skip
     """The benchmark document (see the module docstring); side-by-side PNGs under ``out``.
     ``skip``: variants of :data:`OPTIONAL` left out; ``cv5``: add the cross-validated block;
-    ``fit``: the searcher (default :data:`FIT`, or :data:`QUICK_FIT` when ``quick``)."""
+    ``fit``: the searcher (default :data:`FIT`, or :data:`QUICK_FIT` when ``quick``);
+    ``grammar``: the facade grammar fitted (artdeco.psml by default; checked before training)."""
     from .io import write_image_atomic
 
     bad = sorted(set(skip) - set(OPTIONAL))
@@ -232,6 +236,7 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     indices = available(data, {"test": A.TEST, "train": A.TRAIN}[split])[:limit]
     if not indices:
         raise ValueError(f"{data}: no {split} facades there")
+    A.grammar_for(100, 100, grammar)  # a bad grammar fails now, not after the classifier's training
     clf = train_classifier(data, log=log, kind=classifier)
     settings = fit or (QUICK_FIT if quick else FIT)
 
@@ -241,11 +246,11 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
 
     with engine(scheduler, workers) as client:  # one task per facade, on Dask (cluster.py)
         t_fits = time.perf_counter()
-        results = _fits(client, data, indices, clf, settings, skip, yaw, pitch, log, example)
+        results = _fits(client, data, indices, clf, settings, skip, yaw, pitch, log, example, grammar)
         wall = (time.perf_counter() - t_fits) / len(results)  # every variant of a facade, all workers
         workers = n_workers(client)  # a --scheduler cluster has its own count
         block = cross_validate(data, client, settings=settings, classifier=classifier, limit=limit,
-                               log=log) if cv5 else None  # fmt: skip
+                               log=log, grammar=grammar) if cv5 else None  # fmt: skip
     doc: dict = {"images": len(results), "split": split, "seconds": time.perf_counter() - t0,
                  "wall_seconds_per_image": wall, "workers": workers}
     doc.update(_scored(results, [v for v in VARIANTS if v not in skip]))
@@ -256,7 +261,8 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     if block is not None:
         doc["cv5"] = block
     forest = {"kind": classifier, "temperature": clf.temperature, "pixels": clf.trained_on}
-    doc["settings"] = {"fit": settings, "quick": quick, "yaw_deg": yaw, "pitch_deg": pitch, "skipped": list(skip),
+    doc["settings"] = {"fit": settings, "grammar": str(grammar), "quick": quick, "yaw_deg": yaw, "pitch_deg": pitch,
+                       "skipped": list(skip),
                        "train": [A.TRAIN[0], A.TRAIN[-1]], "classifier": forest,
                        "folds": [list(f) for f in FOLDS] if cv5 else None}  # fmt: skip
     doc["per_image"] = {f"facade_{r['index']}": {k: float(np.trace(c) / max(c.sum(), 1)) for k, c in r["cm"].items()}

@@ -81,7 +81,8 @@ def cmd_artdeco(args) -> int:
                          "images/facade_N.png and labels/facade_N.png); pass --data DIR")  # fmt: skip
     doc = artdeco_bench.run(data, args.split, workers=args.workers, out=Path(args.out), limit=args.limit,
                             yaw=args.yaw, pitch=args.pitch, quick=args.quick, scheduler=args.scheduler,
-                            classifier=args.classifier, skip=tuple(args.skip), cv5=args.cv5)  # fmt: skip
+                            classifier=args.classifier, skip=tuple(args.skip), cv5=args.cv5,
+                            grammar=args.grammar or artdeco.GRAMMAR)  # fmt: skip
     print(artdeco_bench.table(doc))
     _write(doc, args.json)
     return 0
@@ -160,6 +161,9 @@ def register(sub) -> None:
                    help="leave these variants out (each costs a fit per facade)")
     c.add_argument("--cv5", action="store_true", help="also a 5-fold cross-validation over every facade "
                    "(classifier, grammar, guided; five trainings)")  # fmt: skip
+    c.add_argument("--grammar", metavar="G.psml",
+                   help="the facade grammar to fit (default: grammars/artdeco.psml; it must read "
+                        "facade.width and facade.height)")  # fmt: skip
     c.add_argument("--out", default="artdeco_bench", metavar="DIR", help="side-by-side images")
     c.add_argument("--json", metavar="F")
     c.set_defaults(func=cmd_artdeco)

@@ -13,13 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from . import artdeco as A
-from .psml import Grammar, PSMLError, parse_properties
 
 CLASSIFIER_SUFFIX = ".joblib"
 # 2: the auto-context chain of three stages with edge and colour features and box-mean context;
 # a version-1 auto-context file would feed its forests features of another width
 CLASSIFIER_VERSION = 2
-FRAME = ("facade.width", "facade.height")  # what the photo's size sets
 
 
 def save_classifier(clf, path) -> Path:
@@ -64,19 +62,6 @@ def load_classifier(path):
                          "changed since; train it again with `workbench classify --dataset DIR --save "
                          f"{path.name}`")  # fmt: skip
     return doc["classifier"]
-
-
-def grammar_for_photo(grammar_path, width_px: int, height_px: int) -> Grammar:
-    """The grammar with its frame set to the photo (``facade.width`` = 10 · w / h, height 10)."""
-    g = Grammar.from_file(grammar_path)
-    missing = [k for k in FRAME if k not in g.parameters.names]
-    if missing:
-        raise PSMLError(f"the grammar has no {' or '.join(missing)} parameter: parse sets the facade's frame "
-                        "to the photo through them", file=str(grammar_path),
-                        hint="declare `attr facade.width = …` and `attr facade.height = …` and build the "
-                             "facade inside them")  # fmt: skip
-    W, H = A.facade_size(width_px, height_px)
-    return Grammar.from_file(grammar_path, parse_properties(f"facade.width = {W!r}\nfacade.height = {H!r}\n"))
 
 
 def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...],
@@ -124,11 +109,7 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
     if isinstance(scribbles, (str, Path)):
         scribbles = read_image(scribbles, mode="RGBA")
     h, w = image.shape[:2]
-    grammar = grammar_for_photo(grammar_path, w, h)
-    extra = sorted(set(grammar.derive().labels) - set(labels))
-    if extra:
-        raise PSMLError(f"the grammar makes labels the likelihoods do not know: {', '.join(extra)}",
-                        file=str(grammar_path), hint=f"the labels are {', '.join(labels[1:])}")  # fmt: skip
+    grammar = A.grammar_for(w, h, grammar_path, labels)
     prob = photo_likelihoods(image, labels, classifier, scribbles)
     scene = Scene(Path(photo if isinstance(photo, (str, Path)) else "photo"), grammar, A.frontal_camera(w, h),
                   image, from_probabilities(prob, labels), 0.0)  # fmt: skip

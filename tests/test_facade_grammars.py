@@ -1,0 +1,85 @@
+"""The facade grammars (artdeco.psml, artdeco_groups.psml) and fitting any facade grammar in the benchmark."""
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from workbench import artdeco as A
+from workbench.cli import main
+
+FIXTURES = ROOT / "tests" / "fixtures" / "artdeco"
+GROUPS = ROOT / "grammars" / "artdeco_groups.psml"
+
+
+def _boxes(model, label=None) -> np.ndarray:
+    """Every (label, origin, size) of a model's terminals, sorted: a model as a set of boxes."""
+    names = sorted({t.label for t in model.terminals})
+    rows = [(names.index(t.label), *t.origin, *t.size) for t in model.terminals if label in (None, t.label)]
+    return np.array(sorted(rows))
+
+
+def test_groups_grammar_without_side_bays_is_artdeco_box_for_box():
+    plain, groups = A.grammar_for(309, 641), A.grammar_for(309, 641, GROUPS)
+    ps = plain.parameters
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        values = ps.as_dict(ps.lower + rng.random(len(ps.names)) * (ps.upper - ps.lower))
+        extra = {"side.bays": rng.uniform(0, 0.49), "side.bay": rng.uniform(0.3, 2.5),
+                 "side.window.fill": rng.uniform(0.15, 0.9)}  # fmt: skip
+        a, b = _boxes(plain.derive(values)), _boxes(groups.derive({**values, **extra}))
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+
+
+def test_groups_grammar_places_the_side_bays_by_hand():
+    # a 309 × 641 photo is W = 4.8206 units wide; 0.3 margins leave a bay band of W − 0.6. One side
+    # bay of 1.2 at each end, its window half of it, centred; two centre bays share the rest, their
+    # windows 0.4 of a bay. No continuous balconies, so every storey's windows stand 0.3 above it
+    g = A.grammar_for(309, 641, GROUPS)
+    W = 10 * 309 / 641
+    values = {"side.bays": 1, "side.bay": 1.2, "side.window.fill": 0.5, "bays": 2, "window.fill": 0.4,
+              "margin.left": 0.3, "margin.right": 0.3, "band.lower": 0, "band.upper": 0}  # fmt: skip
+
+    def columns(v, y):  # the windows' x extents whose bottom is at y
+        w = _boxes(g.derive({**values, **v}), "window")
+        return w[np.isclose(w[:, 2], y)][:, [1, 4]] @ np.array([[1, 1], [0, 1]])  # (x0, x0 + sx)
+
+    c = (W - 0.6 - 2.4) / 2
+    want = [(0.6, 1.2), *((1.5 + j * c + 0.3 * c, 1.5 + j * c + 0.7 * c) for j in range(2)),
+            (W - 1.5 + 0.3, W - 1.5 + 0.9)]  # fmt: skip
+    for storey in range(4):  # the ground floor is 1.6, a storey 1.1 (the fifth is the attic)
+        np.testing.assert_allclose(columns({}, 1.6 + 1.1 * storey + 0.3), want, atol=1e-12)
+    # side groups wider than 40 % of the band are held there: two bays of 0.4 (W − 0.6) / 2 a side
+    s = 0.4 * (W - 0.6) / 2
+    got = columns({"side.bays": 2, "side.bay": 2.5}, 1.6 + 0.3)
+    c = (W - 0.6 - 4 * s) / 2
+    left = [(0.3 + k * s + 0.25 * s, 0.3 + k * s + 0.75 * s) for k in range(2)]
+    centre = [(0.3 + 2 * s + j * c + 0.3 * c, 0.3 + 2 * s + j * c + 0.7 * c) for j in range(2)]
+    right = [(x0 + 2 * s + 2 * c, x1 + 2 * s + 2 * c) for x0, x1 in left]
+    np.testing.assert_allclose(got, left + centre + right, atol=1e-12)
+
+
+def test_bench_fits_the_grammar_it_is_given(tmp_path, capsys):
+    # a facade grammar of one sky-labelled slab (its frame fixed: nothing to fit): the grammar row
+    # then scores exactly the share of sky in the truth, whatever the classifier says
+    from workbench.artdeco_bench import run
+
+    (tmp_path / "sky.psml").write_text("""grammar Sky {
+        method Facade() { rules { parent::i("box", {@facade.width, @facade.height, 0.01}){sky}; sky::{j3d.terminal}; } }
+        method main() { rules { Axiom::I("box", {1, 1, 1}){m}; m::useattributes("sky.properties", ""){facade()}; } }
+    }""")  # fmt: skip
+    (tmp_path / "sky.properties").write_text("facade.width = 5\nfacade.height = 10\n"
+                                             "facade.width.fixed = true\nfacade.height.fixed = true\n")  # fmt: skip
+    tiny = {"method": "robust", "scale": 0.25, "settings": {"sweeps": 0, "coarse_evals": 10, "mid_evals": 10,
+            "fine_rounds": 0, "pattern_min": 0.05}}  # fmt: skip
+    doc = run(FIXTURES, limit=1, workers=1, classifier="forest", skip=("oracle", "perspective"), fit=tiny,
+              grammar=tmp_path / "sky.psml", log=lambda *a: None)  # fmt: skip
+    _, truth = A.load_facade(FIXTURES, 50)
+    sky = (truth == A.CLASSES.index("sky")).sum() / (truth < len(A.CLASSES)).sum()
+    assert doc["grammar"]["pixel_accuracy_pooled"] == pytest.approx(sky, abs=1e-12)
+    assert doc["settings"]["grammar"] == str(tmp_path / "sky.psml")
+    # a grammar the photo's frame cannot be set through is refused before any training
+    capsys.readouterr()
+    assert main(["bench", "artdeco", "--data", str(FIXTURES), "--grammar", str(ROOT / "grammars" / "mug.psml")]) == 1
+    err = capsys.readouterr().err
+    assert "mug.psml" in err and "no facade.width or facade.height parameter" in err and "Traceback" not in err
