@@ -49,6 +49,11 @@ def test_groups_grammar_places_the_side_bays_by_hand():
             (W - 1.5 + 0.3, W - 1.5 + 0.9)]  # fmt: skip
     for storey in range(4):  # the ground floor is 1.6, a storey 1.1 (the fifth is the attic)
         np.testing.assert_allclose(columns({}, 1.6 + 1.1 * storey + 0.3), want, atol=1e-12)
+    # the dormers (0.2 above the roof band, which starts at 1.6 + 4 · 1.1 + 1.1) stand in the same
+    # columns, and so do the windows of a storey with a continuous balcony (0.05 of wall, the
+    # 0.25 balcony, then its windows)
+    np.testing.assert_allclose(columns({}, 7.1 + 0.2), want, atol=1e-12)
+    np.testing.assert_allclose(columns({"band.lower": 1}, 1.6 + 0.05 + 0.25), want, atol=1e-12)
     # side groups wider than 40 % of the band are held there: two bays of 0.4 (W − 0.6) / 2 a side
     s = 0.4 * (W - 0.6) / 2
     got = columns({"side.bays": 2, "side.bay": 2.5}, 1.6 + 0.3)
@@ -72,14 +77,21 @@ def test_bench_fits_the_grammar_it_is_given(tmp_path, capsys):
                                              "facade.width.fixed = true\nfacade.height.fixed = true\n")  # fmt: skip
     tiny = {"method": "robust", "scale": 0.25, "settings": {"sweeps": 0, "coarse_evals": 10, "mid_evals": 10,
             "fine_rounds": 0, "pattern_min": 0.05}}  # fmt: skip
-    doc = run(FIXTURES, limit=1, workers=1, classifier="forest", skip=("oracle", "perspective"), fit=tiny,
+    doc = run(FIXTURES, limit=1, workers=1, classifier="forest", skip=("perspective",), fit=tiny,
               grammar=tmp_path / "sky.psml", log=lambda *a: None)  # fmt: skip
     _, truth = A.load_facade(FIXTURES, 50)
     sky = (truth == A.CLASSES.index("sky")).sum() / (truth < len(A.CLASSES)).sum()
     assert doc["grammar"]["pixel_accuracy_pooled"] == pytest.approx(sky, abs=1e-12)
+    assert doc["oracle"]["pixel_accuracy_pooled"] == pytest.approx(sky, abs=1e-12)  # fitted to the truth: the same slab
     assert doc["settings"]["grammar"] == str(tmp_path / "sky.psml")
-    # a grammar the photo's frame cannot be set through is refused before any training
+    # a grammar the photo's frame cannot be set through, or one that makes a label the facades
+    # do not have, is refused before any training
     capsys.readouterr()
     assert main(["bench", "artdeco", "--data", str(FIXTURES), "--grammar", str(ROOT / "grammars" / "mug.psml")]) == 1
     err = capsys.readouterr().err
     assert "mug.psml" in err and "no facade.width or facade.height parameter" in err and "Traceback" not in err
+    (tmp_path / "chimney.psml").write_text((tmp_path / "sky.psml").read_text().replace("sky", "chimney"))
+    (tmp_path / "chimney.properties").write_text((tmp_path / "sky.properties").read_text())
+    assert main(["bench", "artdeco", "--data", str(FIXTURES), "--grammar", str(tmp_path / "chimney.psml")]) == 1
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'chimney.psml'}: the grammar makes labels the likelihoods do not know: chimney" in err

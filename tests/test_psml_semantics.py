@@ -230,3 +230,35 @@ def test_kept_arguments_do_not_keep_the_frames_they_came_from(monkeypatch):
 
     without, kept = peak(False), peak(True)
     assert kept < 1.5 * without, (kept, without)
+
+
+def test_check_warns_at_a_parameter_the_defaults_never_read(tmp_path):
+    # @tall is read only when @h > 2, and h is 1 in the properties: the derivation at the defaults
+    # never reads it, so θg lacks it; check says where it is and why
+    from workbench.psml import Grammar
+
+    (tmp_path / "p.properties").write_text("h = 1\ntall = 3\n")
+    text = """grammar T { method main() { rules {
+        Axiom::useattributes("p.properties", "") s(1, @h, 1){a};
+        a : @h > 2 : s(1, @tall, 1){b};
+        a::{j3d.terminal};
+        b::{j3d.terminal};
+    } } }"""
+    g = Grammar(text, str(tmp_path / "t.psml"), base_dir=tmp_path)
+    assert g.parameters.names == ("h",)
+    (w,) = [w for w in g.check().warnings if "is not read" in w.message]
+    assert (w.line, w.column) == (3, 27) and w.message.startswith("@tall is not read at the properties' values")
+    assert str(w).startswith(f"{tmp_path / 't.psml'}:3:27: warning: @tall")
+    # with h = 3 the branch applies: tall is a parameter and nothing is said
+    (tmp_path / "p.properties").write_text("h = 3\ntall = 3\n")
+    g = Grammar(text, str(tmp_path / "t.psml"), base_dir=tmp_path)
+    assert g.parameters.names == ("h", "tall")
+    assert not [w for w in g.check().warnings if "is not read" in w.message]
+
+
+@pytest.mark.parametrize("path", sorted(GRAMMARS.glob("*.psml")), ids=lambda p: p.name)
+def test_every_shipped_grammar_parameter_is_read_at_its_defaults(path):
+    # artdeco.psml read @attic.window.height only for an attic without a continuous balcony, which
+    # its properties' band.upper = 1 is not: no fit could move the attic's windows
+    g = load_grammar(path)
+    assert not [str(w) for w in g.check().warnings if "is not read" in w.message]

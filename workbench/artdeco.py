@@ -125,12 +125,14 @@ def grammar_for(width_px: int, height_px: int, path: Path | str = GRAMMAR,
         raise PSMLError(f"the grammar has no {' or '.join(missing)} parameter: the facade's frame is set "
                         "to the photo through them", file=str(path),
                         hint="read `@facade.width` and `@facade.height` and build the facade inside them")  # fmt: skip
+    W, H = facade_size(width_px, height_px)
+    frame = "".join(f"{k} = {v!r}\n{k}.fixed = true\n" for k, v in zip(FRAME, (W, H)))  # the photo's, not fitted
+    g = Grammar.from_file(path, parse_properties(frame))
     extra = sorted(set(g.derive().labels) - set(labels))
     if extra:
         raise PSMLError(f"the grammar makes labels the likelihoods do not know: {', '.join(extra)}",
                         file=str(path), hint=f"the labels are {', '.join(labels[1:])}")  # fmt: skip
-    W, H = facade_size(width_px, height_px)
-    return Grammar.from_file(path, parse_properties(f"facade.width = {W!r}\nfacade.height = {H!r}\n"))
+    return g
 
 
 def likelihood_from(prob: np.ndarray, valid: np.ndarray | None = None) -> Likelihood:

@@ -6,8 +6,9 @@ scores these label maps against the ground truth (unlabelled pixels left out):
 
 - ``classifier``: the argmax of the likelihoods alone (and, for auto-context, of its stage 1 in
   ``classifier.stage1``);
-- ``grammar``: artdeco.psml fitted to those likelihoods (frontal camera), divided by the label
-  frequencies first (:func:`~workbench.artdeco.pixel_likelihoods`) — the paper's output;
+- ``grammar``: the facade grammar (artdeco.psml, or ``--grammar``) fitted to those likelihoods
+  (frontal camera), divided by the label frequencies first
+  (:func:`~workbench.artdeco.pixel_likelihoods`) — the paper's output;
 - ``guided``: those likelihoods with the fitted label map as a prior (:mod:`workbench.guided`),
   in its own row;
 - ``oracle``: the grammar fitted to likelihoods made from the truth — what the grammar can express;

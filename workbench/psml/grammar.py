@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import threading
 from collections.abc import Mapping, Sequence
@@ -11,7 +12,8 @@ import numpy as np
 
 from ..io import MAX_TEXT_BYTES, read_bytes_limited
 from ..model import Model, ModelBatch
-from .errors import PSMLError
+from . import ast
+from .errors import PSMLError, PSMLWarning
 from .interp import Derivation, Interpreter, Limits
 from .parser import parse
 from .properties import ParameterSet, Properties, make_parameter, read_properties
@@ -104,6 +106,7 @@ class Grammar:
         """Derive at the properties' values and read θg's bounds (any error surfaces here, at
         once): what ``workbench check`` and the browser's Apply do first."""
         d = self.derivation(cancel=cancel)
+        d.warnings.extend(_unread(self.program, d.params))
         params = ParameterSet(tuple(
             make_parameter(name, use.value, *use.layers, anchor=use.anchor) for name, use in d.params.items()
         ))  # fmt: skip
@@ -122,6 +125,34 @@ class Grammar:
     @property
     def labels(self) -> tuple[str, ...]:
         return self.derive().labels
+
+
+def _unread(program: ast.Program, read) -> list[PSMLWarning]:
+    """A warning at each ``@name`` the derivation at the properties' values never read: θg is what
+    that derivation reads, so such a name is no parameter (read only in a branch the defaults do
+    not take), and neither a fit nor a slider can move it."""
+    out, seen = [], set()
+    for node in _nodes(program):
+        if (isinstance(node, ast.Param) and node.name not in seen
+                and not any(full == node.name or full.endswith("." + node.name) for full in read)):  # fmt: skip
+            seen.add(node.name)
+            out.append(PSMLWarning(f"@{node.name} is not read at the properties' values (its rule or branch does "
+                                   "not apply there), so it is not a parameter: no fit or slider can move it; read "
+                                   "it where every derivation passes (e.g. a local of the method) or change the "
+                                   "defaults", program.file, *node.pos))  # fmt: skip
+    return out
+
+
+def _nodes(node):
+    """Every AST node under ``node``, in source order."""
+    yield node
+    if isinstance(node, tuple):
+        for x in node:
+            yield from _nodes(x)
+    elif dataclasses.is_dataclass(node):
+        for f in dataclasses.fields(node):
+            if f.name not in ("pos", "source"):
+                yield from _nodes(getattr(node, f.name))
 
 
 def _rebuild(source: str, file: str, kw: dict) -> Grammar:
