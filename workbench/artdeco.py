@@ -119,15 +119,14 @@ def grammar_for(width_px: int, height_px: int, path: Path | str = GRAMMAR,
     """A facade grammar (artdeco.psml by default) with its frame set to span the photo:
     facade.width = 10 · w / h, facade.height = 10. A grammar without those two parameters, or
     one that makes labels other than ``labels``, is refused (a PSMLError)."""
-    g = Grammar.from_file(path)
+    W, H = facade_size(width_px, height_px)
+    frame = "".join(f"{k} = {v!r}\n{k}.fixed = true\n" for k, v in zip(FRAME, (W, H)))  # the photo's, not fitted
+    g = Grammar.from_file(path, parse_properties(frame))
     missing = [k for k in FRAME if k not in g.parameters.names]
     if missing:
         raise PSMLError(f"the grammar has no {' or '.join(missing)} parameter: the facade's frame is set "
                         "to the photo through them", file=str(path),
                         hint="read `@facade.width` and `@facade.height` and build the facade inside them")  # fmt: skip
-    W, H = facade_size(width_px, height_px)
-    frame = "".join(f"{k} = {v!r}\n{k}.fixed = true\n" for k, v in zip(FRAME, (W, H)))  # the photo's, not fitted
-    g = Grammar.from_file(path, parse_properties(frame))
     extra = sorted(set(g.derive().labels) - set(labels))
     if extra:
         raise PSMLError(f"the grammar makes labels the likelihoods do not know: {', '.join(extra)}",
