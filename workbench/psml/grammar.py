@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import threading
 from collections.abc import Mapping, Sequence
@@ -15,7 +14,7 @@ from ..model import Model, ModelBatch
 from . import ast
 from .errors import PSMLError, PSMLWarning
 from .interp import Derivation, Interpreter, Limits
-from .parser import parse
+from .parser import param_refs, parse
 from .properties import ParameterSet, Properties, make_parameter, read_properties
 
 
@@ -132,8 +131,8 @@ def _unread(program: ast.Program, read) -> list[PSMLWarning]:
     that derivation reads, so such a name is no parameter (read only in a branch the defaults do
     not take), and neither a fit nor a slider can move it."""
     out, seen = [], set()
-    for node in _nodes(program):
-        if (isinstance(node, ast.Param) and node.name not in seen
+    for node in param_refs(program):
+        if (node.name not in seen
                 and not any(full == node.name or full.endswith("." + node.name) for full in read)):  # fmt: skip
             seen.add(node.name)
             out.append(PSMLWarning(f"@{node.name} is not read at the properties' values (its rule or branch does "
@@ -141,18 +140,6 @@ def _unread(program: ast.Program, read) -> list[PSMLWarning]:
                                    "it where every derivation passes (e.g. a local of the method) or change the "
                                    "defaults", program.file, *node.pos))  # fmt: skip
     return out
-
-
-def _nodes(node):
-    """Every AST node under ``node``, in source order."""
-    yield node
-    if isinstance(node, tuple):
-        for x in node:
-            yield from _nodes(x)
-    elif dataclasses.is_dataclass(node):
-        for f in dataclasses.fields(node):
-            if f.name not in ("pos", "source"):
-                yield from _nodes(getattr(node, f.name))
 
 
 def _rebuild(source: str, file: str, kw: dict) -> Grammar:

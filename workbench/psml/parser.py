@@ -286,6 +286,18 @@ def _scan_method(method: ast.Method, text: str, file: str) -> ast.Method:
     return ast.Method(method.name, method.params, method.body, method.pos, frozenset(names))
 
 
+def param_refs(program: ast.Program) -> list[ast.Param]:
+    """Every ``@name`` in the program's methods, in source order (iteratively, as the scan)."""
+    stack = [s for g in program.grammars for m in g.methods for s in m.body]
+    out = []
+    while stack:
+        node = stack.pop()
+        if isinstance(node, ast.Param):
+            out.append(node)
+        stack.extend(_children(node))
+    return sorted(out, key=lambda p: p.pos)
+
+
 def normalize_source(text: str) -> str:
     """Drop a UTF-8 byte-order mark and make every line end "\\n" (CR LF and a lone CR, as old
     Mac editors write, included), so that line and column numbers match what an editor shows."""
