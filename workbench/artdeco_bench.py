@@ -8,7 +8,8 @@ scores these label maps against the ground truth (unlabelled pixels left out):
   ``classifier.stage1``);
 - ``grammar``: the facade grammar (artdeco.psml, or ``--grammar``) fitted to those likelihoods
   (frontal camera), divided by the label frequencies first
-  (:func:`~workbench.artdeco.pixel_likelihoods`) — the paper's output;
+  (:func:`~workbench.artdeco.pixel_likelihoods`), from the layout their profiles propose
+  (:mod:`workbench.profiles`) — the paper's output;
 - ``guided``: those likelihoods with the fitted label map as a prior (:mod:`workbench.guided`),
   in its own row;
 - ``oracle``: the grammar fitted to likelihoods made from the truth — what the grammar can express;
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -30,20 +32,26 @@ from .cluster import engine, n_workers
 from .likelihood import EPS
 from .metrics import confusion, scores_from_confusion
 
+if TYPE_CHECKING:
+    from .fit import FitResult
+    from .objective import Objective
+    from .scene import Scene
+
 VARIANTS = ("classifier", "grammar", "guided", "oracle", "perspective")
 OPTIONAL = ("oracle", "perspective")  # what ``skip`` may leave out (each a fit per facade)
 CV5 = ("classifier", "grammar", "guided")  # the variants that depend on the training facades
 # the cross-validation's folds, fixed: facade i is in fold (i − 1) mod 5 (1, 6, 11, … in fold 0)
 FOLDS = tuple(tuple(range(k + 1, 80, 5)) for k in range(5))
-# the searcher for these problems: coordinate sweeps find bands and counts, CMA-ES and a compass
-# search refine; at half the photo's resolution (scored at full resolution). No wide CMA-ES after
-# the sweeps, one compass search and no narrow CMA-ES rounds after it (chosen on 40–49: grammar
-# 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 9.4 s a fit; README)
-FIT = {"method": "robust", "scale": 0.5,
+# the searcher for these problems: from the layout the likelihoods' profiles propose (profiles.py;
+# chosen on 40–49: grammar 77.2 → 80.1 %, and 1–49: oracle 83.5 → 85.x %), coordinate sweeps find
+# bands and counts, CMA-ES and a compass search refine; at half the photo's resolution (scored at
+# full resolution). No wide CMA-ES after the sweeps, one compass search and no narrow CMA-ES rounds
+# after it (chosen on 40–49: grammar 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 9.4 s a fit; README)
+FIT = {"method": "robust", "scale": 0.5, "start": "profiles",
        "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 0, "mid_evals": 300,
                     "fine_rounds": 0}}  # fmt: skip
 # ``--quick``: about a fifth of the evaluations, for smoke runs and tests, never for reported numbers
-QUICK_FIT = {"method": "robust", "scale": 0.25,
+QUICK_FIT = {"method": "robust", "scale": 0.25, "start": "profiles",
              "settings": {"sweeps": 1, "restarts": 0, "coarse_scale": 0.5, "coarse_evals": 200, "mid_evals": 100,
                           "fine_rounds": 0, "pattern_min": 4e-3}}  # fmt: skip
 
@@ -87,13 +95,26 @@ def available(data: Path, indices) -> tuple[int, ...]:
 def fit_labels(problem: A.Problem, prob: np.ndarray, settings: dict = FIT,
                grammar: Path | str = A.GRAMMAR) -> tuple[np.ndarray, dict]:  # fmt: skip
     """The fitted grammar's label map (indices into LABELS) at the problem's full resolution."""
-    from .fit import fit, objective_for
-
     scene = problem.scene(prob, grammar)
-    full = objective_for(scene)
-    res = fit(scene, settings["method"], objective=full.scaled(settings["scale"]), **settings["settings"])
+    full, res = fit_facade(scene, settings, frontal=problem.valid is None)
     info = {"seconds": res.seconds, "evaluations": res.evaluations, "params": full.params.as_dict(res.theta)}
     return full.label_map(res.theta), info
+
+
+def fit_facade(scene: Scene, settings: dict = FIT, frontal: bool = True) -> tuple[Objective, FitResult]:
+    """A facade scene fitted as ``settings`` say; returns (full-resolution objective, FitResult).
+    With ``settings["start"] == "profiles"`` and a frontal photo the search starts where the
+    likelihoods' profiles put bays and storeys (:mod:`workbench.profiles`), else at the defaults."""
+    from .fit import fit, objective_for
+    from .profiles import best_start
+
+    full = objective_for(scene)
+    obj = full.scaled(settings["scale"])
+    theta0 = None
+    if frontal and settings.get("start") == "profiles":
+        theta0 = best_start(obj, scene.likelihood, A.facade_size(scene.camera.width, scene.camera.height))
+    res = fit(scene, settings["method"], objective=obj, theta0=theta0, **settings["settings"])
+    return full, res
 
 
 def _facade(job: tuple, clf) -> dict:

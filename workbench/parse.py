@@ -97,8 +97,7 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
           settings: dict | None = None):  # fmt: skip
     """Fit ``grammar_path`` to ``photo`` (a path or an (H, W, 3) array); returns (scene, objective,
     FitResult). ``classifier``: a classifier or the path of one; ``scribbles``: an RGBA array or path."""
-    from .artdeco_bench import FIT
-    from .fit import fit, objective_for
+    from .artdeco_bench import FIT, fit_facade
     from .io import read_image
     from .likelihood import from_probabilities
     from .scene import Scene
@@ -113,7 +112,5 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
     prob = photo_likelihoods(image, labels, classifier, scribbles)
     scene = Scene(Path(photo if isinstance(photo, (str, Path)) else "photo"), grammar, A.frontal_camera(w, h),
                   image, from_probabilities(prob, labels), 0.0)  # fmt: skip
-    settings = settings or FIT
-    full = objective_for(scene)
-    result = fit(scene, settings["method"], objective=full.scaled(settings["scale"]), **settings["settings"])
+    full, result = fit_facade(scene, settings or FIT)
     return scene, full, result

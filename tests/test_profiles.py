@@ -1,0 +1,89 @@
+"""The facade grammar's start from the likelihoods' profiles (workbench/profiles.py)."""
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from workbench import artdeco as A
+from workbench.artdeco_bench import QUICK_FIT, fit_facade
+from workbench.fit import objective_for
+from workbench.likelihood import from_probabilities
+from workbench.profiles import best_start, profile_starts, window_columns
+from workbench.psml import ParameterSet
+from workbench.scene import Scene
+
+W_PX, H_PX = 240, 400  # a small photo: 6 × 10 units
+# a facade with none of the defaults' layout: eight bays (default 3), seven storeys (default 5)
+# and no continuous balconies, the attic a storey like the others
+TRUTH = {"bays": 8, "margin.left": 0.5, "margin.right": 0.2, "window.fill": 0.55, "ground.height": 1.4,
+         "floor.height": 1.05, "floors": 7, "window.sill": 0.25, "window.height": 0.6, "band.lower": 0,
+         "band.upper": 0, "attic.height": 1.05, "attic.window.height": 0.6, "roof.height": 0.6}  # fmt: skip
+
+
+def _scene(values: dict | None = None) -> tuple[Scene, np.ndarray]:
+    """The facade rendered at ``values`` (OSMesa), as a scene whose likelihoods are that render's
+    (the oracle's 0.9 on the rendered label); returns the scene and the rendered label map."""
+    g = A.grammar_for(W_PX, H_PX)
+    cam = A.frontal_camera(W_PX, H_PX)
+    flat = A.likelihood_from(np.full((len(A.LABELS), H_PX, W_PX), 1 / len(A.LABELS), np.float32))
+    scene = Scene(Path("synthetic"), g, cam, np.zeros((H_PX, W_PX, 3), np.uint8), flat, 0.0)
+    obj = objective_for(scene)
+    rendered = obj.label_map(obj.params.with_values(values or TRUTH).values)
+    lik = A.likelihood_from(A.oracle_probabilities(A.to_classes(rendered)))
+    return Scene(Path("synthetic"), g, cam, scene.image, lik, 0.0), rendered
+
+
+def test_profiles_read_bays_and_storeys_off_a_rendered_facade():
+    scene, rendered = _scene()
+    guess = profile_starts(scene.parameters, scene.likelihood, A.facade_size(W_PX, H_PX))[0]
+    assert guess["bays"] == 8 and guess["floors"] == 7
+    px = 10 / H_PX  # a pixel, in units; the grid's step is about 1/47 of each range
+    for k, step in (("margin.left", 1.5 / 47), ("margin.right", 1.5 / 47), ("window.fill", 0.75 / 47),
+                    ("floor.height", 1.4 / 27), ("window.height", 1.0 / 27)):  # fmt: skip
+        assert abs(guess[k] - TRUTH[k]) <= step + 2 * px, (k, guess[k], TRUTH[k])
+    # windows show where the first one starts, not how ground and sill share that height
+    first = guess["ground.height"] + guess["window.sill"]
+    assert abs(first - (TRUTH["ground.height"] + TRUTH["window.sill"])) <= 2.6 / 27 + 2 * px, first
+    # the window columns the layout implies are the rendered ones, read by a direct loop
+    window = A.LABELS.index("window")
+    truth_cols = np.array([(rendered[:, x] == window).any() for x in range(W_PX)])
+    got = window_columns(guess, A.facade_size(W_PX, H_PX)[0], W_PX)
+    assert (got != truth_cols).sum() <= 2 * 8  # a pixel at each window's edges, at most
+
+
+def test_profiles_leave_a_grammar_without_the_names_alone():
+    scene, _ = _scene()
+    ps = scene.parameters
+    size = A.facade_size(W_PX, H_PX)
+    # the same names with bays fixed (a user's `bays.fixed = true`): no column layout to search
+    fixed = ParameterSet(tuple(replace(p, fixed=p.fixed or p.name == "bays") for p in ps.params))
+    assert profile_starts(fixed, scene.likelihood, size) == []
+    # likelihoods without a window label: nothing to read
+    other = from_probabilities(np.full((3, H_PX, W_PX), 1 / 3, np.float32), ("background", "wall", "sky"))
+    assert profile_starts(ps, other, size) == []
+    # a grammar with none of the names (the one-sky-slab grammar of the bench test)
+    slab = ParameterSet(tuple(replace(p, name="slab." + p.name) for p in ps.params))
+    assert profile_starts(slab, scene.likelihood, size) == []
+
+
+def test_the_facade_fit_starts_at_the_profiles_and_keeps_their_layout():
+    scene, rendered = _scene()
+    start = best_start(objective_for(scene).scaled(QUICK_FIT["scale"]), scene.likelihood,
+                       A.facade_size(W_PX, H_PX))  # fmt: skip
+    full, res = fit_facade(scene, {**QUICK_FIT, "start": "profiles"})
+    np.testing.assert_allclose(res.history[0].theta, start, atol=1e-9)
+    got = full.params.as_dict(res.theta)
+    assert round(got["bays"]) == 8 and round(got["floors"]) == 7
+    # from the properties' defaults the same search ends at six storeys, 84 % of pixels right
+    agree = (full.label_map(res.theta) == rendered).mean()
+    assert agree > 0.9, agree
+
+
+def test_the_energy_keeps_the_defaults_when_they_explain_the_photo_best():
+    # rendered at the defaults themselves, no grid layout of the profiles can beat them
+    scene, _ = _scene(A.grammar_for(W_PX, H_PX).parameters.as_dict())
+    obj = objective_for(scene).scaled(0.5)
+    starts = profile_starts(obj.params, scene.likelihood, A.facade_size(W_PX, H_PX))
+    assert len(starts) == 16 and len({(s["bays"], s["floors"]) for s in starts}) == 16
+    np.testing.assert_array_equal(best_start(obj, scene.likelihood, A.facade_size(W_PX, H_PX)), obj.params.values)

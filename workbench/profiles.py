@@ -1,0 +1,174 @@
+"""A facade grammar's starting point from the likelihoods' column and row profiles.
+
+Coordinate sweeps from the properties' defaults settle in the first basin they reach: nine thin
+bays where the photograph has three wide ones, one storey too many. Facade parsers read the
+layout off projection profiles instead; so does this module, for a grammar that speaks the
+facade vocabulary of ``artdeco.psml`` (its parameter names, not any Paris constant):
+
+1. columns — ``bays`` even bays between ``margin.left`` and ``margin.right``, each with a window
+   of ``window.fill`` of the bay: the layout whose window columns cover the most window evidence;
+2. rows — inside those columns, ``floors`` window rows (the last the attic's), the first at
+   ``ground.height + window.sill``, each ``window.height`` high, one every ``floor.height``.
+
+Each is an exhaustive search over a grid spanning the parameters' own bounds, on 1-D profiles
+of the energy's own per-pixel costs, c = −log p(window) + log p(the likeliest other facade
+label), negative where a window explains a pixel best: the cost of a layout is the sum of c
+over its windows, read off a cumulative sum. The few best layouts go to the energy itself,
+with the defaults, and the fit starts at the lowest (:func:`best_start`). A grammar without
+these names keeps its defaults.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .likelihood import Likelihood
+from .objective import Objective
+from .psml import ParameterSet
+
+COLUMNS = ("bays", "margin.left", "margin.right", "window.fill")
+ROWS = ("ground.height", "floor.height", "floors", "window.sill", "window.height")
+STOREY = ("attic.height",)  # set to the storey height found: the attic is the top window row
+GRID = {"columns": 48, "rows": 28}  # grid points per continuous parameter
+KEEP = 4  # bay counts × storey counts proposed to the energy
+
+
+def window_cost(likelihood: Likelihood) -> np.ndarray | None:
+    """(H, W): the energy's cost of window minus the least cost of the facade's other labels
+    (wall, balcony, door, shop): negative where a window explains a pixel best, positive on a
+    shop or a balcony as on a wall. None without window and wall labels."""
+    labels = likelihood.labels
+    if "window" not in labels or "wall" not in labels:
+        return None
+    others = [labels.index(k) for k in ("wall", "balcony", "door", "shop") if k in labels]
+    return likelihood.cost[labels.index("window")] - likelihood.cost[others].min(0)
+
+
+def roof_line(likelihood: Likelihood, height: float) -> float:
+    """Where the facade ends and roof or sky begins (units from the bottom): the split of the
+    rows that puts the most roof-or-sky evidence above it and the most wall evidence below.
+    Windows count for neither side (dormers stand in the roof). The photo's top without both labels."""
+    labels = likelihood.labels
+    above = [labels.index(k) for k in ("roof", "sky") if k in labels]
+    below = [labels.index(k) for k in ("wall", "balcony", "door", "shop") if k in labels]
+    if not above or not below:
+        return height
+    c = likelihood.cost
+    r = (c[above].min(0) - c[below].min(0)).mean(1)[::-1]  # bottom to top: < 0 where roof or sky
+    from_top = np.concatenate([np.cumsum(r[::-1])[::-1], [0.0]])  # the sum of r from row k up
+    return float(np.argmin(from_top) * height / len(r))
+
+
+def _cumulative(profile: np.ndarray, length: float):
+    """S(u): the profile's sum from 0 to u (grammar units along an axis ``length`` long)."""
+    n = len(profile)
+    sums = np.concatenate([[0.0], np.cumsum(profile)])
+    knots = np.arange(n + 1.0)
+    return lambda u: np.interp(np.clip(u * (n / length), 0, n), knots, sums)
+
+
+def _axis(params: ParameterSet, name: str, n: int) -> np.ndarray:
+    p = params[name]
+    return np.linspace(p.min, p.max, n)
+
+
+def _counts(params: ParameterSet, name: str) -> range:
+    p = params[name]  # the grammar rounds a count to the nearest integer
+    return range(max(1, int(np.floor(p.min + 0.5))), int(np.floor(p.max + 0.5)) + 1)
+
+
+def columns(cost: np.ndarray, width: float, params: ParameterSet) -> list[tuple[float, dict[str, float]]]:
+    """Even window bays: for each bay count, the (margins, fill) whose windows' summed cost is
+    least, as (cost, layout), best first. The rows are weighted by how much window evidence
+    each holds, so storeys count and the shop does not."""
+    evidence = np.clip(-cost, 0, None).mean(1)
+    w = np.clip(evidence - np.median(evidence), 0, None)
+    profile = (w / max(w.sum(), 1e-12)) @ cost
+    S = _cumulative(profile, width)
+    n = GRID["columns"]
+    left, right, fill = np.meshgrid(_axis(params, "margin.left", n), _axis(params, "margin.right", n),
+                                    _axis(params, "window.fill", n), indexing="ij")  # fmt: skip
+    found = []
+    for bays in _counts(params, "bays"):
+        bay = np.maximum(0.1, width - left - right) / bays  # as the grammar spreads them
+        total = np.zeros_like(left)
+        for k in range(bays):
+            centre = left + (k + 0.5) * bay
+            total += S(centre + fill * bay / 2) - S(centre - fill * bay / 2)
+        i = np.unravel_index(np.argmin(total), total.shape)
+        found.append((float(total[i]), {"bays": float(bays), "margin.left": float(left[i]),
+                                        "margin.right": float(right[i]), "window.fill": float(fill[i])}))  # fmt: skip
+    return sorted(found, key=lambda t: t[0])
+
+
+def window_columns(layout: dict[str, float], width: float, width_px: int) -> np.ndarray:
+    """The pixel columns (W,) bool that ``columns``' layout puts windows in."""
+    bays = int(np.floor(layout["bays"] + 0.5))
+    bay = max(0.1, width - layout["margin.left"] - layout["margin.right"]) / bays
+    x = (np.arange(width_px) + 0.5) * (width / width_px)
+    centres = layout["margin.left"] + (np.arange(bays) + 0.5) * bay
+    return (np.abs(x[:, None] - centres[None]) < layout["window.fill"] * bay / 2).any(1)
+
+
+def rows(cost: np.ndarray, height: float, cols: np.ndarray, params: ParameterSet,
+         top: float | None = None) -> list[tuple[float, dict[str, float]]]:  # fmt: skip
+    """Storeys inside the window columns: for each count of floors, the (ground, storey height,
+    sill, window height) whose window rows' summed cost is least, as (cost, layout), best first;
+    the storeys end below the photo's top and at most half a storey above ``top`` (the
+    :func:`roof_line`: so a row of dormers is not a storey)."""
+    top = height if top is None else top
+    S = _cumulative(cost[:, cols].mean(1)[::-1], height)  # bottom to top, as y runs
+    n = GRID["rows"]
+    ground, storey, sill, tall = np.meshgrid(*(_axis(params, k, n) for k in ("ground.height", "floor.height",
+                                                                            "window.sill", "window.height")),
+                                             indexing="ij")  # fmt: skip
+    fits = sill + tall < storey  # a window inside its storey
+    found = []
+    total = np.zeros_like(ground)
+    for floors in range(1, _counts(params, "floors")[-1] + 1):
+        low = ground + (floors - 1) * storey + sill
+        total += S(low + tall) - S(low)
+        if floors < _counts(params, "floors")[0]:
+            continue
+        end = ground + floors * storey
+        c = np.where(fits & (end < height) & (end <= top + storey / 2), total, np.inf)
+        i = np.unravel_index(np.argmin(c), c.shape)
+        if np.isfinite(c[i]):
+            found.append((float(c[i]), {"ground.height": float(ground[i]), "floor.height": float(storey[i]),
+                                        "floors": float(floors), "window.sill": float(sill[i]),
+                                        "window.height": float(tall[i])}))  # fmt: skip
+    return sorted(found, key=lambda t: t[0])
+
+
+def profile_starts(params: ParameterSet, likelihood: Likelihood, size: tuple[float, float],
+                   keep: int = KEEP) -> list[dict[str, float]]:  # fmt: skip
+    """Starting values (name → value) for ``params``, the profiles' best first: the ``keep``
+    best bay counts, each with the ``keep`` best storey counts found inside the best bay count's
+    window columns. Empty when the grammar lacks (or fixes) the names or the likelihoods lack
+    window and wall. ``size``: the facade's width and height in grammar units, spanning the
+    likelihoods' image. The profiles cannot tell every layout apart (a row of dormers spaced like
+    a storey), so the fit lets the energy itself choose among these (:func:`best_start`)."""
+    free = {p.name for p in params.params if not p.fixed}
+    cost = window_cost(likelihood)
+    if cost is None or not free.issuperset(COLUMNS):
+        return []
+    width, height = size
+    cols = columns(cost, width, params)[:keep]
+    if not free.issuperset(ROWS):
+        return [_clipped(params, c) for _, c in cols]
+    mask = window_columns(cols[0][1], width, cost.shape[1])
+    storeys = rows(cost, height, mask, params, roof_line(likelihood, height))[:keep]
+    starts = sorted(((a + b, {**c, **r}) for a, c in cols for b, r in storeys), key=lambda t: t[0])
+    return [_clipped(params, {**g, **{k: g["floor.height"] for k in STOREY if k in free}}) for _, g in starts]
+
+
+def _clipped(params: ParameterSet, guess: dict[str, float]) -> dict[str, float]:
+    return {k: float(np.clip(v, params[k].min, params[k].max)) for k, v in guess.items()}
+
+
+def best_start(objective: Objective, likelihood: Likelihood, size: tuple[float, float]) -> np.ndarray:
+    """θ0 for ``objective``: whichever of the properties' defaults and the :func:`profile_starts`
+    has the lowest energy under ``objective`` (one batch; never a worse start than the defaults)."""
+    ps = objective.params
+    cands = [ps.values] + [ps.with_values(g).values for g in profile_starts(ps, likelihood, size)]
+    return cands[int(np.argmin(objective.energies(cands)))]
