@@ -13,6 +13,7 @@ from workbench.profiles import best_start, profile_starts, window_columns
 from workbench.psml import ParameterSet
 from workbench.scene import Scene
 
+GROUPS = A.GRAMMAR.parent / "artdeco_groups.psml"
 W_PX, H_PX = 240, 400  # a small photo: 6 × 10 units
 # a facade with none of the defaults' layout: eight bays (default 3), seven storeys (default 5)
 # and no continuous balconies, the attic a storey like the others
@@ -21,10 +22,10 @@ TRUTH = {"bays": 8, "margin.left": 0.5, "margin.right": 0.2, "window.fill": 0.55
          "band.upper": 0, "attic.height": 1.05, "attic.window.height": 0.6, "roof.height": 0.6}  # fmt: skip
 
 
-def _scene(values: dict | None = None) -> tuple[Scene, np.ndarray]:
+def _scene(values: dict | None = None, grammar=A.GRAMMAR) -> tuple[Scene, np.ndarray]:
     """The facade rendered at ``values`` (OSMesa), as a scene whose likelihoods are that render's
     (the oracle's 0.9 on the rendered label); returns the scene and the rendered label map."""
-    g = A.grammar_for(W_PX, H_PX)
+    g = A.grammar_for(W_PX, H_PX, grammar)
     cam = A.frontal_camera(W_PX, H_PX)
     flat = A.likelihood_from(np.full((len(A.LABELS), H_PX, W_PX), 1 / len(A.LABELS), np.float32))
     scene = Scene(Path("synthetic"), g, cam, np.zeros((H_PX, W_PX, 3), np.uint8), flat, 0.0)
@@ -87,3 +88,22 @@ def test_the_energy_keeps_the_defaults_when_they_explain_the_photo_best():
     starts = profile_starts(obj.params, scene.likelihood, A.facade_size(W_PX, H_PX))
     assert len(starts) == 16 and len({(s["bays"], s["floors"]) for s in starts}) == 16
     np.testing.assert_array_equal(best_start(obj, scene.likelihood, A.facade_size(W_PX, H_PX)), obj.params.values)
+
+
+def test_profiles_read_two_kinds_of_bay_off_the_groups_grammar():
+    # one wide bay at each end (1.3 units, windows 0.6 of it) around four narrow ones (fill 0.4)
+    truth = {**TRUTH, "bays": 4, "side.bays": 1, "side.bay": 1.3, "side.window.fill": 0.6, "window.fill": 0.4}
+    scene, rendered = _scene(truth, GROUPS)
+    guess = profile_starts(scene.parameters, scene.likelihood, A.facade_size(W_PX, H_PX))[0]
+    assert (guess["side.bays"], guess["bays"], guess["floors"]) == (1, 4, 7)
+    for k, step in (("margin.left", 1.5 / 23), ("margin.right", 1.5 / 23), ("side.bay", 2.2 / 23),
+                    ("side.window.fill", 0.75 / 23), ("window.fill", 0.75 / 23)):  # fmt: skip
+        assert abs(guess[k] - truth[k]) <= step + 2 * 10 / H_PX, (k, guess[k], truth[k])
+    window = A.LABELS.index("window")
+    truth_cols = np.array([(rendered[:, x] == window).any() for x in range(W_PX)])
+    got = window_columns(guess, A.facade_size(W_PX, H_PX)[0], W_PX)
+    assert (got != truth_cols).sum() <= 2 * 6
+    # the plain grammar has no side bays to propose
+    plain, _ = _scene()
+    assert all("side.bays" not in g for g in profile_starts(plain.parameters, plain.likelihood,
+                                                            A.facade_size(W_PX, H_PX)))  # fmt: skip

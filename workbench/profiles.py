@@ -27,9 +27,10 @@ from .objective import Objective
 from .psml import ParameterSet
 
 COLUMNS = ("bays", "margin.left", "margin.right", "window.fill")
+SIDES = ("side.bays", "side.bay", "side.window.fill")  # artdeco_groups.psml: bays of another width at each end
 ROWS = ("ground.height", "floor.height", "floors", "window.sill", "window.height")
 STOREY = ("attic.height",)  # set to the storey height found: the attic is the top window row
-GRID = {"columns": 48, "rows": 28}  # grid points per continuous parameter
+GRID = {"columns": 48, "sides": 24, "rows": 28}  # grid points per continuous parameter
 KEEP = 4  # bay counts × storey counts proposed to the energy
 
 
@@ -77,14 +78,18 @@ def _counts(params: ParameterSet, name: str) -> range:
     return range(max(1, int(np.floor(p.min + 0.5))), int(np.floor(p.max + 0.5)) + 1)
 
 
+def _column_profile(cost: np.ndarray) -> np.ndarray:
+    """(W,): the mean cost per pixel column over rows weighted by their window evidence."""
+    evidence = np.clip(-cost, 0, None).mean(1)
+    w = np.clip(evidence - np.median(evidence), 0, None)
+    return (w / max(w.sum(), 1e-12)) @ cost
+
+
 def columns(cost: np.ndarray, width: float, params: ParameterSet) -> list[tuple[float, dict[str, float]]]:
     """Even window bays: for each bay count, the (margins, fill) whose windows' summed cost is
     least, as (cost, layout), best first. The rows are weighted by how much window evidence
     each holds, so storeys count and the shop does not."""
-    evidence = np.clip(-cost, 0, None).mean(1)
-    w = np.clip(evidence - np.median(evidence), 0, None)
-    profile = (w / max(w.sum(), 1e-12)) @ cost
-    S = _cumulative(profile, width)
+    S = _cumulative(_column_profile(cost), width)
     n = GRID["columns"]
     left, right, fill = np.meshgrid(_axis(params, "margin.left", n), _axis(params, "margin.right", n),
                                     _axis(params, "window.fill", n), indexing="ij")  # fmt: skip
@@ -101,13 +106,62 @@ def columns(cost: np.ndarray, width: float, params: ParameterSet) -> list[tuple[
     return sorted(found, key=lambda t: t[0])
 
 
+def sides(cost: np.ndarray, width: float, params: ParameterSet) -> list[tuple[float, dict[str, float]]]:
+    """Two kinds of bay (``artdeco_groups.psml``): ``side.bays`` bays of ``side.bay`` at each end
+    of the bay band (at most 40 % of it), the ``bays`` centre bays sharing the rest; for each
+    (side count ≥ 1, centre count) the layout of least summed window cost, as :func:`columns`.
+    The side windows' and the centre windows' fills are chosen apart: their costs add."""
+    S = _cumulative(_column_profile(cost), width)
+    n = GRID["sides"]
+    left, right, side = np.meshgrid(_axis(params, "margin.left", n), _axis(params, "margin.right", n),
+                                    _axis(params, "side.bay", n), indexing="ij")  # fmt: skip
+    sfills, fills = _axis(params, "side.window.fill", n), _axis(params, "window.fill", n)
+
+    def cost_of(centres, bw, f):  # (…, len(f)): the summed cost of windows f · bw wide at centres
+        half = f * bw[..., None] / 2
+        return sum(S(c[..., None] + half) - S(c[..., None] - half) for c in centres)
+
+    found = []
+    for k in (c for c in _counts(params, "side.bays") if c >= 1):
+        band = np.maximum(0.1, width - left - right)
+        sidew = np.minimum(k * side, 0.4 * band)  # as the grammar holds them
+        sbay = np.maximum(0.05, sidew / k)
+        ends = [left + (j + 0.5) * sbay for j in range(k)] + [left + band - sidew + (j + 0.5) * sbay for j in range(k)]
+        side_cost = cost_of(ends, sbay, sfills)
+        js = side_cost.argmin(-1)
+        for bays in _counts(params, "bays"):
+            bay = (band - 2 * sidew) / bays
+            centre_cost = cost_of([left + sidew + (j + 0.5) * bay for j in range(bays)], bay, fills)
+            jc = centre_cost.argmin(-1)
+            total = side_cost.min(-1) + centre_cost.min(-1)
+            i = np.unravel_index(np.argmin(total), total.shape)
+            found.append((float(total[i]), {"bays": float(bays), "margin.left": float(left[i]),
+                                            "margin.right": float(right[i]), "window.fill": float(fills[jc[i]]),
+                                            "side.bays": float(k), "side.bay": float(side[i]),
+                                            "side.window.fill": float(sfills[js[i]])}))  # fmt: skip
+    return sorted(found, key=lambda t: t[0])
+
+
+def _windows(layout: dict[str, float], width: float) -> list[tuple[float, float]]:
+    """The (x0, x1) of every window column a column layout puts in the bay band."""
+    left = layout["margin.left"]
+    band = max(0.1, width - left - layout["margin.right"])
+    k = int(np.floor(layout.get("side.bays", 0) + 0.5))
+    sidew = min(k * layout.get("side.bay", 0.0), 0.4 * band) if k else 0.0
+    groups = [(left + sidew, (band - 2 * sidew) / int(np.floor(layout["bays"] + 0.5)),
+               int(np.floor(layout["bays"] + 0.5)), layout["window.fill"])]  # fmt: skip
+    if k:
+        sbay = max(0.05, sidew / k)
+        groups += [(x0, sbay, k, layout["side.window.fill"]) for x0 in (left, left + band - sidew)]
+    return [(x0 + (j + 0.5) * bw - f * bw / 2, x0 + (j + 0.5) * bw + f * bw / 2)
+            for x0, bw, m, f in groups for j in range(m)]  # fmt: skip
+
+
 def window_columns(layout: dict[str, float], width: float, width_px: int) -> np.ndarray:
-    """The pixel columns (W,) bool that ``columns``' layout puts windows in."""
-    bays = int(np.floor(layout["bays"] + 0.5))
-    bay = max(0.1, width - layout["margin.left"] - layout["margin.right"]) / bays
+    """The pixel columns (W,) bool that a column layout puts windows in."""
     x = (np.arange(width_px) + 0.5) * (width / width_px)
-    centres = layout["margin.left"] + (np.arange(bays) + 0.5) * bay
-    return (np.abs(x[:, None] - centres[None]) < layout["window.fill"] * bay / 2).any(1)
+    spans = np.array(_windows(layout, width))
+    return ((x[:, None] > spans[:, 0]) & (x[:, None] < spans[:, 1])).any(1)
 
 
 def rows(cost: np.ndarray, height: float, cols: np.ndarray, params: ParameterSet,
@@ -153,7 +207,11 @@ def profile_starts(params: ParameterSet, likelihood: Likelihood, size: tuple[flo
     if cost is None or not free.issuperset(COLUMNS):
         return []
     width, height = size
-    cols = columns(cost, width, params)[:keep]
+    cols = columns(cost, width, params)
+    if free.issuperset(SIDES):
+        cols = sorted([(c, {**g, "side.bays": 0.0}) for c, g in cols] + sides(cost, width, params),
+                      key=lambda t: t[0])  # fmt: skip
+    cols = cols[:keep]
     if not free.issuperset(ROWS):
         return [_clipped(params, c) for _, c in cols]
     mask = window_columns(cols[0][1], width, cost.shape[1])
