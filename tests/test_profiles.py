@@ -9,7 +9,7 @@ from workbench import artdeco as A
 from workbench.artdeco_bench import QUICK_FIT, fit_facade
 from workbench.fit import objective_for
 from workbench.likelihood import from_probabilities
-from workbench.profiles import best_start, profile_starts, window_columns
+from workbench.profiles import best_start, profile_starts, roof_line, window_columns
 from workbench.psml import ParameterSet
 from workbench.scene import Scene
 
@@ -72,11 +72,13 @@ def test_the_facade_fit_starts_at_the_profiles_and_keeps_their_layout():
     scene, rendered = _scene()
     start = best_start(objective_for(scene).scaled(QUICK_FIT["scale"]), scene.likelihood,
                        A.facade_size(W_PX, H_PX))  # fmt: skip
+    # the energy took a profile layout over the defaults (3 bays, 5 floors): the photo's counts
+    chosen = scene.parameters.as_dict(start)
+    assert (chosen["bays"], chosen["floors"]) == (8, 7)
     full, res = fit_facade(scene, {**QUICK_FIT, "start": "profiles"})
     np.testing.assert_allclose(res.history[0].theta, start, atol=1e-9)
     got = full.params.as_dict(res.theta)
     assert round(got["bays"]) == 8 and round(got["floors"]) == 7
-    # from the properties' defaults the same search ends at six storeys, 84 % of pixels right
     agree = (full.label_map(res.theta) == rendered).mean()
     assert agree > 0.9, agree
 
@@ -107,3 +109,26 @@ def test_profiles_read_two_kinds_of_bay_off_the_groups_grammar():
     plain, _ = _scene()
     assert all("side.bays" not in g for g in profile_starts(plain.parameters, plain.likelihood,
                                                             A.facade_size(W_PX, H_PX)))  # fmt: skip
+
+
+def test_the_roof_line_is_where_roof_and_sky_begin():
+    # rows, top to bottom: 30 of sky, 50 of roof with dormer windows in half its columns, 320 of wall
+    # with windows: the line lies 320 rows (8 units) up, and without roof or sky it is the top
+    lab = np.full((H_PX, W_PX), A.CLASSES.index("wall"), np.uint8)
+    lab[:30] = A.CLASSES.index("sky")
+    lab[30:80] = A.CLASSES.index("roof")
+    lab[40:60, ::2] = A.CLASSES.index("window")
+    lab[100:300:20, 10:200] = A.CLASSES.index("window")
+    lik = A.likelihood_from(A.oracle_probabilities(lab))
+    assert roof_line(lik, 10.0) == 8.0
+    flat = from_probabilities(np.full((3, H_PX, W_PX), 1 / 3, np.float32), ("background", "wall", "window"))
+    assert roof_line(flat, 10.0) == 10.0
+
+
+def test_with_the_storeys_fixed_the_profiles_propose_columns_alone():
+    scene, _ = _scene()
+    ps = scene.parameters
+    fixed = ParameterSet(tuple(replace(p, fixed=p.fixed or p.name == "floors") for p in ps.params))
+    starts = profile_starts(fixed, scene.likelihood, A.facade_size(W_PX, H_PX))
+    assert starts and all(set(g) == {"bays", "margin.left", "margin.right", "window.fill"} for g in starts)
+    assert starts[0]["bays"] == 8

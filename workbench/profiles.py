@@ -20,11 +20,15 @@ these names keeps its defaults.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
 import numpy as np
 
-from .likelihood import Likelihood
-from .objective import Objective
-from .psml import ParameterSet
+if TYPE_CHECKING:
+    from .likelihood import Likelihood
+    from .objective import Objective
+    from .psml import ParameterSet
 
 COLUMNS = ("bays", "margin.left", "margin.right", "window.fill")
 SIDES = ("side.bays", "side.bay", "side.window.fill")  # artdeco_groups.psml: bays of another width at each end
@@ -60,7 +64,7 @@ def roof_line(likelihood: Likelihood, height: float) -> float:
     return float(np.argmin(from_top) * height / len(r))
 
 
-def _cumulative(profile: np.ndarray, length: float):
+def _cumulative(profile: np.ndarray, length: float) -> Callable[[np.ndarray], np.ndarray]:
     """S(u): the profile's sum from 0 to u (grammar units along an axis ``length`` long)."""
     n = len(profile)
     sums = np.concatenate([[0.0], np.cumsum(profile)])
@@ -73,9 +77,39 @@ def _axis(params: ParameterSet, name: str, n: int) -> np.ndarray:
     return np.linspace(p.min, p.max, n)
 
 
-def _counts(params: ParameterSet, name: str) -> range:
-    p = params[name]  # the grammar rounds a count to the nearest integer
-    return range(max(1, int(np.floor(p.min + 0.5))), int(np.floor(p.max + 0.5)) + 1)
+def _round(x: float) -> int:
+    return int(np.floor(x + 0.5))  # how the grammars round a count
+
+
+def _counts(params: ParameterSet, name: str, least: int = 1) -> range:
+    """The counts a parameter's bounds allow (never empty: the grammars clamp a count at ``least``)."""
+    p = params[name]
+    lo = max(least, _round(p.min))
+    return range(lo, max(lo, _round(p.max)) + 1)
+
+
+def _groups(width: float, left, right, bays: int, sides: int = 0, side=0.0) -> list[tuple]:
+    """The grammars' bay groups across the bay band, as (x0, bay width, count, kind): ``sides``
+    bays of ``side`` at each end (held to 40 % of the band), ``bays`` centre bays sharing the
+    rest. ``left``, ``right`` and ``side`` may be numbers or arrays of one shape."""
+    band = np.maximum(0.1, width - left - right)
+    sidew = np.minimum(sides * side, 0.4 * band) if sides else 0.0
+    out = [(left + sidew, (band - 2 * sidew) / bays, bays, "centre")]
+    if sides:
+        sbay = np.maximum(0.05, sidew / sides)  # a repeat needs a size > 0
+        out += [(left, sbay, sides, "side"), (left + band - sidew, sbay, sides, "side")]
+    return out
+
+
+def _window_cost(S, groups: list[tuple], fills: np.ndarray) -> np.ndarray:
+    """(…, len(fills)): the summed cost of the groups' windows, ``fills`` of a bay wide, centred."""
+    total = 0.0
+    for x0, bw, m, _ in groups:
+        half = fills * np.asarray(bw)[..., None] / 2
+        for j in range(m):
+            c = np.asarray(x0 + (j + 0.5) * bw)[..., None]
+            total = total + (S(c + half) - S(c - half))
+    return total
 
 
 def _column_profile(cost: np.ndarray) -> np.ndarray:
@@ -91,18 +125,15 @@ def columns(cost: np.ndarray, width: float, params: ParameterSet) -> list[tuple[
     each holds, so storeys count and the shop does not."""
     S = _cumulative(_column_profile(cost), width)
     n = GRID["columns"]
-    left, right, fill = np.meshgrid(_axis(params, "margin.left", n), _axis(params, "margin.right", n),
-                                    _axis(params, "window.fill", n), indexing="ij")  # fmt: skip
+    left, right = np.meshgrid(_axis(params, "margin.left", n), _axis(params, "margin.right", n), indexing="ij")
+    fills = _axis(params, "window.fill", n)
     found = []
     for bays in _counts(params, "bays"):
-        bay = np.maximum(0.1, width - left - right) / bays  # as the grammar spreads them
-        total = np.zeros_like(left)
-        for k in range(bays):
-            centre = left + (k + 0.5) * bay
-            total += S(centre + fill * bay / 2) - S(centre - fill * bay / 2)
+        total = _window_cost(S, _groups(width, left, right, bays), fills)
         i = np.unravel_index(np.argmin(total), total.shape)
-        found.append((float(total[i]), {"bays": float(bays), "margin.left": float(left[i]),
-                                        "margin.right": float(right[i]), "window.fill": float(fill[i])}))  # fmt: skip
+        found.append((float(total[i]), {"bays": float(bays), "margin.left": float(left[i[:2]]),
+                                        "margin.right": float(right[i[:2]]),
+                                        "window.fill": float(fills[i[2]])}))  # fmt: skip
     return sorted(found, key=lambda t: t[0])
 
 
@@ -116,52 +147,34 @@ def sides(cost: np.ndarray, width: float, params: ParameterSet) -> list[tuple[fl
     left, right, side = np.meshgrid(_axis(params, "margin.left", n), _axis(params, "margin.right", n),
                                     _axis(params, "side.bay", n), indexing="ij")  # fmt: skip
     sfills, fills = _axis(params, "side.window.fill", n), _axis(params, "window.fill", n)
-
-    def cost_of(centres, bw, f):  # (…, len(f)): the summed cost of windows f · bw wide at centres
-        half = f * bw[..., None] / 2
-        return sum(S(c[..., None] + half) - S(c[..., None] - half) for c in centres)
-
     found = []
-    for k in (c for c in _counts(params, "side.bays") if c >= 1):
-        band = np.maximum(0.1, width - left - right)
-        sidew = np.minimum(k * side, 0.4 * band)  # as the grammar holds them
-        sbay = np.maximum(0.05, sidew / k)
-        ends = [left + (j + 0.5) * sbay for j in range(k)] + [left + band - sidew + (j + 0.5) * sbay for j in range(k)]
-        side_cost = cost_of(ends, sbay, sfills)
+    for k in (k for k in _counts(params, "side.bays", least=0) if k >= 1):
+        side_cost = _window_cost(S, _groups(width, left, right, 1, k, side)[1:], sfills)  # the same for any centre
         js = side_cost.argmin(-1)
         for bays in _counts(params, "bays"):
-            bay = (band - 2 * sidew) / bays
-            centre_cost = cost_of([left + sidew + (j + 0.5) * bay for j in range(bays)], bay, fills)
-            jc = centre_cost.argmin(-1)
+            centre_cost = _window_cost(S, _groups(width, left, right, bays, k, side)[:1], fills)
             total = side_cost.min(-1) + centre_cost.min(-1)
             i = np.unravel_index(np.argmin(total), total.shape)
             found.append((float(total[i]), {"bays": float(bays), "margin.left": float(left[i]),
-                                            "margin.right": float(right[i]), "window.fill": float(fills[jc[i]]),
+                                            "margin.right": float(right[i]),
+                                            "window.fill": float(fills[centre_cost.argmin(-1)[i]]),
                                             "side.bays": float(k), "side.bay": float(side[i]),
                                             "side.window.fill": float(sfills[js[i]])}))  # fmt: skip
     return sorted(found, key=lambda t: t[0])
 
 
-def _windows(layout: dict[str, float], width: float) -> list[tuple[float, float]]:
-    """The (x0, x1) of every window column a column layout puts in the bay band."""
-    left = layout["margin.left"]
-    band = max(0.1, width - left - layout["margin.right"])
-    k = int(np.floor(layout.get("side.bays", 0) + 0.5))
-    sidew = min(k * layout.get("side.bay", 0.0), 0.4 * band) if k else 0.0
-    groups = [(left + sidew, (band - 2 * sidew) / int(np.floor(layout["bays"] + 0.5)),
-               int(np.floor(layout["bays"] + 0.5)), layout["window.fill"])]  # fmt: skip
-    if k:
-        sbay = max(0.05, sidew / k)
-        groups += [(x0, sbay, k, layout["side.window.fill"]) for x0 in (left, left + band - sidew)]
-    return [(x0 + (j + 0.5) * bw - f * bw / 2, x0 + (j + 0.5) * bw + f * bw / 2)
-            for x0, bw, m, f in groups for j in range(m)]  # fmt: skip
-
-
 def window_columns(layout: dict[str, float], width: float, width_px: int) -> np.ndarray:
     """The pixel columns (W,) bool that a column layout puts windows in."""
+    k = _round(layout.get("side.bays", 0.0))
+    groups = _groups(width, layout["margin.left"], layout["margin.right"], max(1, _round(layout["bays"])),
+                     k, layout.get("side.bay", 0.0))  # fmt: skip
+    fill = {"centre": layout["window.fill"], "side": layout.get("side.window.fill", 0.0)}
     x = (np.arange(width_px) + 0.5) * (width / width_px)
-    spans = np.array(_windows(layout, width))
-    return ((x[:, None] > spans[:, 0]) & (x[:, None] < spans[:, 1])).any(1)
+    inside = np.zeros(width_px, bool)
+    for x0, bw, m, kind in groups:
+        for j in range(m):
+            inside |= np.abs(x - (x0 + (j + 0.5) * bw)) < fill[kind] * bw / 2
+    return inside
 
 
 def rows(cost: np.ndarray, height: float, cols: np.ndarray, params: ParameterSet,
@@ -179,10 +192,11 @@ def rows(cost: np.ndarray, height: float, cols: np.ndarray, params: ParameterSet
     fits = sill + tall < storey  # a window inside its storey
     found = []
     total = np.zeros_like(ground)
-    for floors in range(1, _counts(params, "floors")[-1] + 1):
+    counts = _counts(params, "floors")
+    for floors in range(1, counts[-1] + 1):
         low = ground + (floors - 1) * storey + sill
         total += S(low + tall) - S(low)
-        if floors < _counts(params, "floors")[0]:
+        if floors < counts[0]:
             continue
         end = ground + floors * storey
         c = np.where(fits & (end < height) & (end <= top + storey / 2), total, np.inf)
@@ -197,11 +211,14 @@ def rows(cost: np.ndarray, height: float, cols: np.ndarray, params: ParameterSet
 def profile_starts(params: ParameterSet, likelihood: Likelihood, size: tuple[float, float],
                    keep: int = KEEP) -> list[dict[str, float]]:  # fmt: skip
     """Starting values (name → value) for ``params``, the profiles' best first: the ``keep``
-    best bay counts, each with the ``keep`` best storey counts found inside the best bay count's
-    window columns. Empty when the grammar lacks (or fixes) the names or the likelihoods lack
+    best column layouts (one per bay count, and per side-bay count where the grammar has side
+    bays), each with the ``keep`` best storey counts found inside the best layout's window
+    columns (the column layouts alone when the storeys' names are missing or fixed, or no storey
+    fits). Empty when the grammar lacks (or fixes) the column names or the likelihoods lack
     window and wall. ``size``: the facade's width and height in grammar units, spanning the
-    likelihoods' image. The profiles cannot tell every layout apart (a row of dormers spaced like
-    a storey), so the fit lets the energy itself choose among these (:func:`best_start`)."""
+    likelihoods' image. Band storeys, the attic's window height and the balconies keep their
+    values. The profiles cannot tell every layout apart (a row of dormers spaced like a storey),
+    so the fit lets the energy itself choose among these (:func:`best_start`)."""
     free = {p.name for p in params.params if not p.fixed}
     cost = window_cost(likelihood)
     if cost is None or not free.issuperset(COLUMNS):
@@ -212,11 +229,13 @@ def profile_starts(params: ParameterSet, likelihood: Likelihood, size: tuple[flo
         cols = sorted([(c, {**g, "side.bays": 0.0}) for c, g in cols] + sides(cost, width, params),
                       key=lambda t: t[0])  # fmt: skip
     cols = cols[:keep]
-    if not free.issuperset(ROWS):
-        return [_clipped(params, c) for _, c in cols]
     mask = window_columns(cols[0][1], width, cost.shape[1])
-    storeys = rows(cost, height, mask, params, roof_line(likelihood, height))[:keep]
-    starts = sorted(((a + b, {**c, **r}) for a, c in cols for b, r in storeys), key=lambda t: t[0])
+    storeys = rows(cost, height, mask, params, roof_line(likelihood, height))[:keep] \
+        if free.issuperset(ROWS) and mask.any() else []  # fmt: skip
+    if not storeys:
+        return [_clipped(params, c) for _, c in cols]
+    h_px, w_px = cost.shape  # a column layout's cost grows with the width, a storey's with the height
+    starts = sorted(((a / w_px + b / h_px, {**c, **r}) for a, c in cols for b, r in storeys), key=lambda t: t[0])
     return [_clipped(params, {**g, **{k: g["floor.height"] for k in STOREY if k in free}}) for _, g in starts]
 
 
@@ -228,5 +247,8 @@ def best_start(objective: Objective, likelihood: Likelihood, size: tuple[float, 
     """θ0 for ``objective``: whichever of the properties' defaults and the :func:`profile_starts`
     has the lowest energy under ``objective`` (one batch; never a worse start than the defaults)."""
     ps = objective.params
-    cands = [ps.values] + [ps.with_values(g).values for g in profile_starts(ps, likelihood, size)]
+    starts = profile_starts(ps, likelihood, size)
+    if not starts:
+        return ps.values
+    cands = [ps.values] + [ps.with_values(g).values for g in starts]
     return cands[int(np.argmin(objective.energies(cands)))]
