@@ -150,10 +150,12 @@ def sides(cost: np.ndarray, width: float, params: ParameterSet) -> list[tuple[fl
     found = []
     for k in (k for k in _counts(params, "side.bays", least=0) if k >= 1):
         side_cost = _window_cost(S, _groups(width, left, right, 1, k, side)[1:], sfills)  # the same for any centre
+        tiny = np.minimum(k * side, 0.4 * np.maximum(0.1, width - left - right)) / k < 0.05
         js = side_cost.argmin(-1)
         for bays in _counts(params, "bays"):
             centre_cost = _window_cost(S, _groups(width, left, right, bays, k, side)[:1], fills)
             total = side_cost.min(-1) + centre_cost.min(-1)
+            total[tiny] = np.inf  # side bays under 0.05: the grammar's repeat tiles them otherwise
             i = np.unravel_index(np.argmin(total), total.shape)
             found.append((float(total[i]), {"bays": float(bays), "margin.left": float(left[i]),
                                             "margin.right": float(right[i]),
