@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 
 from workbench import artdeco as A
-from workbench.artdeco_bench import QUICK_FIT, fit_facade
 from workbench.fit import objective_for
 from workbench.likelihood import from_probabilities
+from workbench.parse import QUICK_FIT, fit_facade
 from workbench.profiles import best_start, profile_starts, roof_line, window_columns
 from workbench.psml import ParameterSet
 from workbench.scene import Scene
@@ -132,3 +132,46 @@ def test_with_the_storeys_fixed_the_profiles_propose_columns_alone():
     starts = profile_starts(fixed, scene.likelihood, A.facade_size(W_PX, H_PX))
     assert starts and all(set(g) == {"bays", "margin.left", "margin.right", "window.fill"} for g in starts)
     assert starts[0]["bays"] == 8
+
+
+def test_profiles_read_balconies_taller_than_the_default_sill():
+    # balconies 0.35 high and 0.8 of the bay wide under windows on a 0.4 sill (defaults: 0.2, 0.65,
+    # 0.3): the windows show only ground + sill, so the sill must grow to hold the balcony
+    truth = {**TRUTH, "ground.height": 1.25, "window.sill": 0.4, "balcony.height": 0.35, "balcony.fill": 0.8}
+    scene, rendered = _scene(truth)
+    guess = profile_starts(scene.parameters, scene.likelihood, A.facade_size(W_PX, H_PX))[0]
+    assert (guess["bays"], guess["floors"]) == (8, 7)
+    px = 10 / H_PX
+    assert abs(guess["balcony.height"] - 0.35) <= 0.6 / 39 + 2 * px, guess["balcony.height"]
+    assert abs(guess["balcony.fill"] - 0.8) <= 0.8 / 39 + 2 / 28, guess["balcony.fill"]  # a bay is 28 px
+    assert guess["window.sill"] >= guess["balcony.height"]
+    # the balcony rows under the first window column, by a direct loop over the render, against
+    # the rows the guess puts its balconies in (each storey's window foot less the balcony height)
+    window, balcony = A.LABELS.index("window"), A.LABELS.index("balcony")
+    x = next(x for x in range(W_PX) if (rendered[:, x] == window).any())
+    seen = np.array([rendered[y, x] == balcony for y in range(H_PX)])
+    y = 10 - (np.arange(H_PX) + 0.5) * px
+    foot = guess["ground.height"] + guess["window.sill"] + guess["floor.height"] * np.arange(7)
+    said = ((y[:, None] > foot - guess["balcony.height"]) & (y[:, None] < foot)).any(1)
+    assert seen.sum() >= 7 * 12 and (seen != said).sum() <= 7 * 3, ((seen != said).sum(), seen.sum())
+
+
+def test_profiles_read_the_continuous_balconies():
+    # the second storey from the bottom and the attic carry a balcony across the bays, 0.3 high;
+    # the other storeys' balconies are 0.5 of their bay wide (defaults: the first storey and the
+    # attic, 0.25)
+    truth = {**TRUTH, "ground.height": 1.25, "window.sill": 0.4, "balcony.height": 0.3, "balcony.fill": 0.5,
+             "band.lower": 2, "band.upper": 1, "band.height": 0.3, "band.window.height": 0.6}  # fmt: skip
+    scene, rendered = _scene(truth)
+    guess = profile_starts(scene.parameters, scene.likelihood, A.facade_size(W_PX, H_PX))[0]
+    assert (guess["bays"], guess["floors"], guess["band.lower"], guess["band.upper"]) == (8, 7, 2, 1)
+    assert abs(guess["band.height"] - 0.3) <= 0.55 / 39 + 2 * 10 / H_PX, guess["band.height"]
+    # the render has those bands, by a direct loop: the storeys (bottom up) whose balcony row spans the bays
+    balcony = A.LABELS.index("balcony")
+    y = 10 - (np.arange(H_PX) + 0.5) * 10 / H_PX
+    wide = [y[r] for r in range(H_PX) if (rendered[r, 40:200] == balcony).mean() > 0.9]
+    assert sorted({int((v - 1.25) // 1.05) + 1 for v in wide}) == [2, 7]
+    # balconies under the windows only: no band proposed
+    plain, _ = _scene({**truth, "band.lower": 0, "band.upper": 0})
+    guess = profile_starts(plain.parameters, plain.likelihood, A.facade_size(W_PX, H_PX))[0]
+    assert (guess["band.lower"], guess["band.upper"]) == (0, 0)

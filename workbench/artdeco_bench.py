@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -31,29 +30,13 @@ from . import artdeco as A
 from .cluster import engine, n_workers
 from .likelihood import EPS
 from .metrics import confusion, scores_from_confusion
-
-if TYPE_CHECKING:
-    from .fit import FitResult
-    from .objective import Objective
-    from .scene import Scene
+from .parse import FIT, QUICK_FIT, fit_facade
 
 VARIANTS = ("classifier", "grammar", "guided", "oracle", "perspective")
 OPTIONAL = ("oracle", "perspective")  # what ``skip`` may leave out (each a fit per facade)
 CV5 = ("classifier", "grammar", "guided")  # the variants that depend on the training facades
 # the cross-validation's folds, fixed: facade i is in fold (i − 1) mod 5 (1, 6, 11, … in fold 0)
 FOLDS = tuple(tuple(range(k + 1, 80, 5)) for k in range(5))
-# the searcher for these problems: from the layout the likelihoods' profiles propose (profiles.py;
-# chosen on 40–49: grammar 77.2 → 80.1 %, and 1–49: oracle 83.5 → 85.4 %), coordinate sweeps find
-# bands and counts, CMA-ES and a compass search refine; at half the photo's resolution (scored at
-# full resolution). No wide CMA-ES after the sweeps, one compass search and no narrow CMA-ES rounds
-# after it (chosen on 40–49: grammar 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 9.4 s a fit; README)
-FIT = {"method": "robust", "scale": 0.5, "start": "profiles",
-       "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 0, "mid_evals": 300,
-                    "fine_rounds": 0}}  # fmt: skip
-# ``--quick``: about a fifth of the evaluations, for smoke runs and tests, never for reported numbers
-QUICK_FIT = {"method": "robust", "scale": 0.25, "start": "profiles",
-             "settings": {"sweeps": 1, "restarts": 0, "coarse_scale": 0.5, "coarse_evals": 200, "mid_evals": 100,
-                          "fine_rounds": 0, "pattern_min": 4e-3}}  # fmt: skip
 
 
 CLASSIFIER = "autocontext"  # the default likelihoods: the last stage of the auto-context chain
@@ -99,28 +82,6 @@ def fit_labels(problem: A.Problem, prob: np.ndarray, settings: dict = FIT,
     full, res = fit_facade(scene, settings, frontal=problem.valid is None)
     info = {"seconds": res.seconds, "evaluations": res.evaluations, "params": full.params.as_dict(res.theta)}
     return full.label_map(res.theta), info
-
-
-def fit_facade(scene: Scene, settings: dict = FIT, frontal: bool = True) -> tuple[Objective, FitResult]:
-    """A facade scene fitted as ``settings`` say; returns (full-resolution objective, FitResult).
-    With ``settings["start"] == "profiles"`` and a frontal photo the search starts where the
-    likelihoods' profiles put bays and storeys (:mod:`workbench.profiles`), else at the defaults;
-    the result's seconds, evaluations and renders count that start too. The facade's size is the
-    camera's (the frontal camera spans it, as :func:`~workbench.artdeco.grammar_for` frames it)."""
-    from dataclasses import replace
-
-    from .fit import fit, objective_for
-    from .profiles import best_start
-
-    full = objective_for(scene)
-    obj = full.scaled(settings["scale"])
-    t0, ev0, r0 = time.perf_counter(), obj.evaluations, obj.renders
-    theta0 = None
-    if frontal and settings.get("start") == "profiles":
-        theta0 = best_start(obj, scene.likelihood, A.facade_size(scene.camera.width, scene.camera.height))
-    res = fit(scene, settings["method"], objective=obj, theta0=theta0, **settings["settings"])
-    return full, replace(res, seconds=time.perf_counter() - t0, evaluations=obj.evaluations - ev0,
-                         renders=obj.renders - r0)  # fmt: skip
 
 
 def _facade(job: tuple, clf) -> dict:

@@ -109,9 +109,8 @@ def _facade_range(text: str) -> tuple[int, ...]:
 
 
 def cmd_parse(args) -> int:
-    from .artdeco_bench import FIT, QUICK_FIT
     from .fit import write_fit
-    from .parse import parse
+    from .parse import FIT, QUICK_FIT, parse
 
     if not Path(args.photo).is_file():
         raise ValueError(f"{args.photo}: no such photo")

@@ -8,14 +8,18 @@ facade vocabulary of ``artdeco.psml`` (its parameter names, not any Paris consta
 1. columns — ``bays`` even bays between ``margin.left`` and ``margin.right``, each with a window
    of ``window.fill`` of the bay: the layout whose window columns cover the most window evidence;
 2. rows — inside those columns, ``floors`` window rows (the last the attic's), the first at
-   ``ground.height + window.sill``, each ``window.height`` high, one every ``floor.height``.
+   ``ground.height + window.sill``, each ``window.height`` high, one every ``floor.height``;
+3. balconies — right under those window rows, ``balcony.height`` high and ``balcony.fill`` of
+   the bay wide (the sill grown to hold them, the ground floor shrunk by as much);
+4. bands — the storey ``band.lower`` from the bottom and ``band.upper`` from the top whose
+   balcony strip holds balcony evidence across the whole bay band: a continuous balcony.
 
 Each is an exhaustive search over a grid spanning the parameters' own bounds, on 1-D profiles
 of the energy's own per-pixel costs, c = −log p(window) + log p(the likeliest other facade
-label), negative where a window explains a pixel best: the cost of a layout is the sum of c
-over its windows, read off a cumulative sum. The few best layouts go to the energy itself,
-with the defaults, and the fit starts at the lowest (:func:`best_start`). A grammar without
-these names keeps its defaults.
+label), negative where a window explains a pixel best (for balconies −log p(balcony) +
+log p(wall)): the cost of a layout is the sum of c over its windows, read off a cumulative
+sum. The few best layouts go to the energy itself, with the defaults, and the fit starts at the
+lowest (:func:`best_start`). A grammar without these names keeps its defaults.
 """
 
 from __future__ import annotations
@@ -34,7 +38,9 @@ COLUMNS = ("bays", "margin.left", "margin.right", "window.fill")
 SIDES = ("side.bays", "side.bay", "side.window.fill")  # artdeco_groups.psml: bays of another width at each end
 ROWS = ("ground.height", "floor.height", "floors", "window.sill", "window.height")
 STOREY = ("attic.height",)  # set to the storey height found: the attic is the top window row
-GRID = {"columns": 48, "sides": 24, "rows": 28}  # grid points per continuous parameter
+BALCONY = ("balcony.height", "balcony.fill")  # read under the window rows found (ROWS must be free)
+BAND = ("band.lower", "band.upper", "band.height", "band.window.height")  # continuous balconies
+GRID = {"columns": 48, "sides": 24, "rows": 28, "balcony": 40}  # grid points per continuous parameter
 KEEP = 4  # bay counts × storey counts proposed to the energy
 
 
@@ -47,6 +53,15 @@ def window_cost(likelihood: Likelihood) -> np.ndarray | None:
         return None
     others = [labels.index(k) for k in ("wall", "balcony", "door", "shop") if k in labels]
     return likelihood.cost[labels.index("window")] - likelihood.cost[others].min(0)
+
+
+def balcony_cost(likelihood: Likelihood) -> np.ndarray | None:
+    """(H, W): the energy's cost of balcony minus wall's, the label a balcony replaces under a
+    window: negative where a balcony explains a pixel better. None without both labels."""
+    labels = likelihood.labels
+    if "balcony" not in labels or "wall" not in labels:
+        return None
+    return likelihood.cost[labels.index("balcony")] - likelihood.cost[labels.index("wall")]
 
 
 def roof_line(likelihood: Likelihood, height: float) -> float:
@@ -165,12 +180,15 @@ def sides(cost: np.ndarray, width: float, params: ParameterSet) -> list[tuple[fl
     return sorted(found, key=lambda t: t[0])
 
 
-def window_columns(layout: dict[str, float], width: float, width_px: int) -> np.ndarray:
-    """The pixel columns (W,) bool that a column layout puts windows in."""
+def window_columns(layout: dict[str, float], width: float, width_px: int, balconies: bool = False) -> np.ndarray:
+    """The pixel columns (W,) bool that a column layout puts windows in (its balconies in, with
+    ``balconies``: ``balcony.fill`` of every bay)."""
     k = _round(layout.get("side.bays", 0.0))
     groups = _groups(width, layout["margin.left"], layout["margin.right"], max(1, _round(layout["bays"])),
                      k, layout.get("side.bay", 0.0))  # fmt: skip
     fill = {"centre": layout["window.fill"], "side": layout.get("side.window.fill", 0.0)}
+    if balconies:
+        fill = dict.fromkeys(fill, min(1.0, layout["balcony.fill"]))
     x = (np.arange(width_px) + 0.5) * (width / width_px)
     inside = np.zeros(width_px, bool)
     for x0, bw, m, kind in groups:
@@ -210,6 +228,82 @@ def rows(cost: np.ndarray, height: float, cols: np.ndarray, params: ParameterSet
     return sorted(found, key=lambda t: t[0])
 
 
+def balconies(cost: np.ndarray, size: tuple[float, float], layout: dict[str, float],
+               params: ParameterSet) -> dict[str, float]:  # fmt: skip
+    """Balconies right under a layout's window rows: the height and fill whose balconies sum the
+    least balcony ``cost`` (:func:`balcony_cost`), as changes to ``layout``; empty when no
+    balcony beats the wall. The grammars hang a balcony from its window's sill, at most as tall
+    as the sill, which the windows' profile cannot tell from the ground floor's height (only
+    their sum places the windows); so the sill grows to hold the balcony and the ground floor
+    shrinks by as much, the windows staying where they are."""
+    width, height = size
+    h_px, w_px = cost.shape
+    ground, storey, sill = layout["ground.height"], layout["floor.height"], layout["window.sill"]
+    room = min(params["window.sill"].max, storey - layout["window.height"],
+               sill + ground - params["ground.height"].min)  # the tallest sill the storey allows
+    bottoms = ground + sill + storey * np.arange(_round(layout["floors"]))  # the window rows' feet
+    cols = window_columns(layout, width, w_px)
+    if room <= 0 or not cols.any():
+        return {}
+    S = _cumulative(cost[:, cols].mean(1)[::-1], height)
+    tall = _axis(params, "balcony.height", GRID["balcony"])
+    tall = tall[tall <= room]
+    total = (S(bottoms[:, None]) - S(bottoms[:, None] - tall)).sum(0)
+    if not len(tall) or total.min() >= 0:
+        return {}
+    bh = float(tall[np.argmin(total)])
+    y = height - (np.arange(h_px) + 0.5) * (height / h_px)  # each pixel row's height, bottom up
+    under = ((y[:, None] > bottoms - bh) & (y[:, None] < bottoms)).any(1)
+    new_sill = max(sill, bh)
+    out = {"balcony.height": bh, "window.sill": new_sill, "ground.height": ground + sill - new_sill}
+    if not under.any():  # balconies thinner than a pixel row: nothing to read their width from
+        return out
+    Sx = _cumulative(cost[under].mean(0), width)
+    k = _round(layout.get("side.bays", 0.0))
+    groups = _groups(width, layout["margin.left"], layout["margin.right"], max(1, _round(layout["bays"])),
+                     k, layout.get("side.bay", 0.0))  # fmt: skip
+    fills = _axis(params, "balcony.fill", GRID["balcony"])
+    return {**out, "balcony.fill": float(fills[np.argmin(_window_cost(Sx, groups, fills))])}
+
+
+def bands(cost: np.ndarray, size: tuple[float, float], layout: dict[str, float],
+          params: ParameterSet) -> dict[str, float]:  # fmt: skip
+    """Continuous balconies: ``band.lower`` (the storey that many from the bottom, 0 none) and
+    ``band.upper`` (from the top, the attic 1) where the balcony strip under a storey's windows
+    holds more balcony evidence across the whole bay band than under its windows alone, and the
+    ``band.height`` that makes the most of it; their windows as tall as the others. ``layout``
+    must hold the balconies (:func:`balconies` or the defaults); a band hangs from the sill too."""
+    width, height = size
+    w_px = cost.shape[1]
+    floors = _round(layout["floors"])
+    feet = layout["ground.height"] + layout["window.sill"] + layout["floor.height"] * np.arange(floors)
+    x = (np.arange(w_px) + 0.5) * (width / w_px)
+    band = (x > layout["margin.left"]) & (x < width - layout["margin.right"])
+    A = _cumulative(cost[:, band].sum(1)[::-1], height)  # pixel sums, so the two kinds compare
+    B = _cumulative(cost[:, window_columns(layout, width, w_px, balconies=True)].sum(1)[::-1], height)
+    single = B(feet) - B(feet - layout["balcony.height"])  # (floors,) each storey's own balconies
+    tall = _axis(params, "band.height", GRID["balcony"])
+    tall = tall[tall <= layout["window.sill"]][:, None]
+    if not len(tall):
+        return {}
+    gain = np.minimum(A(feet) - A(feet - tall) - single, 0.0)  # (heights, floors): < 0 where a band wins
+    best = (0.0, 0, 0, 0)
+    for lower in _counts(params, "band.lower", least=0):
+        for upper in _counts(params, "band.upper", least=0):
+            ks = {k for k in (lower - 1 if lower else None, floors - upper if upper else None)
+                  if k is not None and 0 <= k < floors}  # fmt: skip
+            if not ks:
+                continue
+            total = gain[:, sorted(ks)].sum(1)
+            j = int(np.argmin(total))
+            if total[j] < best[0]:
+                best = (float(total[j]), lower, upper, j)
+    _, lower, upper, j = best
+    out = {"band.lower": float(lower), "band.upper": float(upper)}
+    return out if not (lower or upper) else {**out, "band.height": float(tall[j, 0]),
+                                             "band.window.height": layout["window.height"]}  # fmt: skip
+
+
 def profile_starts(params: ParameterSet, likelihood: Likelihood, size: tuple[float, float],
                    keep: int = KEEP) -> list[dict[str, float]]:  # fmt: skip
     """Starting values (name → value) for ``params``, the profiles' best first: the ``keep``
@@ -218,9 +312,11 @@ def profile_starts(params: ParameterSet, likelihood: Likelihood, size: tuple[flo
     columns (the column layouts alone when the storeys' names are missing or fixed, or no storey
     fits). Empty when the grammar lacks (or fixes) the column names or the likelihoods lack
     window and wall. ``size``: the facade's width and height in grammar units, spanning the
-    likelihoods' image. Band storeys, the attic's window height and the balconies keep their
-    values. The profiles cannot tell every layout apart (a row of dormers spaced like a storey),
-    so the fit lets the energy itself choose among these (:func:`best_start`)."""
+    likelihoods' image. Each start's balconies and continuous balconies are read under its own
+    window rows (:func:`balconies`, :func:`bands`) where the grammar has those names free and
+    the likelihoods a balcony label; the attic's window height keeps its value. The profiles
+    cannot tell every layout apart (a row of dormers spaced like a storey), so the fit lets the
+    energy itself choose among these (:func:`best_start`)."""
     free = {p.name for p in params.params if not p.fixed}
     cost = window_cost(likelihood)
     if cost is None or not free.issuperset(COLUMNS):
@@ -238,7 +334,11 @@ def profile_starts(params: ParameterSet, likelihood: Likelihood, size: tuple[flo
         return [_clipped(params, c) for _, c in cols]
     h_px, w_px = cost.shape  # a column layout's cost grows with the width, a storey's with the height
     starts = sorted(((a / w_px + b / h_px, {**c, **r}) for a, c in cols for b, r in storeys), key=lambda t: t[0])
-    return [_clipped(params, {**g, **{k: g["floor.height"] for k in STOREY if k in free}}) for _, g in starts]
+    bcost = balcony_cost(likelihood) if free.issuperset(BALCONY) else None
+    starts = [g if bcost is None else {**g, **balconies(bcost, size, g, params)} for _, g in starts]
+    if bcost is not None and free.issuperset(BAND):
+        starts = [{**g, **bands(bcost, size, {**params.as_dict(), **g}, params)} for g in starts]
+    return [_clipped(params, {**g, **{k: g["floor.height"] for k in STOREY if k in free}}) for g in starts]
 
 
 def _clipped(params: ParameterSet, guess: dict[str, float]) -> dict[str, float]:
