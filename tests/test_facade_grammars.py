@@ -19,7 +19,7 @@ def _boxes(model, label=None) -> np.ndarray:
 
 
 def test_groups_grammar_without_side_bays_is_artdeco_box_for_box():
-    plain, groups = A.grammar_for(309, 641), A.grammar_for(309, 641, GROUPS)
+    plain, groups = A.grammar_for(309, 641, A.PLAIN), A.grammar_for(309, 641, GROUPS)
     ps = plain.parameters
     rng = np.random.default_rng(3)
     for _ in range(20):

@@ -106,7 +106,7 @@ def test_artdeco_grammar_puts_continuous_balconies_on_the_chosen_storeys():
     # worked by hand from artdeco.properties: a 309 × 641 photo is 4.8206 units wide; 5 storeys of
     # 1.1 above a 1.6 ground floor (the fifth the attic, at 6.0), 3 bays between 0.3 margins; a
     # storey's balcony runs from 0.1 to 0.3 above its floor (sill 0.3, heights 0.2 and a band's 0.25)
-    g = A.grammar_for(309, 641)
+    g = A.grammar_for(309, 641, A.PLAIN)
     W = 10 * 309 / 641
     bay = (W - 0.6) / 3
 

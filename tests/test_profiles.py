@@ -13,7 +13,7 @@ from workbench.profiles import best_start, profile_starts, roof_line, window_col
 from workbench.psml import ParameterSet
 from workbench.scene import Scene
 
-GROUPS = A.GRAMMAR.parent / "artdeco_groups.psml"
+GROUPS = A.GROUPS
 W_PX, H_PX = 240, 400  # a small photo: 6 × 10 units
 # a facade with none of the defaults' layout: eight bays (default 3), seven storeys (default 5)
 # and no continuous balconies, the attic a storey like the others
@@ -22,7 +22,7 @@ TRUTH = {"bays": 8, "margin.left": 0.5, "margin.right": 0.2, "window.fill": 0.55
          "band.upper": 0, "attic.height": 1.05, "attic.window.height": 0.6, "roof.height": 0.6}  # fmt: skip
 
 
-def _scene(values: dict | None = None, grammar=A.GRAMMAR) -> tuple[Scene, np.ndarray]:
+def _scene(values: dict | None = None, grammar=A.PLAIN) -> tuple[Scene, np.ndarray]:
     """The facade rendered at ``values`` (OSMesa), as a scene whose likelihoods are that render's
     (the oracle's 0.9 on the rendered label); returns the scene and the rendered label map."""
     g = A.grammar_for(W_PX, H_PX, grammar)
@@ -85,7 +85,7 @@ def test_the_facade_fit_starts_at_the_profiles_and_keeps_their_layout():
 
 def test_the_energy_keeps_the_defaults_when_they_explain_the_photo_best():
     # rendered at the defaults themselves, no grid layout of the profiles can beat them
-    scene, _ = _scene(A.grammar_for(W_PX, H_PX).parameters.as_dict())
+    scene, _ = _scene(A.grammar_for(W_PX, H_PX, A.PLAIN).parameters.as_dict())
     obj = objective_for(scene).scaled(0.5)
     starts = profile_starts(obj.params, scene.likelihood, A.facade_size(W_PX, H_PX))
     assert len(starts) == 16 and len({(s["bays"], s["floors"]) for s in starts}) == 16

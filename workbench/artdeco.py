@@ -23,7 +23,10 @@ from .psml import Grammar, PSMLError, parse_properties
 CLASSES = ("door", "shop", "balcony", "window", "wall", "sky", "roof")  # the dataset's ids 0…6
 LABELS = (BACKGROUND, *CLASSES)  # label-map id k ↔ LABELS[k] ↔ dataset id k − 1
 TRAIN, TEST = tuple(range(1, 50)), tuple(range(50, 80))
-GRAMMAR = Path(__file__).resolve().parent.parent / "grammars" / "artdeco.psml"
+PLAIN = Path(__file__).resolve().parent.parent / "grammars" / "artdeco.psml"  # even bays
+GROUPS = PLAIN.parent / "artdeco_groups.psml"  # PLAIN and side groups of wider bays
+# the default: GROUPS, chosen on 1–49 and 40–49 only (oracle 86.9 → 88.1 %, fits 80.5 → 82.2 %; README)
+GRAMMAR = GROUPS
 FRAME = ("facade.width", "facade.height")  # the parameters a photo's size sets
 UNITS = 10.0  # the photograph's height in grammar units
 THICKNESS = 0.01  # artdeco.psml's slab: every terminal's front face lies at z = THICKNESS
@@ -116,7 +119,7 @@ def warp_to(camera: Camera, image: np.ndarray, labels: np.ndarray) -> tuple[np.n
 
 def grammar_for(width_px: int, height_px: int, path: Path | str = GRAMMAR,
                 labels: tuple[str, ...] = LABELS) -> Grammar:  # fmt: skip
-    """A facade grammar (artdeco.psml by default) with its frame set to span the photo:
+    """A facade grammar (artdeco_groups.psml by default) with its frame set to span the photo:
     facade.width = 10 · w / h, facade.height = 10. A grammar without those two parameters, or
     one that makes labels other than ``labels``, is refused (a PSMLError)."""
     W, H = facade_size(width_px, height_px)

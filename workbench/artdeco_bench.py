@@ -6,7 +6,7 @@ scores these label maps against the ground truth (unlabelled pixels left out):
 
 - ``classifier``: the argmax of the likelihoods alone (and, for auto-context, of its stage 1 in
   ``classifier.stage1``);
-- ``grammar``: the facade grammar (artdeco.psml, or ``--grammar``) fitted to those likelihoods
+- ``grammar``: the facade grammar (artdeco_groups.psml, or ``--grammar``) fitted to those likelihoods
   (frontal camera), divided by the label frequencies first
   (:func:`~workbench.artdeco.pixel_likelihoods`), from the layout their profiles propose
   (:mod:`workbench.profiles`) — the paper's output;
@@ -215,7 +215,7 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     """The benchmark document (see the module docstring); side-by-side PNGs under ``out``.
     ``skip``: variants of :data:`OPTIONAL` left out; ``cv5``: add the cross-validated block;
     ``fit``: the searcher (default :data:`FIT`, or :data:`QUICK_FIT` when ``quick``);
-    ``grammar``: the facade grammar fitted (artdeco.psml by default; checked before training)."""
+    ``grammar``: the facade grammar fitted (artdeco_groups.psml by default; checked before training)."""
     from .io import write_image_atomic
 
     bad = sorted(set(skip) - set(OPTIONAL))

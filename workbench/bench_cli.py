@@ -162,7 +162,7 @@ def register(sub) -> None:
     c.add_argument("--cv5", action="store_true", help="also a 5-fold cross-validation over every facade "
                    "(classifier, grammar, guided; five trainings)")  # fmt: skip
     c.add_argument("--grammar", metavar="G.psml",
-                   help="the facade grammar to fit (default: grammars/artdeco.psml; it must read "
+                   help="the facade grammar to fit (default: grammars/artdeco_groups.psml; it must read "
                         "facade.width and facade.height)")  # fmt: skip
     c.add_argument("--out", default="artdeco_bench", metavar="DIR", help="side-by-side images")
     c.add_argument("--json", metavar="F")

@@ -155,7 +155,7 @@ def register(sub) -> None:
     c = sub.add_parser("parse", help="a rectified facade photo → grammar fit → labels, overlay, model")
     c.add_argument("photo")
     c.add_argument("--grammar", required=True, metavar="G.psml", help="a facade grammar with facade.width "
-                   "and facade.height (e.g. grammars/artdeco.psml)")  # fmt: skip
+                   "and facade.height (e.g. grammars/artdeco_groups.psml)")  # fmt: skip
     c.add_argument("--classifier", metavar="FILE.joblib", help="a classifier from `workbench classify --save`")
     c.add_argument("--scribbles", metavar="S.png", help="strokes on the photo in each label's legend colour")
     c.add_argument("--quick", action="store_true", help="about a fifth of the search (a smoke run; coarser fits)")
