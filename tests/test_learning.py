@@ -389,6 +389,31 @@ def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
     assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "artdeco.psml"), "--out", str(out)]) == 1
     assert "give --classifier FILE" in capsys.readouterr().err
 
+    # the benchmark scores facade 50 with the stored classifier instead of training one: its
+    # classifier row is that classifier's accuracy on facade 50, counted here directly
+    img50, lab50 = A.load_facade(FIXTURES, 50)
+    direct = (A.to_classes(clf.predict_proba(img50).argmax(0)) == lab50)[lab50 < 255].mean()
+    bench = ["bench", "artdeco", "--data", str(FIXTURES), "--limit", "1", "--workers", "1", "--quick",
+             "--skip", "oracle,perspective", "--out", str(tmp_path / "img")]  # fmt: skip
+    assert main([*bench, "--classifier", str(clf_path), "--json", str(tmp_path / "b.json")]) == 0
+    doc = json.loads((tmp_path / "b.json").read_text())
+    assert doc["classifier"]["pixel_accuracy_pooled"] == pytest.approx(direct, abs=1e-9)
+    assert doc["settings"]["classifier"]["file"] == str(clf_path) and doc["settings"]["train"] == [1, 2]
+    assert doc["settings"]["classifier"]["facades"] == [1, 2]
+    # refused: a file that saw a scored facade, one that does not say, a classifier name it does not know
+    from workbench.parse import save_classifier
+
+    capsys.readouterr()
+    save_classifier(clf, tmp_path / "seen.joblib", {"classifier": "autocontext", "facades": [1, 50]})
+    save_classifier(clf, tmp_path / "mute.joblib")
+    assert main([*bench, "--classifier", str(tmp_path / "seen.joblib")]) == 1
+    assert f"{tmp_path / 'seen.joblib'}: trained on facades 50, which this run scores" in capsys.readouterr().err
+    assert main([*bench, "--classifier", str(tmp_path / "mute.joblib")]) == 1
+    assert f"{tmp_path / 'mute.joblib'}: the file does not say which facades trained it" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main([*bench, "--classifier", "gmm"])
+    assert e.value.code == 2 and "gmm: autocontext, forest, or a FILE.joblib" in capsys.readouterr().err
+
 
 def test_classify_save_and_dataset_mistakes_are_one_line_each(three_blocks, tmp_path, capsys):
     from PIL import Image

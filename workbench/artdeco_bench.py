@@ -1,7 +1,8 @@
 """``workbench bench artdeco``: the whole method on real photographs, scored against truth.
 
 The likelihoods (the auto-context forest, :mod:`workbench.autocontext`; ``--classifier forest``
-for the pixel forest alone) are trained on facades 1–49 only. For each facade of the split it
+for the pixel forest alone) are trained on facades 1–49 only (``--classifier FILE.joblib``: one
+``classify --save`` stored, refused if it saw a facade the run scores). For each facade of the split it
 scores these label maps against the ground truth (unlabelled pixels left out):
 
 - ``classifier``: the argmax of the likelihoods alone (and, for auto-context, of its stage 1 in
@@ -66,6 +67,29 @@ def train_classifier(data: Path, indices=A.TRAIN, seed: int = 0, log=print, kind
     log(f"{kind} trained on {len(indices)} facades, {clf.trained_on} pixels, T = {clf.temperature:.2f}, "
         f"{time.perf_counter() - t:.0f} s")  # fmt: skip
     return clf
+
+
+def stored_classifier(path: Path | str, scored=()) -> tuple[object, dict]:
+    """A classifier ``workbench classify --dataset DIR --save FILE`` stored, and what it was
+    trained on; refused when it does not say which facades, knows other labels, or was trained on
+    any facade of ``scored`` (its scores would not be held out)."""
+    from .parse import read_classifier
+
+    clf, about = read_classifier(path)
+    name = Path(path).name
+    facades = about.get("facades")
+    if not isinstance(facades, list):
+        raise ValueError(f"{path}: the file does not say which facades trained it (scribble-trained, or "
+                         f"written before 2026-12-20); store one with `workbench classify --dataset DIR "
+                         f"--facades 1-49 --save {name}`")  # fmt: skip
+    if tuple(getattr(clf, "labels", ())) != A.LABELS:
+        raise ValueError(f"{path}: a classifier of other labels than the dataset's {', '.join(A.CLASSES)}")
+    seen = sorted(set(facades) & set(scored))
+    if seen:
+        raise ValueError(f"{path}: trained on facades {', '.join(map(str, seen[:8]))}{' …' if len(seen) > 8 else ''}, "
+                         "which this run scores: they would not be held out; store one trained on 1–49 "
+                         f"(`workbench classify --dataset DIR --facades 1-49 --save {name}`)")  # fmt: skip
+    return clf, about
 
 
 def available(data: Path, indices) -> tuple[int, ...]:
@@ -215,7 +239,9 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     """The benchmark document (see the module docstring); side-by-side PNGs under ``out``.
     ``skip``: variants of :data:`OPTIONAL` left out; ``cv5``: add the cross-validated block;
     ``fit``: the searcher (default :data:`FIT`, or :data:`QUICK_FIT` when ``quick``);
-    ``grammar``: the facade grammar fitted (artdeco_groups.psml by default; checked before training)."""
+    ``grammar``: the facade grammar fitted (artdeco_groups.psml by default; checked before training);
+    ``classifier``: "autocontext" or "forest", trained on 1–49 here, or the path of a FILE.joblib
+    ``workbench classify --dataset DIR --save`` stored (:func:`stored_classifier` checks it)."""
     from .io import write_image_atomic
 
     bad = sorted(set(skip) - set(OPTIONAL))
@@ -226,7 +252,13 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     if not indices:
         raise ValueError(f"{data}: no {split} facades there")
     A.grammar_for(100, 100, grammar)  # a bad grammar fails now, not after the classifier's training
-    clf = train_classifier(data, log=log, kind=classifier)
+    stored = str(classifier).endswith(".joblib")
+    classifier_file = str(classifier) if stored else None
+    if stored:  # trained before, by `classify --save`: checked to have seen none of the scored test facades
+        clf, about = stored_classifier(classifier, indices if split == "test" else ())
+        train, classifier = about["facades"], about.get("classifier", CLASSIFIER)
+    else:
+        clf, train = train_classifier(data, log=log, kind=classifier), list(A.TRAIN)
     settings = fit or (QUICK_FIT if quick else FIT)
 
     def example(r, k):
@@ -249,10 +281,11 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
         doc["classifier"]["stage1"] = scores([r["cm"]["classifier_stage1"] for r in results])
     if block is not None:
         doc["cv5"] = block
-    forest = {"kind": classifier, "temperature": clf.temperature, "pixels": clf.trained_on}
+    forest = {"kind": classifier, "temperature": clf.temperature, "pixels": clf.trained_on,
+              "file": classifier_file, "facades": list(train)}
     doc["settings"] = {"fit": settings, "grammar": str(grammar), "quick": quick, "yaw_deg": yaw, "pitch_deg": pitch,
                        "skipped": list(skip),
-                       "train": [A.TRAIN[0], A.TRAIN[-1]], "classifier": forest,
+                       "train": [min(train), max(train)], "classifier": forest,
                        "folds": [list(f) for f in FOLDS] if cv5 else None}  # fmt: skip
     doc["per_image"] = {f"facade_{r['index']}": {k: float(np.trace(c) / max(c.sum(), 1)) for k, c in r["cm"].items()}
                         for r in results}  # fmt: skip

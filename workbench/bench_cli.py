@@ -88,6 +88,13 @@ def cmd_artdeco(args) -> int:
     return 0
 
 
+def _artdeco_classifier(text: str) -> str:
+    if text in ("autocontext", "forest") or text.endswith(".joblib"):
+        return text
+    raise argparse.ArgumentTypeError(f"{text}: autocontext, forest, or a FILE.joblib stored by "
+                                     "`workbench classify --dataset DIR --save FILE`")  # fmt: skip
+
+
 def _variants(text: str) -> tuple[str, ...]:
     from .artdeco_bench import OPTIONAL
 
@@ -155,8 +162,9 @@ def register(sub) -> None:
     c.add_argument("--pitch", type=FINITE, default=10.0, help="perspective variant: camera pitch (degrees)")
     c.add_argument("--quick", action="store_true",
                    help="about a fifth of the fitting work (a smoke run; not for reported numbers)")
-    c.add_argument("--classifier", choices=("autocontext", "forest"), default="autocontext",
-                   help="the likelihoods: the auto-context forest (default) or the pixel forest alone")
+    c.add_argument("--classifier", type=_artdeco_classifier, default="autocontext", metavar="autocontext|forest|FILE",
+                   help="the likelihoods: the auto-context forest (default) or the pixel forest alone, trained "
+                        "on 1–49, or a FILE.joblib stored by `workbench classify --dataset DIR --save FILE`")  # fmt: skip
     c.add_argument("--skip", type=_variants, default=(), metavar="oracle,perspective",
                    help="leave these variants out (each costs a fit per facade)")
     c.add_argument("--cv5", action="store_true", help="also a 5-fold cross-validation over every facade "

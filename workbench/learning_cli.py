@@ -40,7 +40,7 @@ def cmd_classify(args) -> int:
     else:
         clf, prob, labels, about = _train_on_scribbles(args)
     if args.save:
-        save_classifier(clf, args.save)
+        save_classifier(clf, args.save, about)
         print(f"classifier ({about['classifier']}, {len(labels)} labels) → {args.save}")
     if prob is not None and args.out:
         with result_set(args.out) as out:

@@ -40,8 +40,10 @@ CLASSIFIER_SUFFIX = ".joblib"
 CLASSIFIER_VERSION = 2
 
 
-def save_classifier(clf, path) -> Path:
-    """Store a trained classifier (joblib; atomically). Load it only from files you trust:
+def save_classifier(clf, path, about: dict | None = None) -> Path:
+    """Store a trained classifier (joblib; atomically) with ``about``: what it was trained on
+    (``facades``, the dataset's photos, lets ``bench artdeco --classifier FILE`` check that it
+    scores only facades the classifier never saw). Load it only from files you trust:
     unpickling runs code, which is why the browser never loads an uploaded one."""
     import io
 
@@ -53,13 +55,20 @@ def save_classifier(clf, path) -> Path:
     if path.suffix != CLASSIFIER_SUFFIX:
         raise ValueError(f"{path}: a classifier file ends in {CLASSIFIER_SUFFIX}")
     buf = io.BytesIO()
-    joblib.dump({"format": "workbench-classifier", "version": CLASSIFIER_VERSION, "classifier": clf}, buf, compress=3)
+    joblib.dump({"format": "workbench-classifier", "version": CLASSIFIER_VERSION, "classifier": clf,
+                 "about": dict(about or {})}, buf, compress=3)  # fmt: skip
     write_bytes_atomic(path, buf.getvalue())
     return path
 
 
 def load_classifier(path):
     """A classifier :func:`save_classifier` wrote (a trusted, local file)."""
+    return read_classifier(path)[0]
+
+
+def read_classifier(path) -> tuple[object, dict]:
+    """(classifier, about) from a file :func:`save_classifier` wrote; ``about`` is {} for a file
+    that recorded nothing (scribble-trained, or written before 2026-12-20)."""
     import joblib
 
     path = Path(path)
@@ -81,7 +90,8 @@ def load_classifier(path):
         raise ValueError(f"{path}: an auto-context classifier from an older workbench, whose features have "
                          "changed since; train it again with `workbench classify --dataset DIR --save "
                          f"{path.name}`")  # fmt: skip
-    return doc["classifier"]
+    about = doc.get("about")
+    return doc["classifier"], dict(about) if isinstance(about, dict) else {}
 
 
 def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...],
