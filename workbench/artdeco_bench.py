@@ -2,7 +2,8 @@
 
 The likelihoods (the auto-context forest, :mod:`workbench.autocontext`; ``--classifier forest``
 for the pixel forest alone) are trained on facades 1–49 only (``--classifier FILE.joblib``: one
-``classify --save`` stored, refused if it saw a facade the run scores). For each facade of the split it
+``classify --save`` stored, refused if it saw a test facade the run scores; ``cv5`` trains its own
+classifiers of that kind, fold by fold). For each facade of the split it
 scores these label maps against the ground truth (unlabelled pixels left out):
 
 - ``classifier``: the argmax of the likelihoods alone (and, for auto-context, of its stage 1 in
@@ -78,10 +79,12 @@ def stored_classifier(path: Path | str, scored=()) -> tuple[object, dict]:
     clf, about = read_classifier(path)
     name = Path(path).name
     facades = about.get("facades")
-    if not isinstance(facades, list):
+    if not (isinstance(facades, (list, tuple)) and facades and all(isinstance(i, int) for i in facades)):
         raise ValueError(f"{path}: the file does not say which facades trained it (scribble-trained, or "
                          f"written before 2026-12-20); store one with `workbench classify --dataset DIR "
                          f"--facades 1-49 --save {name}`")  # fmt: skip
+    if about.get("classifier", CLASSIFIER) not in ("autocontext", "forest"):
+        raise ValueError(f"{path}: a {about['classifier']} classifier; the benchmark's are autocontext and forest")
     if tuple(getattr(clf, "labels", ())) != A.LABELS:
         raise ValueError(f"{path}: a classifier of other labels than the dataset's {', '.join(A.CLASSES)}")
     seen = sorted(set(facades) & set(scored))
@@ -255,8 +258,9 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     stored = str(classifier).endswith(".joblib")
     classifier_file = str(classifier) if stored else None
     if stored:  # trained before, by `classify --save`: checked to have seen none of the scored test facades
+        # (--split train scores the training facades in-sample by design, a stored classifier's too)
         clf, about = stored_classifier(classifier, indices if split == "test" else ())
-        train, classifier = about["facades"], about.get("classifier", CLASSIFIER)
+        train, classifier = list(about["facades"]), about.get("classifier", CLASSIFIER)  # cv5 trains this kind
     else:
         clf, train = train_classifier(data, log=log, kind=classifier), list(A.TRAIN)
     settings = fit or (QUICK_FIT if quick else FIT)
