@@ -255,9 +255,8 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     if not indices:
         raise ValueError(f"{data}: no {split} facades there")
     A.grammar_for(100, 100, grammar)  # a bad grammar fails now, not after the classifier's training
-    stored = str(classifier).endswith(".joblib")
-    classifier_file = str(classifier) if stored else None
-    if stored:  # trained before, by `classify --save`: checked to have seen none of the scored test facades
+    classifier_file = str(classifier) if str(classifier).endswith(".joblib") else None
+    if classifier_file:  # trained before, by `classify --save`: checked to have seen none of the scored test facades
         # (--split train scores the training facades in-sample by design, a stored classifier's too)
         clf, about = stored_classifier(classifier, indices if split == "test" else ())
         train, classifier = list(about["facades"]), about.get("classifier", CLASSIFIER)  # cv5 trains this kind
