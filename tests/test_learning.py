@@ -102,6 +102,27 @@ def test_frontal_camera_spans_the_facade_and_grammar_renders_every_class():
     assert set(np.unique(A.to_classes(lm))) == set(range(len(A.CLASSES)))
 
 
+def test_twin_models_of_a_batch_render_once():
+    # bays is rounded by the grammar: 3.1 and 3.3 bays make the same model, bit for bit, so a
+    # batch renders it once; every θ still gets the E it gets alone
+    img, lab = A.load_facade(FIXTURES, 1)
+    h, w = lab.shape
+    scene = A.Problem(1, img, lab, A.frontal_camera(w, h), (w, h)).scene(A.oracle_probabilities(lab))
+    obj = objective_for(scene).scaled(0.25)
+    ps = obj.params
+
+    def at(**v):
+        return ps.with_values({k.replace("_", "."): x for k, x in v.items()}).values
+
+    thetas = [at(bays=3.1), at(bays=3.3), at(bays=4.0), at(bays=3.1, window_fill=0.5), at(bays=3.1)]
+    first, twin = obj.models(thetas).distinct()
+    assert list(twin) == [0, 0, 1, 2, 0] and list(first) == [0, 2, 3]
+    alone = [objective_for(scene).scaled(0.25).energy(t) for t in thetas]
+    renders = obj.renders
+    assert list(obj.energies(thetas)) == alone and obj.renders - renders == 3
+    assert alone[0] == alone[1] != alone[2]
+
+
 def test_artdeco_grammar_puts_continuous_balconies_on_the_chosen_storeys():
     # worked by hand from artdeco.properties: a 309 × 641 photo is 4.8206 units wide; 5 storeys of
     # 1.1 above a 1.6 ground floor (the fifth the attic, at 6.0), 3 bays between 0.3 margins; a
@@ -329,10 +350,13 @@ def test_auto_context_chain_learns_from_held_out_posteriors(tmp_path):
     np.testing.assert_allclose(p1[:, ::2, ::2], p1_full[:, ::2, ::2], atol=1e-5)
     assert np.abs(p1[:, 1::2] - p1_full[:, 1::2]).max() > 1e-3  # odd rows: interpolated, not classified
     p2 = clf.chain[1].predict_proba(imgs[2], features=np.concatenate([f1, context_features(p1)], -1), stride=2)
-    want = clf.chain[2].predict_proba(imgs[2], features=np.concatenate([f1, context_features(p2)], -1))
-    np.testing.assert_allclose(last, want, atol=1e-6)
-    full_res, _ = clf.predict_stages(imgs[2], context_stride=1)
+    want = clf.chain[2].predict_proba(imgs[2], features=np.concatenate([f1, context_features(p2)], -1), stride=2)
+    np.testing.assert_allclose(last, want, atol=1e-6)  # the last stage at every 2nd pixel too (LAST_STRIDE)
+    full_res, _ = clf.predict_stages(imgs[2], stride=1, context_stride=1)
     assert np.abs(full_res - last).max() > 1e-4  # context from every pixel is another answer
+    every, _ = clf.predict_stages(imgs[2], stride=1)
+    np.testing.assert_allclose(every, clf.chain[2].predict_proba(
+        imgs[2], features=np.concatenate([f1, context_features(p2)], -1)), atol=1e-6)  # fmt: skip
     with pytest.raises(ValueError, match="two or more stages, not 1"):
         AutoContextForest(labels, stages=1).fit(imgs, targets)
     # a version-1 file of an auto-context forest (other features) is refused with what to do;

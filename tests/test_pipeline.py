@@ -1,5 +1,6 @@
 """Camera, OSMesa label renders, likelihoods, energy, descent and the scene loader, for real."""
 
+import itertools
 import json
 
 import numpy as np
@@ -244,14 +245,18 @@ def _serial_compass(obj, u, e, free, seed, step, step_min):
     return path, diagonal
 
 
+def _compass_start(scene):
+    """A quarter-resolution objective, its free coordinates and a start off θ0 with its E."""
+    obj = objective_for(scene).scaled(0.25)
+    ps = obj.params
+    u0 = np.clip(ps.to_unit(ps.values) + 0.08 * np.sin(np.arange(len(ps))), 0, 1)
+    return obj, ps, np.flatnonzero(ps.free), u0, obj.energy(ps.from_unit(u0))
+
+
 def test_batched_compass_search_takes_the_serial_path(three_blocks):
     from workbench.optimize.cmaes import CoarseToFineCMA
 
-    obj = objective_for(three_blocks).scaled(0.25)
-    ps = obj.params
-    free = np.flatnonzero(ps.free)
-    u0 = np.clip(ps.to_unit(ps.values) + 0.08 * np.sin(np.arange(len(ps))), 0, 1)
-    e0 = obj.energy(ps.from_unit(u0))
+    obj, ps, free, u0, e0 = _compass_start(three_blocks)
     searcher = CoarseToFineCMA(seed=3, pattern_min=2e-3)
     emit = lambda u, e: (type("R", (), {"theta": ps.from_unit(u), "energy": e})(), e)  # noqa: E731
     got = [(ps.to_unit(r.theta), r.energy) for r in searcher._pattern(obj, u0, e0, free, emit)]
@@ -261,6 +266,34 @@ def test_batched_compass_search_takes_the_serial_path(three_blocks):
     for (ug, eg), (uw, ew) in zip(got, want):
         np.testing.assert_allclose(ug, uw, rtol=0, atol=1e-15)
         assert eg == ew
+
+
+def test_compass_combine_takes_every_coordinates_better_move(three_blocks):
+    # pattern_pick="combine" (bench artdeco's FIT): each coordinate's improving axis move of
+    # larger gain, all at once, when that beats the best single move; checked by a direct loop
+    # of single evaluations
+    from workbench.optimize.cmaes import CoarseToFineCMA
+
+    obj, ps, free, u0, e0 = _compass_start(three_blocks)
+    moves = [np.where(np.arange(len(u0)) == i, np.clip(u0[i] + s * 0.02, 0, 1), u0) for i in free for s in (1, -1)]
+    es = np.array([obj.energy(ps.from_unit(m)) for m in moves])
+    want = u0.copy()
+    for i in free:
+        mine = [k for k, m in enumerate(moves) if m[i] != u0[i] and es[k] < e0]
+        if mine:
+            want[i] = moves[min(mine, key=lambda k: es[k])][i]
+    e_want = obj.energy(ps.from_unit(want))
+    assert (want != u0).sum() >= 2 and e_want < es.min() < e0  # the combined move wins here
+    got, e_got = CoarseToFineCMA._combined(obj, moves, e0, u0)
+    np.testing.assert_array_equal(got, want)
+    assert e_got == e_want
+    # a whole compass search that combines: never uphill, and lower than the serial one's first step
+    emit = lambda u, e: (type("R", (), {"theta": ps.from_unit(u), "energy": e})(), e)  # noqa: E731
+    path = [r.energy for r in CoarseToFineCMA(seed=3, pattern_min=2e-3, pattern_pick="combine")._pattern(
+        obj, u0, e0, free, emit)]  # fmt: skip
+    assert path[0] == e_want and all(b <= a for a, b in itertools.pairwise(path))
+    with pytest.raises(ValueError, match="pattern_pick is 'first' or 'combine', not 'best'"):
+        CoarseToFineCMA(pattern_pick="best")
 
 
 def test_no_coarse_stage_when_it_has_no_evaluations(three_blocks):

@@ -25,6 +25,10 @@ DIRECTIONS = ((1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -
 # image resize, half a step off): 85.90 → 85.94 %, 7.05 → 4.97 s a photo. Training keeps
 # every pixel's posteriors for the context (fit_held_out)
 CONTEXT_STRIDE = 2
+# the last stage too (2026-12-20): on 40–49 (trained on 1–39) 85.97 → 85.98 % pooled (class
+# average 79.65 → 79.61 %), 5.79 → 3.27 s a photo; the grammar fits on those likelihoods 82.01
+# → 82.12 % (class average 81.51 → 81.46 %). Its posteriors are smooth at that scale anyway
+LAST_STRIDE = 2
 
 
 def position_features(shape: tuple[int, int]) -> np.ndarray:
@@ -167,11 +171,12 @@ class AutoContextForest:
         self.chain = tuple(chain)
         return held if keep else None
 
-    def predict_proba(self, image: np.ndarray, features: np.ndarray | None = None, stride: int = 1) -> np.ndarray:
+    def predict_proba(self, image: np.ndarray, features: np.ndarray | None = None,
+                      stride: int = LAST_STRIDE) -> np.ndarray:  # fmt: skip
         """Calibrated probabilities (L, H, W) float32 of the last stage."""
         return self.predict_stages(image, features, stride)[0]
 
-    def predict_stages(self, image: np.ndarray, features: np.ndarray | None = None, stride: int = 1,
+    def predict_stages(self, image: np.ndarray, features: np.ndarray | None = None, stride: int = LAST_STRIDE,
                        context_stride: int = CONTEXT_STRIDE) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
         """The last stage's and the first stage's calibrated probabilities, from one feature pass:
         the last stage at every ``stride``-th pixel, the others at every max(``stride``,

@@ -197,3 +197,38 @@ class ModelBatch(Sequence[Model]):
             return [self[j] for j in range(*i.indices(len(self)))]
         j, lane = self._where[i]
         return self.groups[j][1].model(int(lane))
+
+    def distinct(self, extra: Sequence[bytes] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(first, twin): the positions of the first model of each distinct geometry (one group's
+        terminals, present and equal bit for bit, and equal ``extra[i]``, e.g. the view) and, per
+        position, the index into ``first`` of the model it equals. A sweep over a repeat count
+        or a compass move of one makes many such twins: the count is rounded, the θ differ."""
+        key_of: dict[tuple, int] = {}
+        first: list[int] = []
+        twin = np.empty(len(self), np.intp)
+        for j, (pos, g) in enumerate(self.groups):
+            rows = [np.ascontiguousarray(g.arrays[f]).reshape(len(pos), -1) for f in FIELDS]
+            if g.present is not None:
+                rows.append(g.present.reshape(len(pos), -1).astype(np.float64))
+            flat = np.concatenate(rows, axis=1)
+            for lane, i in enumerate(pos):
+                key = (j, flat[lane].tobytes(), None if extra is None else extra[i])
+                k = key_of.setdefault(key, len(first))
+                if k == len(first):
+                    first.append(int(i))
+                twin[i] = k
+        return np.array(first, np.intp), twin
+
+    def take(self, positions: Sequence[int]) -> ModelBatch:
+        """The models at ``positions``, in that order, as a batch (their groups' lanes, no copies
+        of models)."""
+        where = self._where[np.asarray(positions, np.intp)]
+        groups = []
+        for j in dict.fromkeys(where[:, 0].tolist()):
+            at = np.flatnonzero(where[:, 0] == j)
+            lanes = where[at, 1]
+            g = self.groups[j][1]
+            groups.append((at, ModelGroup(g.statics, {f: a[lanes] for f, a in g.arrays.items()},
+                                          tuple(g.params[k] for k in lanes),
+                                          None if g.present is None else g.present[lanes])))  # fmt: skip
+        return ModelBatch(groups)

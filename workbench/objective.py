@@ -15,7 +15,7 @@ from . import gradient
 from .camera import Camera
 from .energy import EnergyFunction, EnergyReport
 from .likelihood import Likelihood
-from .model import Model
+from .model import Model, ModelBatch
 from .psml import Grammar, ParameterSet, PSMLError
 from .render import LabelRenderer, default_renderer
 from .view import OrbitView
@@ -223,9 +223,15 @@ class Objective(Problem):
         ``render_models``, each label map the one :meth:`label_map` gives (tested)."""
         if not hasattr(self.renderer, "render_models"):
             return np.array([self.total(t, m) for t, m in zip(thetas, models)])
-        maps = self.renderer.render_models(models, [self.camera_at(t) for t in thetas], self.label_ids)
+        cameras = [self.camera_at(t) for t in thetas]
+        twin = None
+        if isinstance(models, ModelBatch):  # twins (the same model and view) are rendered once
+            first, twin = models.distinct([np.asarray(t)[self.n_model :].tobytes() for t in thetas])
+            models, cameras = models.take(first), [cameras[i] for i in first]
+        maps = self.renderer.render_models(models, cameras, self.label_ids)
         self._counts.add(renders=len(maps))
-        return np.array([self.energy_fn.total(lm) for lm in maps])
+        totals = np.array([self.energy_fn.total(lm) for lm in maps])
+        return totals if twin is None else totals[twin]
 
     def energy_and_gradient(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
         """E(θ) and dE/dθ (mean cost per pixel, per unit of each parameter) from one render.

@@ -25,10 +25,12 @@ if TYPE_CHECKING:
 # chosen on 40–49: grammar 77.2 → 80.1 %, and 1–49: oracle 83.5 → 85.4 %), coordinate sweeps find
 # bands and counts, CMA-ES and a compass search refine; at half the photo's resolution (scored at
 # full resolution). No wide CMA-ES after the sweeps, one compass search and no narrow CMA-ES rounds
-# after it (chosen on 40–49: grammar 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 9.4 s a fit; README)
+# after it (chosen on 40–49: grammar 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 9.4 s a fit; README).
+# The compass search combines its axis moves and stops at a step of 4·10⁻³ (2026-12-20; oracle on
+# 1–49 88.11 → 88.12 %, fits on 40–49 81.90 → 82.01 %, 3,637 → 2,408 evaluations a fit)
 FIT = {"method": "robust", "scale": 0.5, "start": "profiles",
        "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 0, "mid_evals": 300,
-                    "fine_rounds": 0}}  # fmt: skip
+                    "fine_rounds": 0, "pattern_pick": "combine", "pattern_min": 4e-3}}  # fmt: skip
 # ``--quick``: about a fifth of the evaluations, for smoke runs and tests, never for reported numbers
 QUICK_FIT = {"method": "robust", "scale": 0.25, "start": "profiles",
              "settings": {"sweeps": 1, "restarts": 0, "coarse_scale": 0.5, "coarse_evals": 200, "mid_evals": 100,
@@ -56,7 +58,7 @@ def save_classifier(clf, path, about: dict | None = None) -> Path:
         raise ValueError(f"{path}: a classifier file ends in {CLASSIFIER_SUFFIX}")
     buf = io.BytesIO()
     joblib.dump({"format": "workbench-classifier", "version": CLASSIFIER_VERSION, "classifier": clf,
-                 "about": dict(about or {})}, buf, compress=3)  # fmt: skip
+                 "about": dict(about or {})}, buf, compress=("lz4", 3))  # zlib's files still load  # fmt: skip
     write_bytes_atomic(path, buf.getvalue())
     return path
 

@@ -40,7 +40,11 @@ ROWS = ("ground.height", "floor.height", "floors", "window.sill", "window.height
 STOREY = ("attic.height",)  # set to the storey height found: the attic is the top window row
 BALCONY = ("balcony.height", "balcony.fill")  # read under the window rows found (ROWS must be free)
 BAND = ("band.lower", "band.upper", "band.height", "band.window.height")  # continuous balconies
-GRID = {"columns": 48, "sides": 24, "rows": 28, "balcony": 40}  # grid points per continuous parameter
+# grid points per continuous parameter. "sides" (a 4-D grid) was 24 until 2026-12-20: 16 took
+# the side search from 0.8 to 0.17 s (the start's profiles 1.2 → 0.5 s) and moved the oracle on
+# 1–49 88.12 → 88.23 % and the fits on 40–49 82.12 → 82.32 % (rows at 20 instead of 28: 82.34 %,
+# class average 81.79 → 81.15 %)
+GRID = {"columns": 48, "sides": 16, "rows": 28, "balcony": 40}
 KEEP = 4  # bay counts × storey counts proposed to the energy
 
 

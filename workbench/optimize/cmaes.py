@@ -6,7 +6,8 @@
 2. CMA-ES again at half resolution from the best point with a smaller step;
 3. a compass (pattern) search at full resolution, with random diagonal moves when no axis move
    helps: derivative-free, so the discrete jumps of repeat counts cannot send it astray, and it
-   only ever accepts lower energies;
+   only ever accepts lower energies (``pattern_pick="combine"`` also tries every coordinate's
+   better axis move at once: bench artdeco's ``FIT``);
 4. while it helps (``fine_rounds``), a narrow CMA-ES at full resolution and the compass search
    again: CMA-ES follows coupled, weakly observed valleys where the compass search stalls.
 ``restarts`` repeats stage 1 from fresh random starts and keeps the best; ``polish="lbfgs"``
@@ -39,6 +40,9 @@ class CoarseToFineCMA:
     sweep_starts: int = 1  # the sweeps run from θ0 and from sweep_starts − 1 random points
     pattern_step: float = 0.02  # first compass step, fraction of each range
     pattern_min: float = 5e-4
+    # "first": the first axis move that lowers E, as a serial compass search; "combine": also
+    # every coordinate's better axis move at once, taken when it beats the best single move
+    pattern_pick: str = "first"
     fine_rounds: int = 2  # compass search, then a narrow full-resolution CMA-ES, while it helps
     fine_evals: int = 300
     fine_sigma: float = 0.01
@@ -46,6 +50,10 @@ class CoarseToFineCMA:
     max_iter: int = 10_000
     seed: int = 0
     name: str = "cmaes"
+
+    def __post_init__(self) -> None:
+        if self.pattern_pick not in ("first", "combine"):
+            raise ValueError(f"pattern_pick is 'first' or 'combine', not {self.pattern_pick!r}")
 
     def _cma(self, obj, u0, sigma, evals, seed, free) -> Iterator[tuple[np.ndarray, float]]:
         import cma
@@ -196,7 +204,9 @@ class CoarseToFineCMA:
         The first move that lowers E is taken, as in a serial search, but all moves of a step
         are evaluated at once (:meth:`_first_better`): a batch of close θ derives and renders in
         one pass, so the moves a serial search would not have tried cost less than the serial
-        evaluations they replace. The path is the serial search's, to the bit.
+        evaluations they replace. The path is the serial search's, to the bit. With
+        ``pattern_pick="combine"`` a step takes :meth:`_combined`'s move instead (the diagonal
+        moves stay first-better).
         """
         rng = np.random.default_rng(self.seed + 7)
         step = self.pattern_step
@@ -208,23 +218,52 @@ class CoarseToFineCMA:
                     v[i] = np.clip(v[i] + sign * step, 0.0, 1.0)
                     if v[i] != u[i]:
                         moves.append(v)
-            k, ev = self._first_better(objective, moves, e)
-            if k is None and len(free) > 1:
+            if self.pattern_pick == "first":
+                k, ev = self._first_better(objective, moves, e)
+                v = None if k is None else moves[k]
+            else:
+                v, ev = self._combined(objective, moves, e, u)
+            if v is None and len(free) > 1:
                 state = rng.bit_generator.state
                 n = 2 * len(free)
                 d = [rng.choice([-1.0, 0.0, 1.0], len(free)) for _ in range(n)]
                 moves = [self._embed(u, free, u[free] + step * dj) for dj in d]
                 k, ev = self._first_better(objective, moves, e)
+                v = None if k is None else moves[k]
                 rng.bit_generator.state = state  # draw only the directions a serial search draws
                 for _ in range(n if k is None else k + 1):
                     rng.choice([-1.0, 0.0, 1.0], len(free))
-            if k is not None:
-                u, e = moves[k], ev
+            if v is not None:
+                u, e = v, ev
             # expand after a success (a crawl at a step too small to move a pixel edge ends early
             # on a quantised energy), contract after a failure
-            step = min(2 * step, self.pattern_step) if k is not None else step / 2
+            step = min(2 * step, self.pattern_step) if v is not None else step / 2
             rec, _ = emit(u, e)
             yield rec
+
+    @staticmethod
+    def _combined(objective, moves: list[np.ndarray], e: float, u: np.ndarray) -> tuple[np.ndarray | None, float]:
+        """The axis move of least E, or every coordinate's better improving move at once where
+        that lowers E more (one more evaluation): a facade's parts (margins, storeys, windows,
+        balconies) are nearly separable, so their moves often add up. (None, e) when no move helps."""
+        if not moves:
+            return None, e
+        es = objective.energies([objective.params.from_unit(v) for v in moves])
+        better = np.flatnonzero(es < e - 1e-12)
+        if not len(better):
+            return None, e
+        best = int(better[np.argmin(es[better])])
+        delta, gain = np.zeros_like(u), np.zeros_like(u)
+        for j in better:  # per coordinate, its move of larger gain
+            i = int(np.argmax(np.abs(moves[j] - u)))
+            if e - es[j] > gain[i]:
+                delta[i], gain[i] = moves[j][i] - u[i], e - es[j]
+        if np.count_nonzero(delta) > 1:
+            v = np.clip(u + delta, 0.0, 1.0)
+            ev = objective.energy(objective.params.from_unit(v))
+            if ev < es[best]:
+                return v, ev
+        return moves[best], float(es[best])
 
     @staticmethod
     def _first_better(objective, moves: list[np.ndarray], e: float) -> tuple[int | None, float]:
