@@ -82,6 +82,25 @@ def test_exact_gradient_matches_supersampled_differences(name):
     assert max(worst) <= 0.5, (np.round(worst, 3), name)
 
 
+def test_twins_need_the_same_view_too():
+    # the same θg seen from two views is two label maps: a batch renders both, and the repeated θ once
+    sc = load_scene(DATASETS / "three_blocks")
+    base = Objective(sc.grammar, sc.camera, sc.likelihood, sc.parameters)
+    view = OrbitView.around(sc.camera, base.model(base.params.values))
+    obj = Objective(sc.grammar, sc.camera, sc.likelihood, sc.parameters, view=view).scaled(0.5)
+    a = obj.params.values.copy()
+    b = a.copy()
+    b[obj.n_model] += 0.02 * (obj.params.upper[obj.n_model] - obj.params.lower[obj.n_model])
+    thetas = [a, b, a.copy()]
+    first, twin = obj.models(thetas).distinct([t[obj.n_model :].tobytes() for t in thetas])
+    assert list(twin) == [0, 1, 0] and list(first) == [0, 1]
+    renders = obj.renders
+    batch = obj.energies(thetas)
+    assert obj.renders - renders == 2
+    alone = [obj.energy(t) for t in thetas]
+    assert list(batch) == alone and alone[0] != alone[1]
+
+
 def test_gradient_of_the_view():
     """With θv estimated, the view's components come from the same render."""
     sc = load_scene(DATASETS / "three_blocks")

@@ -287,13 +287,69 @@ def test_compass_combine_takes_every_coordinates_better_move(three_blocks):
     got, e_got = CoarseToFineCMA._combined(obj, moves, e0, u0)
     np.testing.assert_array_equal(got, want)
     assert e_got == e_want
-    # a whole compass search that combines: never uphill, and lower than the serial one's first step
+    # a whole compass search that combines: never uphill, and its first step the combined move
     emit = lambda u, e: (type("R", (), {"theta": ps.from_unit(u), "energy": e})(), e)  # noqa: E731
     path = [r.energy for r in CoarseToFineCMA(seed=3, pattern_min=2e-3, pattern_pick="combine")._pattern(
         obj, u0, e0, free, emit)]  # fmt: skip
     assert path[0] == e_want and all(b <= a for a, b in itertools.pairwise(path))
     with pytest.raises(ValueError, match="pattern_pick is 'first' or 'combine', not 'best'"):
         CoarseToFineCMA(pattern_pick="best")
+
+
+class _Analytic:
+    """E(u) written out, on the unit box (``from_unit`` the identity): a hand-worked case for the
+    compass search's arithmetic, counting its single and batched evaluations."""
+
+    def __init__(self, e):
+        self.e, self.calls = e, {"energy": 0, "energies": 0}
+        self.params = type("P", (), {"from_unit": staticmethod(lambda u: np.asarray(u, float))})()
+
+    def energy(self, u):
+        self.calls["energy"] += 1
+        return self.e(u)
+
+    def energies(self, us):
+        self.calls["energies"] += 1
+        return np.array([self.e(u) for u in us])
+
+
+def test_compass_combine_by_hand():
+    from workbench.optimize.cmaes import CoarseToFineCMA
+
+    def f(x, coupled=False):  # x0 improves both ways (−0.1 up, −0.2 down); x1 wants 0.85, x2 0.7
+        f0 = -(x[0] - 0.5) if x[0] >= 0.5 else -2 * (0.5 - x[0])
+        return f0 + (x[1] - 0.85) ** 2 + (x[2] - 0.7) ** 2 + (1.0 if coupled and x[0] < 0.45 and x[2] > 0.55 else 0.0)
+
+    def moves(u):  # ±0.1 on each coordinate, a clipped one left out, as the search builds them
+        out = []
+        for i in range(3):
+            for sign in (1, -1):
+                v = u.copy()
+                v[i] = np.clip(v[i] + sign * 0.1, 0, 1)
+                if v[i] != u[i]:
+                    out.append(v)
+        return out
+
+    u = np.array([0.5, 1.0, 0.5])  # x1 at its bound: its + move is not there
+    e = f(u)
+    obj = _Analytic(f)
+    v, ev = CoarseToFineCMA._combined(obj, moves(u), e, u)
+    # x0 down (gain 0.2 beats 0.1 up), x1 down (0.0225 → 0.0025), x2 up (0.04 → 0.01), all at once
+    np.testing.assert_allclose(v, [0.4, 0.9, 0.6], atol=1e-15)
+    assert ev == pytest.approx(-0.2 + 0.05**2 + 0.1**2) and obj.calls == {"energy": 1, "energies": 1}
+    # coupled so that the three together cost 1 more: the best single move (x0 down) instead
+    obj = _Analytic(lambda x: f(x, coupled=True))
+    v, ev = CoarseToFineCMA._combined(obj, moves(u), e, u)
+    np.testing.assert_allclose(v, [0.4, 1.0, 0.5], atol=1e-15)
+    assert ev == pytest.approx(-0.2 + 0.15**2 + 0.2**2)
+    # one coordinate helps (x2 up): its move, with no extra evaluation; none helps: (None, e)
+    u = np.array([0.3, 0.85, 0.5])
+    obj = _Analytic(lambda x: (x[0] - 0.3) ** 2 + (x[1] - 0.85) ** 2 + (x[2] - 0.7) ** 2)
+    v, ev = CoarseToFineCMA._combined(obj, moves(u), obj.e(u), u)
+    np.testing.assert_allclose(v, [0.3, 0.85, 0.6], atol=1e-15)
+    assert obj.calls == {"energy": 0, "energies": 1}
+    w = np.array([0.3, 0.85, 0.7])
+    assert CoarseToFineCMA._combined(obj, moves(w), obj.e(w), w) == (None, obj.e(w))
 
 
 def test_no_coarse_stage_when_it_has_no_evaluations(three_blocks):

@@ -171,6 +171,16 @@ def test_profiles_read_the_continuous_balconies():
     y = 10 - (np.arange(H_PX) + 0.5) * 10 / H_PX
     wide = [y[r] for r in range(H_PX) if (rendered[r, 40:200] == balcony).mean() > 0.9]
     assert sorted({int((v - 1.25) // 1.05) + 1 for v in wide}) == [2, 7]
+    # bands 0.45 high on a 0.45 sill over single balconies of 0.1: the windows show only ground +
+    # sill, and the sill the rows and the single balconies propose is shorter than the band, so it
+    # grows to hold it (until 2026-12-20 the band was held to that sill: 0.12 here), the windows
+    # staying where they are
+    tall, _ = _scene({**truth, "ground.height": 1.2, "window.sill": 0.45, "balcony.height": 0.1, "band.height": 0.45})
+    guess = profile_starts(tall.parameters, tall.likelihood, A.facade_size(W_PX, H_PX))[0]
+    assert (guess["band.lower"], guess["band.upper"]) == (2, 1)
+    assert abs(guess["band.height"] - 0.45) <= 0.55 / 39 + 2 * 10 / H_PX, guess["band.height"]
+    assert guess["window.sill"] >= guess["band.height"]
+    assert abs(guess["ground.height"] + guess["window.sill"] - 1.65) <= 2 * 10 / H_PX
     # balconies under the windows only: no band proposed
     plain, _ = _scene({**truth, "band.lower": 0, "band.upper": 0})
     guess = profile_starts(plain.parameters, plain.likelihood, A.facade_size(W_PX, H_PX))[0]

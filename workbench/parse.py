@@ -26,8 +26,9 @@ if TYPE_CHECKING:
 # bands and counts, CMA-ES and a compass search refine; at half the photo's resolution (scored at
 # full resolution). No wide CMA-ES after the sweeps, one compass search and no narrow CMA-ES rounds
 # after it (chosen on 40–49: grammar 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 9.4 s a fit; README).
-# The compass search combines its axis moves and stops at a step of 4·10⁻³ (2026-12-20; oracle on
-# 1–49 88.11 → 88.12 %, fits on 40–49 81.90 → 82.01 %, 3,637 → 2,408 evaluations a fit)
+# The compass search combines its axis moves and stops below 4·10⁻³, its last step 5·10⁻³
+# (2026-12-20; oracle on 1–49 88.11 → 88.12 %, fits on 40–49 81.90 → 82.01 %, 3,637 → 2,408
+# evaluations a fit)
 FIT = {"method": "robust", "scale": 0.5, "start": "profiles",
        "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 0, "mid_evals": 300,
                     "fine_rounds": 0, "pattern_pick": "combine", "pattern_min": 4e-3}}  # fmt: skip

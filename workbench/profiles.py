@@ -243,8 +243,7 @@ def balconies(cost: np.ndarray, size: tuple[float, float], layout: dict[str, flo
     width, height = size
     h_px, w_px = cost.shape
     ground, storey, sill = layout["ground.height"], layout["floor.height"], layout["window.sill"]
-    room = min(params["window.sill"].max, storey - layout["window.height"],
-               sill + ground - params["ground.height"].min)  # the tallest sill the storey allows
+    room = _sill_room(layout, params)
     bottoms = ground + sill + storey * np.arange(_round(layout["floors"]))  # the window rows' feet
     cols = window_columns(layout, width, w_px)
     if room <= 0 or not cols.any():
@@ -258,8 +257,7 @@ def balconies(cost: np.ndarray, size: tuple[float, float], layout: dict[str, flo
     bh = float(tall[np.argmin(total)])
     y = height - (np.arange(h_px) + 0.5) * (height / h_px)  # each pixel row's height, bottom up
     under = ((y[:, None] > bottoms - bh) & (y[:, None] < bottoms)).any(1)
-    new_sill = max(sill, bh)
-    out = {"balcony.height": bh, "window.sill": new_sill, "ground.height": ground + sill - new_sill}
+    out = {"balcony.height": bh, **_grown_sill(layout, bh)}
     if not under.any():  # balconies thinner than a pixel row: nothing to read their width from
         return out
     Sx = _cumulative(cost[under].mean(0), width)
@@ -268,6 +266,22 @@ def balconies(cost: np.ndarray, size: tuple[float, float], layout: dict[str, flo
                      k, layout.get("side.bay", 0.0))  # fmt: skip
     fills = _axis(params, "balcony.fill", GRID["balcony"])
     return {**out, "balcony.fill": float(fills[np.argmin(_window_cost(Sx, groups, fills))])}
+
+
+def _sill_room(layout: dict[str, float], params: ParameterSet) -> float:
+    """The tallest sill a layout's storeys allow, its windows staying where they are (the ground
+    floor gives up what the sill gains): below every storey's window, the attic's included."""
+    room = min(params["window.sill"].max, layout["floor.height"] - layout["window.height"],
+               layout["window.sill"] + layout["ground.height"] - params["ground.height"].min)  # fmt: skip
+    if "attic.window.height" in layout:  # the start makes the attic a storey of floor.height
+        room = min(room, layout["floor.height"] - layout["attic.window.height"])
+    return room
+
+
+def _grown_sill(layout: dict[str, float], height: float) -> dict[str, float]:
+    """The sill grown to hold something ``height`` tall hung from it, the ground floor shorter by as much."""
+    sill = max(layout["window.sill"], height)
+    return {"window.sill": sill, "ground.height": layout["ground.height"] + layout["window.sill"] - sill}
 
 
 def bands(cost: np.ndarray, size: tuple[float, float], layout: dict[str, float],
@@ -287,7 +301,7 @@ def bands(cost: np.ndarray, size: tuple[float, float], layout: dict[str, float],
     B = _cumulative(cost[:, window_columns(layout, width, w_px, balconies=True)].sum(1)[::-1], height)
     single = B(feet) - B(feet - layout["balcony.height"])  # (floors,) each storey's own balconies
     tall = _axis(params, "band.height", GRID["balcony"])
-    tall = tall[tall <= layout["window.sill"]][:, None]
+    tall = tall[tall <= max(layout["window.sill"], _sill_room(layout, params))][:, None]  # the sill grows to hold it
     if not len(tall):
         return {}
     gain = np.minimum(A(feet) - A(feet - tall) - single, 0.0)  # (heights, floors): < 0 where a band wins
@@ -304,8 +318,10 @@ def bands(cost: np.ndarray, size: tuple[float, float], layout: dict[str, float],
                 best = (float(total[j]), lower, upper, j)
     _, lower, upper, j = best
     out = {"band.lower": float(lower), "band.upper": float(upper)}
-    return out if not (lower or upper) else {**out, "band.height": float(tall[j, 0]),
-                                             "band.window.height": layout["window.height"]}  # fmt: skip
+    if not (lower or upper):
+        return out
+    return {**out, "band.height": float(tall[j, 0]), "band.window.height": layout["window.height"],
+            **_grown_sill(layout, float(tall[j, 0]))}  # fmt: skip
 
 
 def profile_starts(params: ParameterSet, likelihood: Likelihood, size: tuple[float, float],
@@ -339,7 +355,8 @@ def profile_starts(params: ParameterSet, likelihood: Likelihood, size: tuple[flo
     h_px, w_px = cost.shape  # a column layout's cost grows with the width, a storey's with the height
     starts = sorted(((a / w_px + b / h_px, {**c, **r}) for a, c in cols for b, r in storeys), key=lambda t: t[0])
     bcost = balcony_cost(likelihood) if free.issuperset(BALCONY) else None
-    starts = [g if bcost is None else {**g, **balconies(bcost, size, g, params)} for _, g in starts]
+    starts = [g if bcost is None else {**g, **balconies(bcost, size, {**params.as_dict(), **g}, params)}
+              for _, g in starts]  # fmt: skip
     if bcost is not None and free.issuperset(BAND):
         starts = [{**g, **bands(bcost, size, {**params.as_dict(), **g}, params)} for g in starts]
     return [_clipped(params, {**g, **{k: g["floor.height"] for k in STOREY if k in free}}) for g in starts]
