@@ -227,7 +227,10 @@ class Objective(Problem):
         twin = None
         if isinstance(models, ModelBatch):  # twins (the same model and view) are rendered once
             first, twin = models.distinct([np.asarray(t)[self.n_model :].tobytes() for t in thetas])
-            models, cameras = models.take(first), [cameras[i] for i in first]
+            if len(first) == len(models):  # no twins: keep the batch as it is, no copies
+                twin = None
+            else:
+                models, cameras = models.take(first), [cameras[i] for i in first]
         maps = self.renderer.render_models(models, cameras, self.label_ids)
         self._counts.add(renders=len(maps))
         totals = np.array([self.energy_fn.total(lm) for lm in maps])
