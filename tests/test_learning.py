@@ -179,17 +179,20 @@ def test_bench_artdeco_cli_on_a_fixture_facade(tmp_path, capsys):
     assert rc == 0
     doc = json.loads(out.read_text())
     assert doc["images"] == 1 and doc["split"] == "test" and doc["settings"]["quick"]
-    acc = {v: doc[v]["pixel_accuracy_pooled"] for v in ("classifier", "grammar", "guided", "oracle", "perspective")}
+    rows = ("classifier", "grammar", "instances", "guided", "oracle", "oracle_instances", "perspective")
+    acc = {v: doc[v]["pixel_accuracy_pooled"] for v in rows}
     # trained on two photos, auto-context's last stage already beats its first on a held-out
     # facade; the grammar fitted to the truth itself does better than either (the quick fit to
     # the likelihoods is a smoke run: no order is claimed for it)
     assert acc["oracle"] > acc["classifier"] > doc["classifier"]["stage1"]["pixel_accuracy_pooled"], acc
     assert acc["oracle"] > acc["grammar"] and acc["oracle"] > 0.8, acc
+    # the oracle's windows, balconies, door and shop moved one by one to the truth itself
+    assert acc["oracle_instances"] > acc["oracle"], acc
     # the perspective fit is a quick one to weak likelihoods too (no order is claimed: on real facades
     # with auto-context it does not beat the classifier either, README); a camera or warp gone wrong
     # leaves the model off the labelled facade, every pixel a miss
     assert acc["perspective"] > 0.3 and doc["perspective"]["classifier"]["pixel_accuracy_pooled"] > 0.3, acc
-    for v in ("classifier", "grammar", "guided", "oracle", "perspective"):
+    for v in rows:
         assert set(doc[v]["per_class"]) <= set(A.CLASSES) and 0 <= doc[v]["mean_iou"] <= doc[v]["pixel_accuracy_pooled"]
         assert doc[v]["class_average"] == pytest.approx(np.mean(list(doc[v]["per_class"].values())))
         assert doc[v]["seconds_per_image"] > 0
@@ -218,10 +221,11 @@ def test_bench_artdeco_cross_validation_folds(tmp_path, capsys):
             "coarse_evals": 30, "mid_evals": 20, "fine_rounds": 0, "pattern_min": 0.05}}  # a smoke fit
     doc = run(FIXTURES, limit=1, workers=1, classifier="forest", skip=("oracle", "perspective"), cv5=True,
               fit=tiny, log=lambda *a: None)  # fmt: skip
-    assert "oracle" not in doc and "perspective" not in doc and doc["settings"]["skipped"] == ["oracle", "perspective"]
+    assert not {"oracle", "oracle_instances", "perspective"} & set(doc)
+    assert doc["settings"]["skipped"] == ["oracle", "perspective"]
     cv = doc["cv5"]
     assert [f["facades"] for f in cv["folds"]] == [[1], [2], [50]] and cv["images"] == 3
-    for v in ("classifier", "grammar", "guided"):
+    for v in ("classifier", "grammar", "instances", "guided"):
         per_fold = [f[v] for f in cv["folds"]]
         assert min(per_fold) <= cv[v]["pixel_accuracy_pooled"] <= max(per_fold)
     # the fold holding facade 50 scores what the fixed split scores: both train on facades 1 and 2
@@ -386,7 +390,8 @@ def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
     photo = FIXTURES / "images" / "facade_50.png"
     assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "artdeco.psml"), "--classifier",
                  str(clf_path), "--quick", "--out", str(out)]) == 0  # fmt: skip
-    for name in ("labels.png", "guided.png", "overlay.png", "model.glb", "params.properties", "result.json"):
+    written = ("labels.png", "guided.png", "instances.png", "overlay.png", "model.glb", "params.properties", "result.json")
+    for name in written:
         assert (out / name).is_file(), name
     truth = read_image(FIXTURES / "labels" / "facade_50.png")
     fitted = read_image(out / "labels.png")
@@ -398,6 +403,10 @@ def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
 
     q = from_probabilities(photo_likelihoods(read_image(photo, mode="RGB"), A.LABELS, clf), A.LABELS).prob
     np.testing.assert_array_equal(read_image(out / "guided.png"), guided_labels(q, fitted))
+    # instances.png: the written labels' windows, balconies, door and shop moved to those likelihoods
+    from workbench.instances import refine_instances
+
+    np.testing.assert_array_equal(read_image(out / "instances.png"), refine_instances(fitted, q, A.LABELS))
     doc = json.loads((out / "result.json").read_text())
     W, H = A.facade_size(truth.shape[1], truth.shape[0])
     assert doc["params"]["facade.width"] == pytest.approx(W) and doc["params"]["facade.height"] == pytest.approx(H)

@@ -12,12 +12,15 @@ scores these label maps against the ground truth (unlabelled pixels left out):
   (frontal camera), divided by the label frequencies first
   (:func:`~workbench.artdeco.pixel_likelihoods`), from the layout their profiles propose
   (:mod:`workbench.profiles`) — the paper's output;
+- ``instances``: the fitted label map with each window, balcony, door and shop moved to those
+  likelihoods on its own (:mod:`workbench.instances`), in its own row;
 - ``guided``: those likelihoods with the fitted label map as a prior (:mod:`workbench.guided`),
   in its own row;
 - ``oracle``: the grammar fitted to likelihoods made from the truth — what the grammar can express;
+  ``oracle_instances``: its instances moved to the truth the same way;
 - ``perspective``: photo and truth warped to a turned camera, classified and fitted there.
 
-``cv5`` (on request) repeats classifier, grammar and guided in a 5-fold cross-validation over
+``cv5`` (on request) repeats classifier, grammar, instances and guided in a 5-fold cross-validation over
 every facade of the dataset, the folds fixed by :data:`FOLDS`.
 """
 
@@ -34,9 +37,10 @@ from .likelihood import EPS
 from .metrics import confusion, scores_from_confusion
 from .parse import FIT, QUICK_FIT, fit_facade
 
-VARIANTS = ("classifier", "grammar", "guided", "oracle", "perspective")
+VARIANTS = ("classifier", "grammar", "instances", "guided", "oracle", "oracle_instances", "perspective")
 OPTIONAL = ("oracle", "perspective")  # what ``skip`` may leave out (each a fit per facade)
-CV5 = ("classifier", "grammar", "guided")  # the variants that depend on the training facades
+NEEDS = {"oracle_instances": "oracle"}  # a variant made from another's fit, skipped with it
+CV5 = ("classifier", "grammar", "instances", "guided")  # the variants that depend on the training facades
 # the cross-validation's folds, fixed: facade i is in fold (i − 1) mod 5 (1, 6, 11, … in fold 0)
 FOLDS = tuple(tuple(range(k + 1, 80, 5)) for k in range(5))
 
@@ -121,6 +125,7 @@ def _facade(job: tuple, clf) -> dict:
 
 def _one_facade(job: tuple, clf) -> dict:
     from .guided import guided_labels
+    from .instances import refine_instances
 
     data, i, yaw, pitch, settings, skip, grammar = job
     n = len(A.CLASSES)
@@ -139,9 +144,16 @@ def _one_facade(job: tuple, clf) -> dict:
     t = time.perf_counter()  # the likelihoods as the fit saw them (clipped below at EPS)
     out["maps"]["guided"] = A.to_classes(guided_labels(np.clip(lik, EPS, 1.0), fitted))
     out["seconds"]["guided"] = time.perf_counter() - t
+    t = time.perf_counter()
+    out["maps"]["instances"] = A.to_classes(refine_instances(fitted, lik, A.LABELS))
+    out["seconds"]["instances"] = time.perf_counter() - t
     if "oracle" not in skip:
-        fitted, out["fits"]["oracle"] = fit_labels(front, A.oracle_probabilities(front.truth), settings, grammar)
+        truth = A.oracle_probabilities(front.truth)
+        fitted, out["fits"]["oracle"] = fit_labels(front, truth, settings, grammar)
         out["maps"]["oracle"] = A.to_classes(fitted)
+        t = time.perf_counter()
+        out["maps"]["oracle_instances"] = A.to_classes(refine_instances(fitted, truth, A.LABELS))
+        out["seconds"]["oracle_instances"] = time.perf_counter() - t
     turned = A.problem(Path(data), i, perspective=True, yaw=yaw, pitch=pitch) if "perspective" not in skip else None
     if turned is not None:
         t = time.perf_counter()
@@ -176,7 +188,10 @@ def _seconds(r: dict, variant: str) -> float:
     s = r["seconds"]
     fit = r["fits"].get(variant, {}).get("seconds", 0.0)
     grammar = s["classifier"] + r["fits"]["grammar"]["seconds"]
-    return {"classifier": s["classifier"], "grammar": grammar, "guided": grammar + s["guided"], "oracle": fit,
+    if variant == "oracle_instances":
+        return r["fits"]["oracle"]["seconds"] + s["oracle_instances"]
+    return {"classifier": s["classifier"], "grammar": grammar, "instances": grammar + s["instances"],
+            "guided": grammar + s["guided"], "oracle": fit,
             "perspective": s.get("perspective_classifier", 0.0) + fit}[variant]  # fmt: skip
 
 
@@ -277,7 +292,7 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
                                log=log, grammar=grammar) if cv5 else None  # fmt: skip
     doc: dict = {"images": len(results), "split": split, "seconds": time.perf_counter() - t0,
                  "wall_seconds_per_image": wall, "workers": workers}
-    doc.update(_scored(results, [v for v in VARIANTS if v not in skip]))
+    doc.update(_scored(results, [v for v in VARIANTS if v not in skip and NEEDS.get(v) not in skip]))
     if "perspective" not in skip:
         doc["perspective"]["classifier"] = scores([r["cm"]["perspective_classifier"] for r in results])
     if "classifier_stage1" in results[0]["cm"]:

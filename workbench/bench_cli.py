@@ -168,7 +168,7 @@ def register(sub) -> None:
     c.add_argument("--skip", type=_variants, default=(), metavar="oracle,perspective",
                    help="leave these variants out (each costs a fit per facade)")
     c.add_argument("--cv5", action="store_true", help="also a 5-fold cross-validation over every facade "
-                   "(classifier, grammar, guided; five trainings)")  # fmt: skip
+                   "(classifier, grammar, instances, guided; five trainings)")  # fmt: skip
     c.add_argument("--grammar", metavar="G.psml",
                    help="the facade grammar to fit (default: grammars/artdeco_groups.psml; it must read "
                         "facade.width and facade.height)")  # fmt: skip

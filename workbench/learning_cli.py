@@ -115,20 +115,24 @@ def cmd_parse(args) -> int:
     if not Path(args.photo).is_file():
         raise ValueError(f"{args.photo}: no such photo")
     from .guided import guided_labels
+    from .instances import CLASSES, refine_instances
     from .io import write_image_atomic
     from .overlay import label_image
 
     scene, obj, result = parse(args.photo, args.grammar, classifier=args.classifier, scribbles=args.scribbles,
                                settings=QUICK_FIT if args.quick else FIT)  # fmt: skip
 
-    def guided(folder: Path) -> None:  # the likelihoods with the fitted labels as a prior
-        lm = guided_labels(scene.likelihood.prob, obj.label_map(result.theta))
-        write_image_atomic(folder / "guided.png", label_image(lm, scene.labels))
+    def extra(folder: Path) -> None:  # the segmentations built on the fitted labels
+        fitted, prob = obj.label_map(result.theta), scene.likelihood.prob
+        write_image_atomic(folder / "guided.png", label_image(guided_labels(prob, fitted), scene.labels))
+        moved = refine_instances(fitted, prob, scene.labels, tuple(c for c in CLASSES if c in scene.labels))
+        write_image_atomic(folder / "instances.png", label_image(moved, scene.labels))
 
     doc = write_fit(scene, obj, result, args.out, command=f"workbench parse {args.photo} --grammar {args.grammar}",
-                    extra=guided)  # fmt: skip
+                    extra=extra)  # fmt: skip
     print(f"parse: {result.method} fit in {result.seconds:.1f} s, E {doc['energy']:.1f}; "
-          f"labels.png, guided.png, overlay.png, model.glb, params.properties, result.json → {args.out}")  # fmt: skip
+          f"labels.png, guided.png, instances.png, overlay.png, model.glb, params.properties, result.json "
+          f"→ {args.out}")  # fmt: skip
     return 0
 
 
