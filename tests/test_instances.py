@@ -117,5 +117,14 @@ def test_bad_input_is_refused_with_what_is_wrong():
         refine_instances(lm, np.ones((8, 9, 10)), LABELS)
     with pytest.raises(ValueError, match="cannot refine chimney: the labels are background, door"):
         refine_instances(lm, likelihood_of(lm), LABELS, classes=("window", "chimney"))
+    # by default the classes the labels lack are left out: a grammar without shops or doors
+    few = ("background", "window", "wall")
+    small = np.full((20, 20), 2, np.uint8)
+    small[5:10, 5:10] = 1
+    truth = np.full_like(small, 2)
+    truth[6:11, 5:10] = 1
+    p = np.full((3, 20, 20), 0.1)
+    np.put_along_axis(p, truth[None].astype(np.int64), 0.8, 0)
+    np.testing.assert_array_equal(refine_instances(small, p, few, reach=0.1), truth)
     with pytest.raises(ValueError, match=r"reach is a fraction of the photo's height in \[0, 1\), not 1.5"):
         refine_instances(lm, likelihood_of(lm), LABELS, reach=1.5)

@@ -65,10 +65,11 @@ def best_box(G: np.ndarray, box: tuple[int, int, int, int], reach: int) -> tuple
 
 
 def refine_instances(label_map: np.ndarray, likelihood: np.ndarray, labels: tuple[str, ...],
-                     classes: tuple[str, ...] = CLASSES, reach: float = REACH,
+                     classes: tuple[str, ...] | None = None, reach: float = REACH,
                      penalty: float = PENALTY) -> np.ndarray:  # fmt: skip
     """The label map (H, W; indices into ``labels``) with each instance of ``classes`` moved to
     the evidence (module docstring). ``likelihood`` (L, H, W): p(x | L), as the fit saw it;
+    ``classes``: those to move, in order (default: those of :data:`CLASSES` that ``labels`` has);
     ``reach``: how far an edge may move, as a fraction of the photo's height."""
     from scipy import ndimage as ndi
 
@@ -76,6 +77,7 @@ def refine_instances(label_map: np.ndarray, likelihood: np.ndarray, labels: tupl
     p = np.asarray(likelihood, np.float64)
     if p.shape != (len(labels), *lm.shape):
         raise ValueError(f"likelihoods {p.shape} do not match {len(labels)} labels over the label map {lm.shape}")
+    classes = tuple(c for c in CLASSES if c in labels) if classes is None else tuple(classes)
     unknown = [c for c in classes if c not in labels]
     if unknown:
         raise ValueError(f"cannot refine {', '.join(unknown)}: the labels are {', '.join(labels)}")

@@ -115,7 +115,7 @@ def cmd_parse(args) -> int:
     if not Path(args.photo).is_file():
         raise ValueError(f"{args.photo}: no such photo")
     from .guided import guided_labels
-    from .instances import CLASSES, refine_instances
+    from .instances import refine_instances
     from .io import write_image_atomic
     from .overlay import label_image
 
@@ -125,7 +125,7 @@ def cmd_parse(args) -> int:
     def extra(folder: Path) -> None:  # the segmentations built on the fitted labels
         fitted, prob = obj.label_map(result.theta), scene.likelihood.prob
         write_image_atomic(folder / "guided.png", label_image(guided_labels(prob, fitted), scene.labels))
-        moved = refine_instances(fitted, prob, scene.labels, tuple(c for c in CLASSES if c in scene.labels))
+        moved = refine_instances(fitted, prob, scene.labels)
         write_image_atomic(folder / "instances.png", label_image(moved, scene.labels))
 
     doc = write_fit(scene, obj, result, args.out, command=f"workbench parse {args.photo} --grammar {args.grammar}",
