@@ -128,3 +128,33 @@ def test_bad_input_is_refused_with_what_is_wrong():
     np.testing.assert_array_equal(refine_instances(small, p, few, reach=0.1), truth)
     with pytest.raises(ValueError, match=r"reach is a fraction of the photo's height in \[0, 1\), not 1.5"):
         refine_instances(lm, likelihood_of(lm), LABELS, reach=1.5)
+
+
+def test_a_dormer_gives_its_pixels_back_to_the_roof_and_an_instance_never_vanishes():
+    roof, door = LABELS.index("roof"), LABELS.index("door")
+    # a dormer window in the roof, at the photo's top edge: its surroundings are roof, so the rows
+    # it leaves become roof (not wall); the evidence has it 2 px lower and cut by the border
+    fitted = np.full((40, 40), WALL, np.uint8)
+    fitted[:12] = roof
+    fitted[0:6, 10:16] = WINDOW
+    truth = fitted.copy()
+    truth[0:6, 10:16] = roof
+    truth[2:8, 10:16] = WINDOW
+    got = refine_instances(fitted, likelihood_of(truth), LABELS, classes=("window",), reach=3 / 40)
+    np.testing.assert_array_equal(got, truth)
+    # a window with no evidence at all, walled in by a door column and a balcony: its cheapest
+    # box within reach is a box of their pixels only; it stays where it was rather than vanish
+    fitted = np.full((30, 30), WALL, np.uint8)
+    fitted[8:10, 8:10] = WINDOW
+    fitted[10:12, 5:15] = BALCONY
+    fitted[4:10, 6:8] = door
+    truth = fitted.copy()
+    truth[8:10, 8:10] = WALL
+    got = refine_instances(fitted, likelihood_of(truth), LABELS, classes=("window",), reach=2 / 30)
+    np.testing.assert_array_equal(got, fitted)
+    # on a small photo the default reach (1 % of the height) is still a pixel
+    fitted = np.full((20, 20), WALL, np.uint8)
+    fitted[5:10, 5:10] = WINDOW
+    truth = np.full_like(fitted, WALL)
+    truth[6:11, 5:10] = WINDOW
+    np.testing.assert_array_equal(refine_instances(fitted, likelihood_of(truth), LABELS), truth)

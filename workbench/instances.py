@@ -3,16 +3,22 @@ evidence on its own.
 
 A grammar says what repeats: every window of a storey shares its height, every bay its fill. Real
 facades vary per instance by a few pixels (a window set lower, a balcony wider), which no shared
-parameter can say; fitted to the truth itself, the Art-deco grammar gets 88 % of the pixels of
-facades 1–49 right, and moving its instances one by one afterwards 95 % (README). So after the fit,
-each instance — a connected component of one class in the fitted label map of a rectified photo,
-a rectangle there — gets the box whose edges lie within ``reach`` × the photo's height of its own
-and that costs least under the fit's energy: Σ over the box of D_c − D_u, D = −log p(x | L), c the
-instance's class and u the label around it (what the box's pixels are when the instance leaves
-them). The box takes only pixels of its own instance or of u; each pixel of another label inside it
-costs ``penalty`` nats and stays as it was, so an instance grows over wall but not over its
-neighbours. Box sums come from an integral image, so a search costs O(reach²) lookups per pair of
-opposite edges; the two pairs are searched in turn until neither moves.
+parameter can say; fitted to the truth itself, the Art-deco grammar gets 88.3 % of the pixels of
+facades 1–49 right, and moving its instances one by one afterwards 93.3 % (README). So after the
+fit, each instance — a connected component of one class in the fitted label map of a rectified
+photo, a rectangle there unless two of one class touch — gets the box whose edges lie within
+``reach`` × the photo's height (at least a pixel) of its own and that costs least under the fit's
+energy: Σ over the box of D_c − D_u, D = −log p(x | L), c the instance's class and u the label
+most of its surroundings have (what its pixels become when it leaves them: wall, or roof around a
+dormer). The box takes only pixels of its own instance or of u; each pixel of another label
+inside it costs ``penalty`` nats and stays as it was, so an instance grows over wall but not over
+its neighbours. Box sums come from an integral image, so a search costs O(reach²) lookups per
+pair of opposite edges; the two pairs are searched in turn until neither moves.
+
+What it cannot do: touching instances of one class are one instance, moved as one box (their
+notches filled); a box may reach past a neighbour thinner than the reach to u's pixels beyond it
+(the instance then comes out in two pieces); an instance whose best box would hold none of its
+own or u's pixels stays where it was (an instance never vanishes).
 
 This is a segmentation built on the grammar's, not the grammar's own output (the paper's labels),
 and it assumes a rectified view: ``bench artdeco`` reports it in rows of its own (``instances``,
@@ -86,7 +92,7 @@ def refine_instances(label_map: np.ndarray, likelihood: np.ndarray, labels: tupl
     from .likelihood import EPS
 
     D = -np.log(np.clip(p, EPS, 1.0))
-    R = int(round(reach * lm.shape[0]))
+    R = max(1, int(round(reach * lm.shape[0]))) if reach > 0 else 0
     out = lm.copy()
     for name in classes:
         c = labels.index(name)
@@ -104,9 +110,12 @@ def refine_instances(label_map: np.ndarray, likelihood: np.ndarray, labels: tupl
             free = mine | (out[win] == u)
             G = np.where(free, D[c][win] - D[u][win], penalty)
             a, b, e, f = best_box(G, (r0 - y0, r1 - y0, c0 - x0, c1 - x0), R)
+            take = np.zeros_like(mine)
+            take[a:b, e:f] = True
+            take &= free
+            if not take.any():  # a box of other labels' pixels only: the instance stays as it was
+                continue
             local = out[win]  # a view: writes go to out
             local[mine] = u
-            inside = np.zeros_like(mine)
-            inside[a:b, e:f] = True
-            local[inside & free] = c
+            local[take] = c
     return out
