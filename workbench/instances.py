@@ -53,7 +53,7 @@ def best_box(G: np.ndarray, box: tuple[int, int, int, int], reach: int) -> tuple
     rows0, rows1 = np.clip(r0 + d, 0, h), np.clip(r1 + d, 0, h)
     cols0, cols1 = np.clip(c0 + d, 0, w), np.clip(c1 + d, 0, w)
     best = _box_sum(S, r0, r1, c0, c1)
-    for _ in range(16):  # each turn lowers the sum or ends the search; 16 turns were never needed
+    for _ in range(16):  # a bound: each turn lowers the sum or ends the search
         moved = False
         tot = _box_sum(S, rows0[:, None], rows1[None, :], c0, c1)
         tot = np.where(rows1[None, :] > rows0[:, None], tot, np.inf)
