@@ -171,3 +171,19 @@ def test_the_cost_view_shows_its_colour_scale(browser, workbench):
     wait_for(lambda: workbench.view_mode == "cost")
     page.get_by_text("cost, nats per pixel").wait_for(timeout=10_000)
     page.close()
+
+
+def test_the_guided_view_is_offered_and_instances_only_where_a_scene_has_windows(browser, workbench):
+    import numpy as np
+
+    from workbench.viewer.drawing import view_image
+
+    page = open_page(browser, workbench)
+    page.get_by_label("view", exact=True).click()
+    assert page.get_by_role("option", name="instances", exact=True).count() == 0  # three_blocks: no window
+    page.get_by_role("option", name="guided", exact=True).click()
+    wait_for(lambda: workbench.view_mode == "guided")
+    st = workbench.state
+    want = view_image(st.shown, st.shown_objective.energy_fn, workbench.label_map, "guided")
+    wait_for(lambda: np.array_equal(workbench.current_view, want))
+    page.close()

@@ -94,6 +94,10 @@ def test_opening_facade_after_three_blocks_leaves_none_of_its_nodes(page, wb):
     assert not old & nodes, old & nodes
     # the open tab stays the Scene tab (the page is not rebuilt)
     assert page.get_by_role("tab", name="Scene").get_attribute("aria-selected") == "true"
+    # a scene with windows: the page now offers the instances view too
+    page.get_by_label("view", exact=True).click()
+    page.get_by_role("option", name="instances", exact=True).wait_for(timeout=10_000)
+    page.keyboard.press("Escape")
 
 
 def test_look_through_camera_puts_the_photo_behind_the_model(page, wb):

@@ -355,3 +355,51 @@ def test_a_stored_classifier_under_the_root_gives_the_shown_photo_its_likelihood
     with pytest.raises(InputError, match="not one of the offered choices"):
         wb.panels._apply_stored()
     wb.open_scene("three_blocks")
+
+
+def _facade_with(prob):
+    from dataclasses import replace
+
+    from workbench.likelihood import from_probabilities
+    from workbench.scene import load_scene
+
+    scene = load_scene(DATASETS / "facade")
+    return replace(scene, likelihood=from_probabilities(prob, scene.labels))
+
+
+def _evidence(truth, n=3, sure=0.5):
+    """p = ``sure`` for the label ``truth`` says, the rest shared by the other labels."""
+    p = np.full((n, *truth.shape), (1 - sure) / (n - 1), np.float32)
+    np.put_along_axis(p, truth[None].astype(np.int64), sure, 0)
+    return p
+
+
+def test_the_guided_and_instances_views_show_those_segmentations_of_the_fitted_labels():
+    # the facade scene (background, wall, window), 640×480; a hand-drawn "fitted" map: wall with
+    # one window at rows 100–139, columns 200–259
+    from workbench.energy import EnergyFunction
+    from workbench.overlay import overlay
+    from workbench.viewer.drawing import instance_labels, view_image
+
+    lm = np.ones((480, 640), np.uint8)
+    lm[100:140, 200:260] = 2
+    # instances: the window's evidence sits 3 rows lower; the reach (1 % of 480 rows: 5) covers it
+    ev = lm.copy()
+    ev[100:140] = 1
+    ev[103:143, 200:260] = 2
+    scene = _facade_with(_evidence(ev))
+    got = view_image(scene, EnergyFunction(scene.likelihood), lm, "instances")
+    np.testing.assert_array_equal(got, overlay(scene.image, ev, scene.labels))
+    # guided: evidence agreeing weakly with the map everywhere, but sure of a window (0.95
+    # against 0.025) in a square the map calls wall, far from its window: there the evidence
+    # outweighs the prior (log 38 against 0.25 · log 8), elsewhere the map stands
+    prob = _evidence(lm)
+    prob[:, 300:340, 400:440] = np.array([0.025, 0.025, 0.95], np.float32)[:, None, None]
+    want = lm.copy()
+    want[300:340, 400:440] = 2
+    scene = _facade_with(prob)
+    got = view_image(scene, EnergyFunction(scene.likelihood), lm, "guided")
+    np.testing.assert_array_equal(got, overlay(scene.image, want, scene.labels))
+    labels_view = view_image(scene, EnergyFunction(scene.likelihood), lm, "labels")
+    assert (got != labels_view).any()
+    assert instance_labels(scene.labels) and not instance_labels(("background", "block", "roof"))

@@ -109,12 +109,30 @@ def uncertainty(prob: np.ndarray) -> np.ndarray:
     return -(p * np.log(p)).sum(0) / np.log(max(len(prob), 2))
 
 
+def instance_labels(labels) -> bool:
+    """Whether a scene has a label :func:`~workbench.instances.refine_instances` moves (the
+    "instances" view is offered only then)."""
+    from ..instances import CLASSES
+
+    return any(c in labels for c in CLASSES)
+
+
 def view_image(scene: Scene, energy: EnergyFunction, label_map: np.ndarray | None, mode: str) -> np.ndarray:
     """The overlay for ``mode``: "labels", "label map", "cost", "classifier argmax" (of the
-    likelihoods), "uncertainty" (their entropy) or "mask: LABEL"."""
+    likelihoods), "uncertainty" (their entropy), "guided" (the grammar-guided labels,
+    :mod:`workbench.guided`), "instances" (each window, balcony, door and shop moved to the
+    likelihoods, :mod:`workbench.instances`) or "mask: LABEL"."""
     lm = label_map
     if lm is None or lm.shape != scene.image.shape[:2]:
         return scene.image
+    if mode == "guided":
+        from ..guided import guided_labels
+
+        return overlay(scene.image, guided_labels(scene.likelihood.prob, lm), scene.labels)
+    if mode == "instances" and instance_labels(scene.labels):
+        from ..instances import refine_instances
+
+        return overlay(scene.image, refine_instances(lm, scene.likelihood.prob, scene.labels), scene.labels)
     if mode == "cost":
         return heat(energy.cost_image(lm), vmax=7.0)
     if mode.startswith("mask: ") and mode[6:] in scene.labels:

@@ -16,6 +16,7 @@ from ..fit import truth_summary
 from ..optimize import METHODS
 from ..optimize.gd import GRADIENTS
 from .brush import ERASE
+from .drawing import instance_labels
 from .inputs import InputError, choice, fenced, number, read_upload, shown, upload_image, vector
 from .page import PAGE_HEAD, SHARED_NOTE, colour_scale, error_position, legend, numbered_listing
 
@@ -199,7 +200,8 @@ class Panels:
         """Point every scene-dependent widget at the app's (new) scene."""
         app = self.app
         labels = app.scene.labels
-        self._views = ("labels", "label map", "cost", "classifier argmax", "uncertainty",
+        self._views = ("labels", "label map", "cost", "classifier argmax", "uncertainty", "guided",
+                       *(("instances",) if instance_labels(labels) else ()),
                        *(f"mask: {lab}" for lab in labels))  # fmt: skip
         if self._view.value not in self._views:
             self._view.value = "labels"
