@@ -180,10 +180,13 @@ def test_the_guided_view_is_offered_and_instances_only_where_a_scene_has_windows
 
     page = open_page(browser, workbench)
     page.get_by_label("view", exact=True).click()
+    guided = page.get_by_role("option", name="guided", exact=True)
+    guided.wait_for(timeout=10_000)  # the options are shown: now their absence means something
     assert page.get_by_role("option", name="instances", exact=True).count() == 0  # three_blocks: no window
-    page.get_by_role("option", name="guided", exact=True).click()
+    guided.click()
     wait_for(lambda: workbench.view_mode == "guided")
     st = workbench.state
     want = view_image(st.shown, st.shown_objective.energy_fn, workbench.label_map, "guided")
+    assert not np.array_equal(want, view_image(st.shown, st.shown_objective.energy_fn, workbench.label_map, "labels"))
     wait_for(lambda: np.array_equal(workbench.current_view, want))
     page.close()

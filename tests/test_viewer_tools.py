@@ -383,23 +383,29 @@ def test_the_guided_and_instances_views_show_those_segmentations_of_the_fitted_l
 
     lm = np.ones((480, 640), np.uint8)
     lm[100:140, 200:260] = 2
-    # instances: the window's evidence sits 3 rows lower; the reach (1 % of 480 rows: 5) covers it
+    # instances: the window's evidence sits 8 rows lower, past the reach (1 % of 480 rows: 5), so
+    # the window moves down 5 rows, to neither the map nor the evidence; a window in the evidence
+    # only (no instance in the map) is not made
     ev = lm.copy()
     ev[100:140] = 1
-    ev[103:143, 200:260] = 2
+    ev[108:148, 200:260] = 2
+    ev[300:340, 400:440] = 2
     scene = _facade_with(_evidence(ev))
     got = view_image(scene, EnergyFunction(scene.likelihood), lm, "instances")
-    np.testing.assert_array_equal(got, overlay(scene.image, ev, scene.labels))
-    # guided: evidence agreeing weakly with the map everywhere, but sure of a window (0.95
-    # against 0.025) in a square the map calls wall, far from its window: there the evidence
-    # outweighs the prior (log 38 against 0.25 · log 8), elsewhere the map stands
+    want = np.ones_like(lm)
+    want[105:145, 200:260] = 2
+    np.testing.assert_array_equal(got, overlay(scene.image, want, scene.labels))
+    # guided: evidence agreeing with the map (0.5) but sure of a window (0.95 against 0.025) in a
+    # square the map calls wall, far from its window: there the evidence outweighs the prior
+    # (log 38 against 0.25 · log 8 = 0.52); in another such square it leans to window only
+    # slightly (0.40 against 0.35: log 8/7 = 0.13 < 0.52), and the map's wall stands
     prob = _evidence(lm)
     prob[:, 300:340, 400:440] = np.array([0.025, 0.025, 0.95], np.float32)[:, None, None]
+    prob[:, 300:340, 100:140] = np.array([0.25, 0.35, 0.40], np.float32)[:, None, None]
     want = lm.copy()
     want[300:340, 400:440] = 2
     scene = _facade_with(prob)
     got = view_image(scene, EnergyFunction(scene.likelihood), lm, "guided")
     np.testing.assert_array_equal(got, overlay(scene.image, want, scene.labels))
-    labels_view = view_image(scene, EnergyFunction(scene.likelihood), lm, "labels")
-    assert (got != labels_view).any()
+    assert (prob.argmax(0)[300:340, 100:140] == 2).all()  # what the evidence alone would say
     assert instance_labels(scene.labels) and not instance_labels(("background", "block", "roof"))

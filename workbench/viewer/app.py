@@ -421,21 +421,23 @@ class Workbench:
             self.renders_done += 1
         pooled = np.concatenate([f.label_map.ravel() for f in found]) if st.scene.others else lm
         per_view = {f.name: f.report.total for f in found} if st.scene.others else None
+        img = self.view_image(st)  # before the atomic block: a guided or instances view takes tens of ms
         with self.server.atomic():
             self.nodes.draw(model, st.scene.labels, obj.label_ids, self.panels.show_void, self.panels.model_opacity)
-            self._draw_images(st)
+            self._draw_images(st, img)
             self.panels.show_energy(rep, ms, st.objective.params.as_dict(theta), pooled, per_view)
 
     # -- drawing --------------------------------------------------------------------------------
     def view_image(self, st: Session | None = None) -> np.ndarray:
         """The image the overlay shows now: labels, one label's mask, the per-pixel cost, the
-        classifier's argmax or uncertainty; with the painted strokes on top."""
+        classifier's argmax or uncertainty, the guided or instances labels; with the painted
+        strokes on top."""
         st = st or self.state
         img = view_image(st.shown, st.shown_objective.energy_fn, self.label_map, self.view_mode)
         return self.brush.decorate(img, st.scene.labels)
 
-    def _draw_images(self, st: Session) -> None:
-        self.current_view = img = self.view_image(st)
+    def _draw_images(self, st: Session, img: np.ndarray) -> None:
+        self.current_view = img
         draw_frustum(self.server, st.shown.camera, img, self.photo_depth)
         self.frusta.draw(st.scene, st.active, self.photo_depth)
         self.panels.show_image(img)
