@@ -276,7 +276,7 @@ def test_two_open_clicks_at_once_leave_one_working_page(wb):
         t.join()
     labels = wb.scene.labels
     assert len(wb.panels._sliders) == len(wb.objective.params)  # the widgets of the scene on show
-    assert wb.panels._views[5:] == tuple(f"mask: {lab}" for lab in labels)
+    assert wb.panels._views[-len(labels):] == tuple(f"mask: {lab}" for lab in labels)
     wb.open_scene("three_blocks")
     assert len(wb.panels._sliders) == len(wb.objective.params) == 7
 
