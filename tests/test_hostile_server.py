@@ -163,6 +163,23 @@ def test_slider_and_number_values_must_be_finite_and_in_bounds(wb, page):
     page.update(wb.panels._gamma, 0.02)
 
 
+def test_a_refused_slider_value_is_undone_before_the_refusal_shows(wb, page, monkeypatch):
+    # a slow restore (a busy machine) must not land after the next value the page sends
+    wb.reset()
+    wait_for(lambda: np.array_equal(wb.theta, wb.theta0))
+    restore = wb.panels.set_slider_values
+
+    def slow_restore(theta):
+        time.sleep(0.5)
+        restore(theta)
+
+    monkeypatch.setattr(wb.panels, "set_slider_values", slow_restore)
+    wb.panels._param_msg.content = ""
+    page.update(wb.panels._sliders[0], float("nan"))
+    wait_for(lambda: wb.panels._param_msg.content)
+    assert [s.value for s in wb.panels._sliders] == [float(v) for v in wb.theta0]
+
+
 SLOW = """grammar Slow {
     method main() {
         rules {

@@ -318,8 +318,9 @@ class Panels:
         try:
             theta = vector([s.value for s in self._sliders], ps.lower, ps.upper)
         except InputError as e:
-            self._param_msg.content = f"**Refused**: {e}"
+            # restore first: a message seen means the sliders are back, so a next value is not overwritten
             self.set_slider_values(self.app.theta)
+            self._param_msg.content = f"**Refused**: {e}"
             return
         theta = np.where(ps.free, theta, self.app.theta)
         if np.array_equal(theta, self.app.theta):  # the page echoing values we set: not a move
