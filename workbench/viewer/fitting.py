@@ -198,8 +198,8 @@ class Fitter:
             st, theta0, cameras0 = self.app.state, self.app.theta0, self.app.cameras0
         if any(v.camera is not c for v, c in zip(st.scene.views, cameras0)):
             self.app.set_camera(cameras0, st.serial)
-        self.app.panels.fit_status("reset to θ0")
         self._publish(theta0)
+        self.app.panels.fit_status("reset to θ0")  # after: a status seen means θ0 is on show
 
     def jump(self, index: int) -> Entry:
         """Go back to history entry ``index``: its θg, its camera, so its energy."""
