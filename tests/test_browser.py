@@ -82,9 +82,12 @@ def test_two_tabs_see_the_same_slider_values(browser, workbench):
 
 
 def test_step_lowers_the_energy(browser, workbench):
+    n = workbench.renders_done
     workbench.reset()
+    wait_for(lambda: workbench.renders_done > n and workbench._renderer.idle.is_set())
     page = open_page(browser, workbench)
-    time.sleep(1.0)
+    e0 = workbench.last_energy
+    wait_for(lambda: abs(energy_of(page) - e0) <= 0.05 + 1e-9 * abs(e0))  # θ0's energy, shown to 0.1
     before = energy_of(page)
     page.get_by_role("tab", name="Fit").click()
     page.get_by_role("button", name="Step").click()
@@ -151,8 +154,10 @@ def test_a_browser_fit_gives_the_clis_theta_every_time(browser, workbench, tmp_p
     wait_for(lambda: workbench.panels.fit_settings()[1]["max_iter"] == 12)
     got = []
     for _ in range(2):
+        workbench.panels._status.content = ""
         page.get_by_role("button", name="Reset").click()
-        wait_for(lambda: not workbench.history and (workbench.theta == workbench.theta0).all())
+        wait_for(lambda: workbench.panels._status.content == "reset to θ0")
+        assert not workbench.history and (workbench.theta == workbench.theta0).all()
         workbench.fitter.last = None
         page.get_by_role("button", name="Run").click()
         wait_for(lambda: workbench.last_fit is not None, timeout=60)

@@ -55,10 +55,13 @@ def looks_along(c, cam) -> float:
 def click_steps(page, wb, n: int) -> None:
     """Press Step ``n`` times, each once the one before has landed in the history."""
     page.get_by_role("tab", name="Fit").click()
+    scrubber = page.get_by_role("slider").last  # the history's (the Fit tab's only slider)
     for _ in range(n):
         k = len(wb.history)
         page.get_by_role("button", name="Step").click()
         wait_for(lambda k=k: len(wb.history) > k + (k == 0), timeout=30)  # the first adds the start too
+        # and in the page: the plot's data goes out before the scrubber's range
+        wait_for(lambda: scrubber.get_attribute("aria-valuemax") == str(len(wb.history) - 1))
 
 
 def look_through(page, wb):
@@ -187,7 +190,7 @@ def test_a_fixed_parameter_does_not_move_during_run(page, wb):
     page.get_by_role("tab", name="Fit").click()
     wb.panels._settings["max iterations"].value = 15
     page.get_by_role("button", name="Run").click()
-    wait_for(lambda: wb.last_fit is not None, timeout=90)
+    wait_for(lambda: wb.last_fit is not None and not wb.fit_thread.is_alive(), timeout=90)  # its status last
     theta = wb.last_fit.theta
     assert theta[0] == theta0[0]  # exactly where the slider put it
     assert np.abs(theta[1:] - theta0[1:]).max() > 1e-3  # while the others moved

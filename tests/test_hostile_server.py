@@ -10,6 +10,7 @@ import pytest
 from conftest import DATASETS, PageClient, free_port, wait_for
 from websockets.exceptions import InvalidStatus
 
+from workbench.psml import Limits
 from workbench.viewer import Workbench
 from workbench.viewer.guard import Access
 
@@ -180,6 +181,29 @@ def test_a_refused_slider_value_is_undone_before_the_refusal_shows(wb, page, mon
     assert [s.value for s in wb.panels._sliders] == [float(v) for v in wb.theta0]
 
 
+def test_slider_moves_and_history_jumps_from_the_page_at_once_leave_the_sliders_showing_theta(wb, page):
+    # viser runs each page callback in its thread pool: a slider read must not interleave with a jump
+    wb.reset()
+    for _ in range(3):
+        wb.step()
+    n = len(wb.history)
+    assert n == 4
+    lo, hi = float(wb.objective.params.lower[0]), float(wb.objective.params.upper[0])
+    values = np.linspace(lo + 0.1 * (hi - lo), hi - 0.1 * (hi - lo), 40)
+    for k, v in enumerate(values):
+        page.update(wb.panels._sliders[0], float(v))
+        page.update(wb.panels._history, k % n)
+
+    def settled():
+        shown = np.array([s.value for s in wb.panels._sliders])
+        return wb._renderer.idle.is_set() and np.allclose(shown, wb.theta, rtol=0, atol=1e-12)
+
+    time.sleep(1.0)
+    wait_for(settled)
+    time.sleep(0.5)  # and it stays so: no late callback moves θ away from the sliders
+    assert settled(), ([s.value for s in wb.panels._sliders], wb.theta)
+
+
 SLOW = """grammar Slow {
     method main() {
         rules {
@@ -193,7 +217,10 @@ SLOW = """grammar Slow {
 """
 
 
-def test_apply_runs_off_the_render_worker_and_can_be_cancelled(wb):
+def test_apply_runs_off_the_render_worker_and_can_be_cancelled(wb, monkeypatch):
+    import workbench.viewer.app as app
+
+    monkeypatch.setattr(app, "APPLY_LIMITS", Limits(max_seconds=120.0))  # the step budget ends it, not the clock
     wb.reset()
     good = wait_for(lambda: wb.model)
     wb.apply_grammar(SLOW)  # 400 shapes × 1000 conditions: ~1.2 M steps, over the budget
@@ -415,9 +442,12 @@ def test_a_slider_value_that_changes_nothing_keeps_the_step_going(wb, page):
     wb.step()
     stepper = wb.fitter._stepper
     assert stepper is not None
-    page.update(wb.panels._sliders[0], float(wb.theta[0]))  # what an echo of our own value looks like
-    page.update(wb.panels._sliders[1], float(wb.theta[1]))
-    time.sleep(0.5)
+    # the page sending the value the server holds: viser itself then calls nothing, so call the
+    # callback as its pool would, for a value that changes no θ (an echo, or a fixed parameter)
+    import viser
+
+    client = next(iter(wb.server.get_clients().values()))
+    wb.panels._slider_moved(viser.GuiEvent(client=client, client_id=client.client_id, target=wb.panels._sliders[0]))
     assert wb.fitter._stepper is stepper  # gd keeps its state for the next Step
     moved = float(wb.theta[0]) * 0.99
     page.update(wb.panels._sliders[0], moved)

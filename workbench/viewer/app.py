@@ -261,9 +261,12 @@ class Workbench:
         if not isinstance(text, str) or len(text.encode("utf-8", "replace")) > APPLY_MAX_BYTES:
             self.panels.apply_done(f"the grammar text must be at most {APPLY_MAX_BYTES >> 10} KiB", ok=False)
             return
-        self.cancel_apply()  # the one running now, if any; a waiting one is replaced by this
         self.panels.applying()
-        self._applier.post(text)
+        with self.lock:
+            running = self._apply_cancel
+        self._applier.post(text)  # a waiting one is replaced by this
+        if running is not None:  # cancelled after the post, so it sees it was superseded and says nothing
+            running.set()
 
     def cancel_apply(self) -> None:
         self._applier.drop()
@@ -406,6 +409,8 @@ class Workbench:
     def refresh(self, theta: np.ndarray) -> None:
         """Derive, render, score θ and publish it to every client."""
         with self.lock:
+            if theta.shape != self.theta.shape:  # posted for a session since replaced, whose θ is on its way
+                return
             st = self.state
         obj = st.objective
         t0 = time.perf_counter()

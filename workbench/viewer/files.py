@@ -90,9 +90,10 @@ class Files:
             return res
         npix, hist = obj.npix, fitter.history
         its = [Iteration(i, e.theta[: obj.n_model], e.energy / npix, 0, 0) for i, e in enumerate(hist[:-1])]
-        its.append(Iteration(len(its), theta, (self.app.last_energy or obj.report(theta).total) / npix, 0, 0))
+        energy = obj.report(theta).total  # not the last render's: that may still be of the θ before
+        its.append(Iteration(len(its), theta, energy / npix, 0, 0))
         what = "manual" if not hist else "steps"
-        return FitResult(what, st.theta0, theta, obj.report(theta).total, obj.report(st.theta0).total, its,
+        return FitResult(what, st.theta0, theta, energy, obj.report(st.theta0).total, its,
                          seconds=fitter.seconds)  # fmt: skip
 
     def export(self, folder: str | None = None) -> Path:
@@ -146,8 +147,9 @@ class Files:
         st, _ = self._snapshot()
         theta = theta_from_properties(name, content, st.objective.model_params)  # a PSMLError is shown fenced
         self.app.fitter.forget_stepper()
-        self.app.panels.set_slider_values(theta)
-        self.app.request(theta)
+        with self.app.panels.theta_lock:
+            self.app.panels.set_slider_values(theta)
+            self.app.request(theta)
         return theta
 
 

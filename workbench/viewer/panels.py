@@ -6,6 +6,7 @@ to its threads."""
 
 from __future__ import annotations
 
+import threading
 from collections import Counter
 from pathlib import PurePath
 
@@ -50,6 +51,9 @@ class Panels:
         self.buttons: dict = {}  # label → handle (tests press them as the page does)
         self._prev_energy: float | None = None
         self._history_echo: int | None = None  # the scrubber value we set last
+        # the sliders and the θ they request change together: viser runs page callbacks in a pool,
+        # in any order, so a read of the sliders must not interleave with a step, jump or reset
+        self.theta_lock = threading.RLock()
         self._files_said = {"save": "", "export": ""}
         gui = self.server.gui
         gui.configure_theme(control_width="large")
@@ -314,18 +318,19 @@ class Panels:
     def _slider_moved(self, event) -> None:
         if event.client is None:  # our own set_slider_values
             return
-        ps = self.app.objective.params
-        try:
-            theta = vector([s.value for s in self._sliders], ps.lower, ps.upper)
-        except InputError as e:
-            # restore first: a message seen means the sliders are back, so a next value is not overwritten
-            self.set_slider_values(self.app.theta)
-            self._param_msg.content = f"**Refused**: {e}"
-            return
-        theta = np.where(ps.free, theta, self.app.theta)
-        if np.array_equal(theta, self.app.theta):  # the page echoing values we set: not a move
-            return
-        self.app.set_from_slider(theta)
+        with self.theta_lock:
+            ps = self.app.objective.params
+            try:
+                theta = vector([s.value for s in self._sliders], ps.lower, ps.upper)
+            except InputError as e:
+                # restore first: a message seen means the sliders are back, so a next value is not overwritten
+                self.set_slider_values(self.app.theta)
+                self._param_msg.content = f"**Refused**: {e}"
+                return
+            theta = np.where(ps.free, theta, self.app.theta)
+            if np.array_equal(theta, self.app.theta):  # the page echoing values we set: not a move
+                return
+            self.app.set_from_slider(theta)
 
     def set_slider_values(self, theta) -> None:
         ps = self.app.objective.params
@@ -447,12 +452,13 @@ class Panels:
     def _history_moved(self, event) -> None:
         if event.client is None:  # our own show_history
             return
-        if self._history.value == self._history_echo:  # the page echoing the value we set, not a move
+        with self.theta_lock:  # read inside: of two quick moves, the later jump reads the newer value
+            if self._history.value == self._history_echo:  # the page echoing the value we set, not a move
+                self._history_echo = None
+                return
             self._history_echo = None
-            return
-        self._history_echo = None
-        n = len(self.app.history)
-        self.app.fitter.jump(int(number(self._history.value, 0, max(0, n - 1), "history")))
+            n = len(self.app.history)
+            self.app.fitter.jump(int(number(self._history.value, 0, max(0, n - 1), "history")))
 
     def _download(self, event, name: str, content: bytes) -> None:
         if event.client is None:
