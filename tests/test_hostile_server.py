@@ -181,8 +181,15 @@ def test_a_refused_slider_value_is_undone_before_the_refusal_shows(wb, page, mon
     assert [s.value for s in wb.panels._sliders] == [float(v) for v in wb.theta0]
 
 
-def test_slider_moves_and_history_jumps_from_the_page_at_once_leave_the_sliders_showing_theta(wb, page):
+def test_slider_moves_and_history_jumps_from_the_page_at_once_leave_the_sliders_showing_theta(wb, page, monkeypatch):
     # viser runs each page callback in its thread pool: a slider read must not interleave with a jump
+    forget = wb.fitter.forget_stepper
+
+    def slow_forget():  # a busy machine, between reading the sliders and requesting their θ
+        time.sleep(0.05)
+        forget()
+
+    monkeypatch.setattr(wb.fitter, "forget_stepper", slow_forget)
     wb.reset()
     for _ in range(3):
         wb.step()
