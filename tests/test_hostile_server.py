@@ -250,6 +250,38 @@ def test_apply_runs_off_the_render_worker_and_can_be_cancelled(wb, monkeypatch):
     assert len(wb.model.terminals) == len(good.terminals)
 
 
+def test_an_apply_superseded_while_it_runs_says_nothing_of_being_cancelled(wb, monkeypatch):
+    import workbench.viewer.app as app
+
+    monkeypatch.setattr(app, "APPLY_LIMITS", Limits(max_seconds=120.0))
+    said = []
+    done = wb.panels.apply_done
+
+    def recording(msg, **kw):  # the real apply_done, with every message kept
+        said.append(msg)
+        done(msg, **kw)
+
+    monkeypatch.setattr(wb.panels, "apply_done", recording)
+    wb.apply_grammar(SLOW)
+    wait_for(lambda: not wb._applier.waiting)  # the worker has taken it
+    wb.apply_grammar(SLOW)  # supersedes it: the first stops, the second runs to its step budget
+    assert wb.apply_idle.wait(60)
+    assert len(said) == 1 and "evaluation steps" in said[0], said
+    assert not any("cancelled" in m for m in said)
+
+
+def test_a_theta_read_for_a_session_since_replaced_is_not_rendered(wb):
+    wb.reset()
+    wait_for(lambda: wb._renderer.idle.is_set())
+    done, before = wb.renders_done, wb.theta.copy()
+    msg = wb.panels._grammar_msg.content
+    wb.request(np.append(wb.theta, 1.0))  # one parameter too many: read before an Apply changed the vector
+    wb.refresh(np.append(wb.theta, 1.0))  # and one posted before it
+    time.sleep(0.5)
+    assert wb.renders_done == done and np.array_equal(wb.theta, before)
+    assert wb.panels._grammar_msg.content == msg  # no "render failed"
+
+
 def test_an_upload_during_apply_is_kept(wb):
     wb.reset()
     s = wb.scene

@@ -129,7 +129,7 @@ class Workbench:
         self.out_dir = self.root / "workbench-out"
         self.lock = threading.RLock()
         self._ui_lock = threading.Lock()  # one rebuild of the page's widgets at a time
-        self._apply_cancel: threading.Event | None = None  # of the Apply running now
+        self._apply_cancel: threading.Event | None = None  # of the newest Apply posted, till it ends
         self.view_mode = "labels"
         self.renders_done = 0
         self.last_energy: float | None = None
@@ -232,7 +232,7 @@ class Workbench:
                 self.panels.scene_changed(name)
             place_cameras(self.server, scene)
             draw_grid(self.server, model0)
-        self.request(self.theta)
+        self.rerender()
 
     def show_view(self, name: str) -> None:
         """Show another view of a multi-view scene: its photo, overlay and painting (strokes
@@ -245,14 +245,14 @@ class Workbench:
             self.state = replace(st, active=names.index(name))
             self.photo_depth = photo_depth(self.state.shown.camera, self.model or st.scene.grammar.derive())
             self.brush.reset(st.serial, self.state.shown.image.shape[:2])
-        self.request(self.theta)
+        self.rerender()
 
     def look_through(self, client: viser.ClientHandle) -> None:
         """Set this browser's camera to the shown view's camera (for painting and comparing); an
         opaque model is made see-through, or it would hide the photo behind it."""
         look_through(client, self.state.shown.camera, self.photo_depth)
         if self.panels.see_through():
-            self.request(self.theta)
+            self.rerender()
 
     def apply_grammar(self, text: str) -> None:
         """Derive new PSML text on the Apply thread, within :data:`APPLY_LIMITS`; the last good
@@ -262,11 +262,12 @@ class Workbench:
             self.panels.apply_done(f"the grammar text must be at most {APPLY_MAX_BYTES >> 10} KiB", ok=False)
             return
         self.panels.applying()
+        cancel = threading.Event()  # made here, so an Apply the worker has taken but not begun is reached too
         with self.lock:
-            running = self._apply_cancel
-        self._applier.post(text)  # a waiting one is replaced by this
-        if running is not None:  # cancelled after the post, so it sees it was superseded and says nothing
-            running.set()
+            older, self._apply_cancel = self._apply_cancel, cancel
+        self._applier.post((text, cancel))  # a waiting one is replaced by this
+        if older is not None:  # cancelled after the post, so it sees it was superseded and says nothing
+            older.set()
 
     def cancel_apply(self) -> None:
         self._applier.drop()
@@ -274,15 +275,16 @@ class Workbench:
             if self._apply_cancel is not None:
                 self._apply_cancel.set()
 
-    def _apply(self, text: str) -> None:
-        cancel = threading.Event()
+    def _apply(self, item: tuple[str, threading.Event]) -> None:
+        text, cancel = item
         with self.lock:
-            self._apply_cancel, st = cancel, self.state
+            st = self.state
         try:
             self._apply_checked(text, st, cancel)
         finally:
             with self.lock:
-                self._apply_cancel = None
+                if self._apply_cancel is cancel:  # not a newer one's
+                    self._apply_cancel = None
 
     def _apply_checked(self, text: str, st: Session, cancel: threading.Event) -> None:
         try:
@@ -311,10 +313,9 @@ class Workbench:
                 self.theta = self.theta0.copy()
                 self.fitter.history, self.fitter.last = (), None
             self.source = g.source
-            theta = self.theta
         with self._ui_lock:
             self.panels.apply_done("Applied.", ok=True, sliders=changed)
-        self.request(theta)
+        self.rerender()  # θ as of now: a slider may have moved meanwhile
 
     def set_image(self, image: np.ndarray, serial: int) -> bool:
         """Show (and classify scribbles on) another photograph of the scene's size; painted
@@ -325,7 +326,7 @@ class Workbench:
                 return False
             self._commit(st.with_shown(replace(st.shown, image=image)), serial)
             self.brush.reset(serial, image.shape[:2])
-        self.request(self.theta)
+        self.rerender()
         return True
 
     def set_camera(self, camera: Camera | Sequence[Camera], serial: int) -> bool:
@@ -339,7 +340,7 @@ class Workbench:
             if not self._commit(scene, serial):
                 return False
             self.photo_depth = photo_depth(self.state.shown.camera, self.model or self.scene.grammar.derive())
-        self.request(self.theta)
+        self.rerender()
         return True
 
     def set_likelihood_layer(self, label: str, layer: np.ndarray, serial: int) -> bool:
@@ -353,7 +354,7 @@ class Workbench:
             prob = s.likelihood.prob.copy()
             prob[s.labels.index(label)] = from_probabilities(layer[None], (label,), blur_sigma=s.blur_sigma).prob[0]
             self._commit(st.with_shown(s.with_likelihood(from_probabilities(prob, s.labels))), serial)
-        self.request(self.theta)
+        self.rerender()
         return True
 
     def stored_classifiers(self) -> tuple[str, ...]:
@@ -390,14 +391,23 @@ class Workbench:
                          serial)  # fmt: skip
             if not scribbles:
                 self.brush.reset(serial, s.image.shape[:2])
-        self.request(self.theta)
+        self.rerender()
         return True
 
     # -- the render worker ----------------------------------------------------------------------
     def request(self, theta: np.ndarray) -> None:
         """Ask for a render of θ; only the latest request is ever rendered."""
+        theta = np.array(theta, float)
         with self.lock:
-            self.theta = np.array(theta, float)
+            if theta.shape != self.theta.shape:  # read before a session with another number of parameters
+                return
+            self.theta = theta
+            self._renderer.post(theta.copy())
+
+    def rerender(self) -> None:
+        """Render the θ requested last again (the scene, view or overlay changed, not θ): read
+        under the lock, so it cannot undo a slider move that came in meanwhile."""
+        with self.lock:
             self._renderer.post(self.theta.copy())
 
     def _render_safely(self, theta: np.ndarray) -> None:

@@ -128,7 +128,7 @@ class Brush:
             self._changed(self._serial, None)
 
     def _changed(self, serial: int, t0: float | None) -> None:
-        self.app.request(self.app.theta)  # the strokes on the overlay, drawn by the render worker
+        self.app.rerender()  # the strokes on the overlay, drawn by the render worker
         self._worker.post((serial, t0 or time.perf_counter()))
 
     def features(self, image: np.ndarray, kind: str) -> np.ndarray:

@@ -146,8 +146,8 @@ class Files:
     def load_properties(self, name: str, content: bytes) -> np.ndarray:
         st, _ = self._snapshot()
         theta = theta_from_properties(name, content, st.objective.model_params)  # a PSMLError is shown fenced
-        self.app.fitter.forget_stepper()
         with self.app.panels.theta_lock:
+            self.app.fitter.forget_stepper()
             self.app.panels.set_slider_values(theta)
             self.app.request(theta)
         return theta

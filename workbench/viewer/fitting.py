@@ -199,7 +199,7 @@ class Fitter:
         if any(v.camera is not c for v, c in zip(st.scene.views, cameras0)):
             self.app.set_camera(cameras0, st.serial)
         self._publish(theta0)
-        self.app.panels.fit_status("reset to θ0")  # after: a status seen means θ0 is on show
+        self.app.panels.fit_status("reset to θ0")  # after: a status seen means θ0 is on the sliders and requested
 
     def jump(self, index: int) -> Entry:
         """Go back to history entry ``index``: its θg, its camera, so its energy."""

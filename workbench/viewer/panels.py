@@ -141,8 +141,8 @@ class Panels:
         g = self._guarded
         self._view.on_update(g(self._set_view, self._show_scene_msg))
         self._photo.on_update(g(self._set_photo, self._show_scene_msg))
-        self._void.on_update(lambda _: self.app.request(self.app.theta))
-        self._opacity.on_update(lambda _: self.app.request(self.app.theta))
+        self._void.on_update(lambda _: self.app.rerender())
+        self._opacity.on_update(lambda _: self.app.rerender())
         b_look.on_click(lambda e: e.client is not None and self.app.look_through(e.client))
         self._method.on_update(lambda _: self._show_settings())
         b_step.on_click(g(lambda _: self.app.step(), self.fit_status))
@@ -447,7 +447,7 @@ class Panels:
         if mode in scales:
             self._scale.content = colour_scale(*scales[mode])
         self._scale.visible = mode in scales
-        self.app.request(self.app.theta)
+        self.app.rerender()
 
     def _history_moved(self, event) -> None:
         if event.client is None:  # our own show_history
