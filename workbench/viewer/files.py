@@ -146,10 +146,9 @@ class Files:
     def load_properties(self, name: str, content: bytes) -> np.ndarray:
         st, _ = self._snapshot()
         theta = theta_from_properties(name, content, st.objective.model_params)  # a PSMLError is shown fenced
-        with self.app.panels.theta_lock:
+        with self.app.panels.theta_lock:  # so no Step between the two keeps its old stepper
             self.app.fitter.forget_stepper()
-            self.app.panels.set_slider_values(theta)
-            self.app.request(theta)
+            self.app.panels.show_theta(theta)
         return theta
 
 

@@ -210,18 +210,14 @@ class Fitter:
             self._stepper = None
         if any(v.camera is not c for v, c in zip(st.scene.views, entry.cameras)):
             self.app.set_camera(entry.cameras, st.serial)
-        with self.app.panels.theta_lock:
-            self.app.panels.set_slider_values(entry.theta)
-            self.app.request(entry.theta)
+        self.app.panels.show_theta(entry.theta)
         self.app.panels.fit_status(f"history entry {index} ({entry.what}): E {entry.energy:.1f}")
         return entry
 
     def _publish(self, theta: np.ndarray, obj=None) -> None:
         n = obj.n_model if obj is not None else len(theta)
-        with self.app.panels.theta_lock:
-            self.app.panels.set_slider_values(theta[:n])
-            self.app.panels.show_history(self.history)
-            self.app.request(theta[:n])
+        self.app.panels.show_history(self.history)
+        self.app.panels.show_theta(theta[:n])
 
 
 __all__ = ["Entry", "FitRequest", "Fitter", "ended"]

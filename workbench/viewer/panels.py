@@ -332,6 +332,12 @@ class Panels:
                 return
             self.app.set_from_slider(theta)
 
+    def show_theta(self, theta) -> None:
+        """Put θ on the sliders and ask for its render, as one step against moves from the page."""
+        with self.theta_lock:
+            self.set_slider_values(theta)
+            self.app.request(theta)
+
     def set_slider_values(self, theta) -> None:
         ps = self.app.objective.params
         if len(theta) != len(self._sliders):
