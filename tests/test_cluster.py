@@ -60,6 +60,10 @@ def test_a_local_cluster_of_two_fits_three_scenes_and_reports_a_broken_one(scene
     rc, stdout, _ = run_cli("fit-many", *good, "--out", out, "--workers", "2", *ARGS[:-1], timeout=300)
     assert rc == 0 and stdout.count("| skipped |") == 3
     assert (out / good[0].name / "result.json").stat().st_mtime_ns == before
+    again = json.loads((out / "summary.json").read_text())
+    for d in good:  # the rewritten summary keeps each skipped scene's numbers from the run that fitted it
+        row, first = again["scenes"][d.name], doc["scenes"][d.name]
+        assert row["status"] == "skipped" and (row["energy"], row["renders"]) == (first["energy"], first["renders"])
     rc, stdout, _ = run_cli("fit-many", good[0], "--out", out, "--workers", "1", "--force", *ARGS[:-1], timeout=300)
     assert rc == 0 and "| done |" in stdout
     assert (out / good[0].name / "result.json").stat().st_mtime_ns != before

@@ -169,3 +169,12 @@ def test_fuzz_generated_programs(a, b, op):
     rules = ('Axiom::useattributes("building.properties", "building"){m}; m::'
              + op.replace("A", a).replace("B", b) + "; a::{j3d.terminal};")  # fmt: skip
     _never_escapes(program(rules))
+
+
+def test_a_parameter_written_without_its_at_sign_is_told_to_add_it():
+    text = ALG1.replace("{@width,", "{width,", 1)  # useattributes(…, "building") prefixes it
+    assert text != ALG1
+    e = error_of(text)
+    assert e.message == "unknown name 'width'" and e.line is not None
+    assert e.hint.startswith("write @width: a parameter is read with @")
+    assert text.splitlines()[e.line - 1][e.column - 1:].startswith("width,")

@@ -140,8 +140,12 @@ def test_theta_from_an_uploaded_properties_file():
     want = ps.values.copy()
     want[0] = a.min
     np.testing.assert_array_equal(theta, want)  # metadata ignored, the rest keep θ0
-    with pytest.raises(InputError, match=r"`t.properties` sets zz, which this grammar does not have"):
+    with pytest.raises(InputError, match=r"`t.properties`:1:6 sets zz, which this grammar does not have \(its "):
         theta_from_properties("t.properties", b"zz = 1\n", ps)
+    typo = f"{a.name} = {a.min}\n{a.name[:-2] + a.name[-1] + a.name[-2]} = 1\nzz = 2\n".encode()  # two letters swapped
+    with pytest.raises(InputError, match=rf"`t.properties`:2:\d+ sets \S+ \(and 1 more\), which this grammar does "
+                                         rf"not have: did you mean {a.name}\?"):  # fmt: skip
+        theta_from_properties("t.properties", typo, ps)
     with pytest.raises(PSMLError) as e:
         theta_from_properties("t.properties", f"# x\n{b.name} = {b.max + 1}\n".encode(), ps)
     assert str(e.value).startswith("t.properties:2:") and "outside its bounds" in str(e.value)
@@ -263,6 +267,20 @@ def test_a_fit_says_why_it_ended():
     assert ended(gd, res(3)) == "converged after 3 iterations"
     assert ended(gd, res(2, stopped=True)) == "stopped at iteration 2"
     assert ended(FitRequest("robust", {"seed": 0}), res(40)) == "finished (40 iterations)"
+
+
+def test_a_fit_that_ended_above_its_lowest_energy_says_where_that_was():
+    from workbench.fit import FitResult
+    from workbench.optimize import Iteration
+    from workbench.viewer.fitting import lowest_note
+
+    def res(energies):
+        its = [Iteration(i, np.zeros(1), e, 0, 0) for i, e in enumerate(energies)]
+        return FitResult("gd", np.zeros(1), np.zeros(1), energies[-1], energies[0], its)
+
+    assert lowest_note(res([3.0, 1.0, 2.0, 2.5]), 100) == ("; E was lowest at iteration 1 (100.0, against 250.0 at "
+                                                             "the end): the history slider goes back there")  # fmt: skip
+    assert lowest_note(res([3.0, 2.0, 1.0]), 100) == "" and lowest_note(res([3.0]), 100) == ""
 
 
 def test_a_change_of_scene_state_stops_a_run_and_a_step_waits_for_no_run(wb):

@@ -123,6 +123,14 @@ def grammar_for(width_px: int, height_px: int, path: Path | str = GRAMMAR,
     facade.width = 10 · w / h, facade.height = 10. A grammar without those two parameters, or
     one that makes labels other than ``labels``, is refused (a PSMLError)."""
     W, H = facade_size(width_px, height_px)
+    own = Grammar.from_file(path).parameters  # its bounds, to say why a photo's frame is outside them
+    for k, v in zip(FRAME, (W, H)):
+        if k in own.names and not own[k].min <= v <= own[k].max:
+            raise PSMLError(f"a photo of {width_px}×{height_px} pixels sets {k} = {v:.4g} (the frame is 10 units "
+                            f"high, as wide as the photo's shape), outside this grammar's bounds [{own[k].min:g}, "
+                            f"{own[k].max:g}]", file=str(path),
+                            hint=f"widen {k}.min / {k}.max in the properties the grammar reads, or use one "
+                                 "made for facade photos (grammars/artdeco.psml)")  # fmt: skip
     frame = "".join(f"{k} = {v!r}\n{k}.fixed = true\n" for k, v in zip(FRAME, (W, H)))  # the photo's, not fitted
     g = Grammar.from_file(path, parse_properties(frame))
     missing = [k for k in FRAME if k not in g.parameters.names]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .commands import COUNT, DEFAULT_SCENE, FINITE, NONNEGATIVE, POSITIVE_COUNT
+from .commands import DEFAULT_SCENE, FINITE, NONNEGATIVE, POSITIVE_COUNT, SEED, WORKERS
 
 DATASETS = DEFAULT_SCENE.parents[1]
 
@@ -124,8 +124,8 @@ def register(sub) -> None:
     c.add_argument("--methods", default="robust,gd,gd-fd", help="first is reported under 'scenes', the rest "
                    "under 'baseline' (default robust,gd,gd-fd: gd on the exact gradient, gd-fd on the "
                    "paper's one-sided differences; lbfgs and cmaes too)")  # fmt: skip
-    c.add_argument("--seed", type=COUNT, default=0)
-    c.add_argument("--workers", type=POSITIVE_COUNT, help="trials run side by side (default: cores, at most 4)")
+    c.add_argument("--seed", type=SEED, default=0)
+    c.add_argument("--workers", type=WORKERS, help="trials run side by side (default: cores, at most 4)")
     c.add_argument("--scheduler", metavar="tcp://HOST:8786", help="run the trials on this Dask scheduler's workers "
                    "(default: a local cluster of --workers processes)")  # fmt: skip
     c.add_argument("--repeat", type=POSITIVE_COUNT, default=20, help="calls per speed measurement")
@@ -155,7 +155,7 @@ def register(sub) -> None:
     c.add_argument("--split", choices=("test", "train"), default="test",
                    help="test: facades 50–79 (default); train: 1–49 (in-sample)")
     c.add_argument("--limit", type=POSITIVE_COUNT, help="only the first N facades of the split")
-    c.add_argument("--workers", type=POSITIVE_COUNT, default=2, help="facades fitted side by side")
+    c.add_argument("--workers", type=WORKERS, default=2, help="facades fitted side by side")
     c.add_argument("--scheduler", metavar="tcp://HOST:8786", help="fit on this Dask scheduler's workers "
                    "(default: a local cluster of --workers processes)")  # fmt: skip
     c.add_argument("--yaw", type=FINITE, default=30.0, help="perspective variant: camera yaw (degrees)")

@@ -7,6 +7,7 @@ The sub-commands live in :mod:`workbench.commands` (the pipeline) and :mod:`work
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from . import bench_cli, commands
@@ -37,8 +38,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}" if e.line is None else str(e), file=sys.stderr)
         return 1
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        print("interrupted (a result set not yet finished was not written; an earlier one is as it was)",
+              file=sys.stderr)  # fmt: skip
         return 130
+    except BrokenPipeError:  # `workbench derive … | head`: the reader has what it wanted
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's flush is quiet
+        return 0
     except (OSError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1

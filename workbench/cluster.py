@@ -95,9 +95,12 @@ def fit_many(scenes: list[Path], out: Path, client, *, method: str = "robust", s
     rows: dict[str, dict] = {}
     futures = {}
     t0 = time.perf_counter()
+    earlier = _earlier_rows(out / "summary.json")
     for name, path in zip(scene_names(scenes), scenes):
         if not force and (out / name / "result.json").is_file():
-            rows[name] = {"scene": str(path), "status": "skipped", "note": "finished before (--force fits again)"}
+            row = earlier.get(name, {})  # its numbers stay in the summary this run rewrites
+            row = row if row.get("scene") == str(path) and "energy" in row else {}
+            rows[name] = {**row, "scene": str(path), "status": "skipped", "note": "finished before (--force fits again)"}
             if on_done:
                 on_done(name, rows[name])
             continue
@@ -119,6 +122,17 @@ def fit_many(scenes: list[Path], out: Path, client, *, method: str = "robust", s
            "scenes": {n: rows[n] for n in order}}  # fmt: skip
     write_json_atomic(out / "summary.json", doc)
     return doc
+
+
+def _earlier_rows(path: Path) -> dict[str, dict]:
+    """The scene rows of an earlier run's summary.json ({} if there is none or it is unreadable)."""
+    import json
+
+    try:
+        rows = json.loads(path.read_text(encoding="utf-8")).get("scenes", {})
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return {k: v for k, v in rows.items() if isinstance(v, dict)} if isinstance(rows, dict) else {}
 
 
 def table(doc: dict) -> str:

@@ -39,7 +39,7 @@ def _number(kind: type, lo: float | None = None, *, above: bool = False, hi: flo
         bad = not math.isfinite(v) or (lo is not None and (v <= lo if above else v < lo)) or (hi is not None and v > hi)
         if bad:
             rng = "" if lo is None else (f" > {lo:g}" if above else f" ≥ {lo:g}")
-            rng += "" if hi is None else f" and ≤ {hi:g}"
+            rng += "" if hi is None else f" and ≤ {hi:g}" if kind is float else f" and ≤ {hi}"
             raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number{rng}")
         return v
 
@@ -49,6 +49,9 @@ def _number(kind: type, lo: float | None = None, *, above: bool = False, hi: flo
 
 POSITIVE, NONNEGATIVE, FINITE = _number(float, 0, above=True), _number(float, 0), _number(float)
 COUNT, POSITIVE_COUNT = _number(int, 0), _number(int, 1)
+SEED = _number(int, 0, hi=2**31 - 1)  # what every random generator here takes, seed + k included
+# a process each, with its own GL context (≈ 0.3 GB): more than this is a typo, not a machine
+WORKERS = _number(int, 1, hi=256)
 PORT = _number(int, 0, hi=65535)
 
 
@@ -239,6 +242,9 @@ def cmd_synth(args) -> int:
         if not isinstance(table, dict):
             raise PSMLError("[camera] must be a table", file=path)
         name = cam_doc.get("name", table.pop("name", Path(path).stem))
+        if not isinstance(name, str):
+            raise PSMLError(f"the view's name must be a string, not {name!r}", file=path,
+                            hint='write name = "front", say')  # fmt: skip
         views.append((name, {k: v for k, v in table.items() if k != "name"}))
     table = views[0][1] if len(views) == 1 else views
     truth_p = read_properties(args.truth)
@@ -292,7 +298,7 @@ def register(sub) -> None:
         "exact gradient); lbfgs: L-BFGS-B on the exact gradient (local)",
     )
     c.add_argument("--set", action="append", metavar="K=V", help="override θ0")
-    c.add_argument("--seed", type=COUNT, default=0)
+    c.add_argument("--seed", type=SEED, default=0)
     c.add_argument("--gamma", type=POSITIVE, help="gd step factor γ")
     c.add_argument("--eps", type=NONNEGATIVE, help="gd stop when |ΔE| per pixel < ε")
     c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd / lbfgs iteration limit")
@@ -301,7 +307,7 @@ def register(sub) -> None:
     c.add_argument("--gradient", choices=GRADIENTS,
                    help="gd's gradient: exact (default; the boundary integral, one render a step) or "
                    "fd (the paper's one-sided differences, M + 1 renders a step)")  # fmt: skip
-    c.add_argument("--workers", type=POSITIVE_COUNT, default=1,
+    c.add_argument("--workers", type=WORKERS, default=1,
                    help="processes evaluating gradient perturbations / CMA-ES generations side by side")
     c.add_argument("--fit-view", dest="fit_view", nargs="?", const="yaw,pitch", metavar="NAMES",
                    help="estimate the view θv too, near the scene's camera: the orbit yaw,pitch (the "
@@ -320,10 +326,11 @@ def register(sub) -> None:
                    "file's stem, or by a name key in the file)")  # fmt: skip
     c.add_argument("--init", metavar="P", help="θ0 (default: the truth moved randomly)")
     c.add_argument("--blur", type=NONNEGATIVE, default=3.0, help="blur_sigma written to the scene")
-    c.add_argument("--seed", type=COUNT, default=0)
+    c.add_argument("--seed", type=SEED, default=0)
     c.add_argument("--shift", type=NONNEGATIVE, default=3.0, help="labelling noise: max shift (px)")
     c.add_argument("--morph", type=COUNT, default=3, help="labelling noise: erode/dilate radius")
-    c.add_argument("--blobs", type=COUNT, default=4, help="labelling noise: wrong blobs per label")
+    c.add_argument("--blobs", type=_number(int, 0, hi=10_000), default=4,
+                   help="labelling noise: wrong blobs per label")
     c.add_argument("--blob-radius", dest="blob_radius", type=POSITIVE, default=10.0)
     c.add_argument("--out", required=True, metavar="DIR")
     c.set_defaults(func=cmd_synth)
@@ -332,11 +339,11 @@ def register(sub) -> None:
     c.add_argument("scenes", nargs="+", metavar="SCENE", help="scene files or folders")
     c.add_argument("--out", required=True, metavar="DIR", help="results in DIR/<scene-name>/, DIR/summary.json")
     c.add_argument("--method", default="robust", choices=METHODS)
-    c.add_argument("--seed", type=COUNT, default=0)
+    c.add_argument("--seed", type=SEED, default=0)
     c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd / lbfgs iteration limit")
     c.add_argument("--scheduler", metavar="tcp://HOST:8786", help="a running Dask scheduler (default: a local "
                    "cluster of --workers processes, started and closed here)")  # fmt: skip
-    c.add_argument("--workers", type=POSITIVE_COUNT, help="local worker processes (default: one per core)")
+    c.add_argument("--workers", type=WORKERS, help="local worker processes (default: one per core)")
     c.add_argument("--force", action="store_true", help="fit again scenes that already have a result.json")
     c.add_argument("--quiet", action="store_true", help="no progress bar or table")
     c.set_defaults(func=cmd_fit_many)

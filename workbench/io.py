@@ -22,6 +22,7 @@ from PIL import Image
 MAX_TEXT_BYTES = 1 << 20  # a grammar, properties or scene file
 MAX_IMAGE_BYTES = 64 << 20  # an image file or upload
 MAX_IMAGE_PIXELS = 8192 * 8192  # the camera's own limit; larger images are refused before decoding
+MAX_COST_VALUES = 1 << 27  # labels × pixels of a cost volume: ≈ 0.5 GiB per float32 copy, a few copies
 IMAGE_FORMATS = ("PNG", "JPEG", "TIFF", "BMP", "GIF", "WEBP")  # no format that runs another program
 MANIFEST = ".workbench-set.json"  # written last into every result set: what belongs to it
 
@@ -90,7 +91,13 @@ def read_toml(path: str | os.PathLike, what: str) -> dict:
         from .psml.errors import PSMLError
 
         line, col = getattr(e, "lineno", None), getattr(e, "colno", None)
-        raise PSMLError(f"bad TOML: {e}", file=str(path), line=line, column=col) from None
+        msg = str(e)
+        if line is None and (m := re.search(r" \(at line (\d+), column (\d+)\)$", msg)):  # before 3.14
+            line, col, msg = int(m[1]), int(m[2]), msg[: m.start()]
+        raise PSMLError(f"bad TOML: {msg}", file=str(path), line=line, column=col) from None
+    except RecursionError:  # tomllib parses nested arrays and tables recursively
+        raise _error("arrays or tables nested too deeply; no scene or camera file needs more "
+                     "than a few levels", path) from None  # fmt: skip
 
 
 def open_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None) -> Image.Image:
@@ -114,13 +121,17 @@ def open_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None) 
         raise _error("image is a decompression bomb (far more pixels than bytes)", name) from None
     except PSMLError:
         raise
+    except Image.UnidentifiedImageError:
+        raise _error("not an image this reads", name, hint="use PNG, JPEG or TIFF") from None
     except Exception as e:  # PIL raises many kinds for broken files
         raise _error(f"cannot read image: {e}", name, hint="use PNG, JPEG or TIFF") from None
 
 
-def read_image(path: str | os.PathLike, *, mode: str | None = None) -> np.ndarray:
-    """Read an image as an array (``mode`` as in PIL: "L", "RGB", "RGBA"); errors name the file."""
-    im = open_image(read_bytes_limited(path, MAX_IMAGE_BYTES, "image"), str(path))
+def read_image(path: str | os.PathLike, *, mode: str | None = None,
+               shape: tuple[int, int] | None = None) -> np.ndarray:  # fmt: skip
+    """Read an image as an array (``mode`` as in PIL: "L", "RGB", "RGBA"); errors name the file.
+    ``shape`` (H, W): any other size is refused from the header, before decoding."""
+    im = open_image(read_bytes_limited(path, MAX_IMAGE_BYTES, "image"), str(path), shape=shape)
     if mode is not None and im.mode != mode:
         im = im.convert(mode)
     return np.asarray(im).copy()
@@ -179,6 +190,12 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> Path:
     return _atomic(path, text.encode("utf-8"))
+
+
+def printable(text: str) -> str:
+    """``text`` as UTF-8 can hold it: a path's undecodable bytes (os.fsdecode's surrogates) shown
+    as ``\\udcff`` rather than failing the write of a finished result."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
 
 
 def write_json_atomic(path: str | os.PathLike, obj) -> Path:
@@ -255,8 +272,20 @@ def result_set(out: str | os.PathLike) -> Iterator[Path]:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise _error("the output path is a file, not a folder", out, hint="give --out a folder")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    if out.is_symlink() and not out.exists():  # found now, not when the work is done
+        raise _error("the output path is a symbolic link to nothing", out,
+                     hint="remove the link, or give --out a folder")  # fmt: skip
+    for up in out.absolute().parents:
+        if up.exists():
+            if not up.is_dir():
+                raise _error(f"{up} is a file, so no folder can be made under it", out,
+                             hint="give --out a folder path")  # fmt: skip
+            break
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))
+    except OSError as e:  # read-only, /proc, no permission: say so for the path the user gave
+        raise _error(f"cannot write here ({e.strerror or e})", out, hint="give --out a folder you can write") from None
     try:
         yield stage
         _commit(stage, out)

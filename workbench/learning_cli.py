@@ -71,8 +71,9 @@ def _train_on_scribbles(args):
         raise ValueError("give the labels: --labels wall,window,... or --scene scene.toml")
     image = read_image(args.image, mode="RGB")
     scribbles = read_image(args.scribbles, mode="RGBA")
-    prob, clf = classify_scribbles(image, scribbles, labels, args.classifier)
-    about = {"classifier": args.classifier, "scribbled_pixels": clf.trained_on, "image": str(args.image),
+    kind = args.classifier or "forest"
+    prob, clf = classify_scribbles(image, scribbles, labels, kind)
+    about = {"classifier": kind, "scribbled_pixels": clf.trained_on, "image": str(args.image),
              "scribbles": str(args.scribbles)}  # fmt: skip
     return clf, prob, labels, about
 
@@ -89,10 +90,13 @@ def _train_on_dataset(args):
     indices = available(Path(args.dataset), _facade_range(args.facades))
     if not indices:
         raise ValueError(f"{args.dataset}: no facade_N.png photos with labels for --facades {args.facades}")
-    kind = "autocontext" if args.classifier == "forest" else args.classifier
+    kind = args.classifier or "autocontext"
     clf = train_classifier(Path(args.dataset), indices, kind=kind)
     return clf, {"classifier": kind, "dataset": str(args.dataset), "facades": list(indices),
                  "classes": list(A.CLASSES)}  # fmt: skip
+
+
+MAX_FACADE = 9999  # the Art-deco layout numbers its photos; 79 today
 
 
 def _facade_range(text: str) -> tuple[int, ...]:
@@ -104,6 +108,9 @@ def _facade_range(text: str) -> tuple[int, ...]:
             a, b = int(lo), int(hi or lo)
         except ValueError:
             raise ValueError(f"--facades {text!r}: write ranges of facade numbers, e.g. 1-49 or 1-10,12") from None
+        if not 1 <= a <= b <= MAX_FACADE:
+            raise ValueError(f"--facades {text!r}: {part.strip()} is not a range of facade numbers "
+                             f"1–{MAX_FACADE}, low to high")  # fmt: skip
         out += range(a, b + 1)
     return tuple(dict.fromkeys(out))
 
@@ -113,7 +120,7 @@ def cmd_parse(args) -> int:
     from .parse import FIT, QUICK_FIT, parse
 
     if not Path(args.photo).is_file():
-        raise ValueError(f"{args.photo}: no such photo")
+        raise ValueError(f"{args.photo}: " + ("a folder, not a photo" if Path(args.photo).is_dir() else "no such photo"))
     from .guided import guided_labels
     from .instances import refine_instances
     from .io import write_image_atomic
@@ -146,8 +153,8 @@ def register(sub) -> None:
                    help="strokes in each label's legend colour, the rest transparent or black")
     c.add_argument("--labels", help="comma-separated labels (background is added first)")
     c.add_argument("--scene", help="take the labels from this scene")
-    c.add_argument("--classifier", choices=(*CLASSIFIERS, "autocontext"), default="forest",
-                   help="forest (with --dataset: the auto-context forest), gmm, or autocontext")
+    c.add_argument("--classifier", choices=(*CLASSIFIERS, "autocontext"),
+                   help="forest (the default on scribbles), gmm, or autocontext (the default with --dataset)")
     c.add_argument("--dataset", metavar="DIR", help="train on labelled photos in the Art-deco layout "
                    "(images/facade_N.png, labels/facade_N.png)")  # fmt: skip
     c.add_argument("--facades", default="1-49", help="with --dataset: which facades (default 1-49, the "

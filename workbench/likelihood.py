@@ -11,7 +11,7 @@ import numpy as np
 from skimage.filters import gaussian
 from skimage.transform import resize
 
-from .io import MAX_IMAGE_BYTES, gray01, open_image, read_bytes_limited
+from .io import MAX_COST_VALUES, MAX_IMAGE_BYTES, gray01, open_image, read_bytes_limited
 from .psml.errors import PSMLError
 
 EPS = 1e-3  # p is clipped below at EPS, so one wrong pixel costs at most −log(EPS) ≈ 6.9
@@ -78,6 +78,12 @@ def load_likelihoods(paths: Mapping[str, str | os.PathLike], *, width: int, heig
                      blur_sigma: float = 0.0, eps: float = EPS) -> Likelihood:  # fmt: skip
     """Read one gray-scale image per label (white = likely; any mode :func:`~workbench.io.gray01`
     reads), check sizes, blur, clip, −log."""
+    if width * height * len(paths) > MAX_COST_VALUES:  # before any image is decoded
+        first = str(Path(next(iter(paths.values()))))
+        raise PSMLError(
+            f"{len(paths)} likelihood images of {width}×{height} make a cost volume of "
+            f"{width * height * len(paths):,} values, more than the {MAX_COST_VALUES:,} allowed",
+            file=first, hint="use a smaller camera (width, height) or fewer labels")  # fmt: skip
     layers = []
     for label, path in paths.items():
         im = open_image(read_bytes_limited(path, MAX_IMAGE_BYTES, "likelihood image"), str(Path(path)))

@@ -46,8 +46,8 @@ CLASSIFIER_VERSION = 2
 def save_classifier(clf, path, about: dict | None = None) -> Path:
     """Store a trained classifier (joblib; atomically) with ``about``: what it was trained on
     (``facades``, the dataset's photos, lets ``bench artdeco --classifier FILE`` check that it
-    scores only facades the classifier never saw). Load it only from files you trust:
-    unpickling runs code, which is why the browser never loads an uploaded one."""
+    scores only facades the classifier never saw). It is a pickle; :func:`read_classifier`
+    resolves only the names such a file holds, so loading one cannot run other code."""
     import io
 
     import joblib
@@ -65,23 +65,68 @@ def save_classifier(clf, path, about: dict | None = None) -> Path:
 
 
 def load_classifier(path):
-    """A classifier :func:`save_classifier` wrote (a trusted, local file)."""
+    """A classifier :func:`save_classifier` wrote."""
     return read_classifier(path)[0]
+
+
+class _Foreign(Exception):
+    """A pickle names a global no classifier file names."""
+
+
+# Every global a file of save_classifier's refers to (recorded from such files, each kind): an
+# unpickler that resolves only these cannot be made to call os.system and the like.
+_CLASSIFIER_GLOBALS = frozenset({
+    ("joblib.numpy_pickle", "NumpyArrayWrapper"),
+    ("numpy", "dtype"), ("numpy", "ndarray"),
+    ("numpy._core.multiarray", "scalar"), ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"), ("numpy.core.multiarray", "_reconstruct"),
+    ("sklearn.ensemble._forest", "RandomForestClassifier"),
+    ("sklearn.tree._classes", "DecisionTreeClassifier"), ("sklearn.tree._tree", "Tree"),
+    ("sklearn.mixture._gaussian_mixture", "GaussianMixture"),
+    ("workbench.autocontext", "AutoContextForest"), ("workbench.autocontext", "_PositionForest"),
+    ("workbench.classify", "ForestClassifier"), ("workbench.classify", "ColourGMM"),
+})  # fmt: skip
+
+
+def _load_restricted(path: Path):
+    """joblib.load, but a global outside :data:`_CLASSIFIER_GLOBALS` refuses the file before
+    anything it names is called. (A pickle runs whatever callables it names; a classifier's
+    names are these, so a file from someone else cannot run code here.)"""
+    import pickle
+
+    from joblib import numpy_pickle as jp
+
+    class Restricted(jp.NumpyUnpickler):
+        def find_class(self, module, name):
+            if (module, name) not in _CLASSIFIER_GLOBALS:
+                raise _Foreign(f"{module}.{name}")
+            return super().find_class(module, name)
+
+    with open(path, "rb") as f, jp._validate_fileobject_and_memmap(f, str(path), None) as (fobj, _):
+        if isinstance(fobj, str):  # a pre-0.10 joblib file, loaded by joblib's old, open code
+            raise pickle.UnpicklingError("a joblib file older than joblib 0.10")
+        return Restricted(str(path), fobj, True, mmap_mode=None).load()
 
 
 def read_classifier(path) -> tuple[object, dict]:
     """(classifier, about) from a file :func:`save_classifier` wrote; ``about`` is {} for a file
     that recorded nothing (scribble-trained, or written before 2026-12-20)."""
-    import joblib
-
     path = Path(path)
-    if path.suffix != CLASSIFIER_SUFFIX or not path.is_file():
+    if not path.is_file():
         raise ValueError(f"{path}: no classifier file there (expected a {CLASSIFIER_SUFFIX} file written by "
                          "`workbench classify --save`)")  # fmt: skip
+    if path.suffix != CLASSIFIER_SUFFIX:
+        raise ValueError(f"{path}: not a {CLASSIFIER_SUFFIX} file; a classifier is the {CLASSIFIER_SUFFIX} file "
+                         "that `workbench classify --save FILE.joblib` writes")  # fmt: skip
     try:
-        doc = joblib.load(path)
-    except Exception as e:  # a truncated or foreign file
-        raise ValueError(f"{path}: not a classifier file ({type(e).__name__}: {e})") from None
+        doc = _load_restricted(path)
+    except _Foreign as e:
+        raise ValueError(f"{path}: not a classifier written by `workbench classify --save`: it refers to "
+                         f"{e}, which such a file never does (loading it could run code), so it was "
+                         "not loaded") from None  # fmt: skip
+    except Exception as e:  # a truncated or foreign file: what broke means nothing to its user
+        raise ValueError(f"{path}: not a classifier file written by `workbench classify --save` (it does not "
+                         f"read as one: {type(e).__name__}); train one again, or give the right file") from None
     if not isinstance(doc, dict) or doc.get("format") != "workbench-classifier":
         raise ValueError(f"{path}: not a classifier written by `workbench classify --save`")
     from .autocontext import AutoContextForest

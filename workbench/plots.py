@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .io import write_bytes_atomic
+from .io import printable, write_bytes_atomic
 from .overlay import overlay
 
 
@@ -25,7 +25,7 @@ def energy_plot(scene, objective, history, path: Path, snapshots: int = 4) -> No
     ax.plot(its, es, "-o", ms=2.5, lw=1.2, color="#1f77b4")
     ax.set_xlabel("iteration")
     ax.set_ylabel("energy  E(θg) = Σ −log p")
-    ax.set_title(f"{Path(scene.path).parent.name}: {len(history) - 1} iterations")
+    ax.set_title(f"{printable(Path(scene.path).parent.name)}: {len(history) - 1} iterations")
     ax.grid(alpha=0.3)
     if len(history) > 1:
         ax.set_ylim(es.min() - 0.05 * np.ptp(es), es.max() + 0.45 * max(np.ptp(es), 1e-9))

@@ -139,17 +139,23 @@ def _likelihood_paths(table, base: Path, name: str) -> dict[str, Path]:
     return {BACKGROUND: paths.pop(BACKGROUND), **paths}
 
 
-def load_scene(path: str | os.PathLike) -> Scene:
-    """Read and validate a ``scene.toml``; every problem is a :class:`PSMLError` naming a file."""
+def scene_file(path: str | os.PathLike) -> Path:
+    """The ``scene.toml`` that ``path`` (the file, or a folder holding it) names, if it exists."""
     if "\x00" in str(path):
         raise PSMLError("the scene path contains a NUL byte", file=repr(str(path)))
     path = Path(path)
     if path.is_dir():
         path = path / "scene.toml"
-    name = str(path)
     if not path.exists():
-        raise PSMLError("scene file not found", file=name,
+        raise PSMLError("scene file not found", file=str(path),
                         hint="pass a scene.toml or a folder holding one")  # fmt: skip
+    return path
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Read and validate a ``scene.toml``; every problem is a :class:`PSMLError` naming a file."""
+    path = scene_file(path)
+    name = str(path)
     doc = read_toml(path, "scene")
     base = path.resolve().parent
     if "grammar" not in doc:
@@ -234,19 +240,17 @@ def _load_view(t: dict, key: str, base: Path, name: str, rendered, blur) -> View
                         f"likelihood image{f' in view {key!r}' if key else ''}", file=name,
                         hint=f"add them under [{at}likelihoods]")  # fmt: skip
     likelihood = load_likelihoods(paths, width=camera.width, height=camera.height, blur_sigma=float(blur))
-    image = read_image(_file(base, t["image"], f"{at}image", name), mode="RGB") if "image" in t \
-        else np.zeros((camera.height, camera.width, 3), np.uint8)  # fmt: skip
-    if image.shape[:2] != (camera.height, camera.width):
-        raise PSMLError(f"image is {image.shape[1]}×{image.shape[0]}, the camera is "
-                        f"{camera.width}×{camera.height}", file=str(base / t["image"]))  # fmt: skip
+    size = (camera.height, camera.width)
+    image = read_image(_file(base, t["image"], f"{at}image", name), mode="RGB", shape=size) if "image" in t \
+        else np.zeros((*size, 3), np.uint8)  # fmt: skip
     truth_labels = None
     truth = t.get("truth", {})
     if not isinstance(truth, dict):
         raise PSMLError(f"[{at}truth] must be a table", file=name)
     if "labels" in truth:
         tl_path = _file(base, truth["labels"], f"{at}truth.labels", name)
-        truth_labels = read_image(tl_path)
-        if truth_labels.ndim != 2 or truth_labels.shape != (camera.height, camera.width):
+        truth_labels = read_image(tl_path, shape=size)
+        if truth_labels.ndim != 2:
             raise PSMLError("truth labels must be an 8-bit label map of the camera's size",
                             file=str(tl_path))  # fmt: skip
     return View(key, camera, image, likelihood, truth_labels)

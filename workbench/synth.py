@@ -8,6 +8,7 @@ the scene's ``blur_sigma`` blurs them when the scene loads.
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -84,7 +85,7 @@ def paint(truth: np.ndarray, n_labels: int, noise: Noise, rng: np.random.Generat
             m = op(m, st, iterations=abs(r))
         for _ in range(noise.blobs):
             cy, cx = rng.uniform(0, H), rng.uniform(0, W)
-            rad = rng.uniform(0.4, 1.0) * noise.blob_radius
+            rad = min(rng.uniform(0.4, 1.0) * noise.blob_radius, float(H + W))  # larger covers all the same
             blob = (yy - cy) ** 2 + (xx - cx) ** 2 < rad**2
             m = (m | blob) if rng.random() < 0.5 else (m & ~blob)
         out[k] = m * 255
@@ -92,9 +93,27 @@ def paint(truth: np.ndarray, n_labels: int, noise: Noise, rng: np.random.Generat
 
 
 def camera_toml(camera_table: dict) -> str:
+    """The ``[camera]`` table as TOML: keys and strings quoted where they must be (a camera file's
+    extra ``note = "…"`` comes back as that string, not as TOML of its own)."""
+    import json
+
+    def key(k: str) -> str:
+        return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k, ensure_ascii=False)
+
+    def value(k: str, v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, (int, float)):
+            return repr(float(v)) if isinstance(v, float) else str(v)
+        if isinstance(v, str):
+            return json.dumps(v, ensure_ascii=False)  # JSON's escapes are TOML's basic-string ones
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(repr(float(x)) for x in v) + "]"
+        raise PSMLError(f"[camera] {k} = {v!r}: not a number, string or list of numbers", file="<synth>")
+
     lines = ["[camera]"]
     for k, v in camera_table.items():
-        lines.append(f"{k} = {list(map(float, v)) if isinstance(v, (list, tuple)) else v}")
+        lines.append(f"{key(str(k))} = {value(str(k), v)}")
     return "\n".join(lines) + "\n"
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+QUOTE_CHARS = 160  # of a source line, quoted under an error
+
 
 class PSMLError(Exception):
     """A problem at a place in a file: ``FILE:LINE:COL: message`` plus the line and a caret.
@@ -41,6 +43,10 @@ class PSMLError(Exception):
             if 1 <= self.line <= len(lines):
                 src = lines[self.line - 1].expandtabs(1)
                 col = max(1, self.column or 1)
+                if len(src) > QUOTE_CHARS:  # a megabyte on one line: quote the part around the caret
+                    start = min(max(0, col - 1 - QUOTE_CHARS // 2), len(src) - QUOTE_CHARS)
+                    src = ("…" if start else "") + src[start : start + QUOTE_CHARS] + "…"
+                    col -= start - (1 if start else 0)
                 text += f"\n    {src}\n    {' ' * (col - 1)}^"
         if self.hint:
             text += f"\n  hint: {self.hint}"

@@ -134,6 +134,12 @@ class Expressions:
                 return self._coord(shape.origin, "xyz".index(attr[1]))
         if low in _CONSTANTS:
             return _CONSTANTS[low]
+        attrs = shape.attrs if shape is not None else None
+        if attrs is not None:  # a property's name without its @
+            full = f"{attrs[1]}.{name}" if attrs[1] else name
+            if any(full in p for p in (attrs[0], self._overlay) if p is not None):
+                self._raise(f"unknown name {name!r}", e.pos, hint=f"write @{name}: a parameter is read with @ (the "
+                            f"bare name works only in a method that reads @{name} somewhere)")  # fmt: skip
         known = [*(frame.vars if frame else ()), *self._globals,
                  *(frame.method.at_names if frame else ()),
                  "scope.sx", "scope.sy", "scope.sz", "scope.tx", "scope.ty", "scope.tz"]  # fmt: skip

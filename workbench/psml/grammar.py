@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import difflib
 import os
 import threading
 from collections.abc import Mapping, Sequence
@@ -106,6 +107,8 @@ class Grammar:
         once): what ``workbench check`` and the browser's Apply do first."""
         d = self.derivation(cancel=cancel)
         d.warnings.extend(_unread(self.program, d.params))
+        if self.overlay is not None:
+            d.warnings.extend(_unused(self.overlay, d.params))
         params = ParameterSet(tuple(
             make_parameter(name, use.value, *use.layers, anchor=use.anchor) for name, use in d.params.items()
         ))  # fmt: skip
@@ -139,6 +142,24 @@ def _unread(program: ast.Program, read) -> list[PSMLWarning]:
                                    "not apply there), so it is not a parameter: no fit or slider can move it; read "
                                    "it where every derivation passes (e.g. a local of the method) or change the "
                                    "defaults", program.file, *node.pos))  # fmt: skip
+    return out
+
+
+METADATA = (".min", ".max", ".step", ".fixed")
+
+
+def _unused(layer: Properties, read) -> list[PSMLWarning]:
+    """A warning at each key of a properties layer (``--properties``) that no parameter the
+    derivation read is named by: a misspelt name would otherwise change nothing, silently."""
+    out = []
+    for key in layer.keys():  # noqa: SIM118 (a Properties, not a dict)
+        suffix = next((m for m in METADATA if key.endswith(m)), "")
+        name = key[: len(key) - len(suffix)]
+        if name not in read:
+            close = difflib.get_close_matches(name, list(read), 1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            out.append(PSMLWarning(f"{key!r} is no parameter this grammar reads, so it changes nothing{hint}",
+                                   layer.file, *layer.positions.get(key, (None, None))))  # fmt: skip
     return out
 
 

@@ -715,7 +715,8 @@ class _Run(Expressions):
         L = self._coord(s.size, k)
         n_f = L / size
         if self._flag(n_f > self.limits.max_shapes):
-            self._raise(f"repeat would make {n_f:.0f} tiles (limit {self.limits.max_shapes})",
+            many = f"{n_f:,.0f}" if n_f < 1e12 else f"{n_f:.3g}"
+            self._raise(f"repeat would make {many} tiles (limit {self.limits.max_shapes:,})",
                         call.pos)  # fmt: skip
         n = max(1, self._count(n_f + 0.5))
         if self._flag(L <= 0):

@@ -7,6 +7,7 @@ for v > 0, else ``[v-1, v+1]``), ``K.step`` (default (max-min)/1000) and ``K.fix
 from __future__ import annotations
 
 import os
+import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
@@ -35,10 +36,8 @@ class Properties:
     def number(self, key: str) -> float:
         """The value of ``key`` as a float, or a positioned error."""
         raw = self.values[key]
-        try:
-            value = float(raw)
-        except ValueError:
-            value = float("nan")
+        # Python's float() also takes 1_0 and non-ASCII digits; a properties number is plain ASCII
+        value = float(raw) if _NUMBER.fullmatch(raw.strip()) else float("nan")
         if not np.isfinite(value):
             raise self.error(key, f"value of {key!r} is not a finite number: {raw!r}")
         return value
@@ -57,6 +56,7 @@ class Properties:
 
 
 _TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
+_NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 
 _ESCAPES = {"t": "\t", "n": "\n", "r": "\r", "f": "\f"}
@@ -311,7 +311,9 @@ class ParameterSet:
 
 def format_properties(params: ParameterSet, header: str | None = None) -> str:
     """Properties text with every parameter's value and metadata (readable back exactly)."""
-    lines = [f"# {h}" for h in (header or "").splitlines()]
+    from ..io import printable  # a path in the header may hold bytes that are not UTF-8
+
+    lines = [f"# {h}" for h in printable(header or "").splitlines()]
     for p in params.params:
         key = _escape_key(p.name)
         lines.append(f"{key} = {format_number(p.value)}")

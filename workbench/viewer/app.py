@@ -26,7 +26,7 @@ from ..likelihood import from_probabilities
 from ..model import Model
 from ..objective import Objective
 from ..psml import DerivationCancelled, Limits, PSMLError
-from ..scene import Scene, load_scene
+from ..scene import Scene, load_scene, scene_file
 from .brush import Brush
 from .drawing import ModelNodes, ViewFrusta, draw_frustum, draw_grid, look_through, photo_depth, place_cameras, view_image
 from .files import Files
@@ -115,6 +115,10 @@ class Workbench:
     def __init__(self, scene_path: str | Path, *, host: str = "127.0.0.1", port: int = 8080,
                  root: str | Path | None = None, allow_origins: tuple[str, ...] = ()) -> None:  # fmt: skip
         self.access = Access.for_host(host, allow_origins)
+        scene_file(scene_path)  # a typo is an error before any server starts, not after
+        if root is not None and not Path(root).is_dir():
+            what = "the root is not a folder" if Path(root).exists() else "the root folder does not exist"
+            raise PSMLError(what, file=str(root), hint="give --root a folder that exists (Save and Export write there)")
         check_bindable(host, port)  # viser would hang on an address it cannot bind
         with guarded_server(self.access):
             self.server = viser.ViserServer(host=host, port=port, verbose=False)

@@ -6,6 +6,7 @@ symlink out); uploaded text is parsed, never evaluated."""
 
 from __future__ import annotations
 
+import difflib
 import io
 import tempfile
 import zipfile
@@ -35,10 +36,14 @@ def theta_from_properties(name: str, content: bytes, params) -> np.ndarray:
     props = parse_properties(text, shown(name))
     known = set(params.names)
     keys = [k for k in props.keys() if not k.endswith((".min", ".max", ".step", ".fixed"))]  # noqa: SIM118
-    unknown = sorted(k for k in keys if k not in known)
+    unknown = [k for k in keys if k not in known]  # in file order: the first is the one shown
     if unknown:
-        raise InputError(f"`{shown(name)}` sets {', '.join(shown(k) for k in unknown[:5])}, which this grammar "
-                         f"does not have (its parameters: {', '.join(params.names)})")  # fmt: skip
+        line, col = props.positions.get(unknown[0], (None, None))
+        close = difflib.get_close_matches(unknown[0], params.names, 1)
+        more = f" (and {len(unknown) - 1} more)" if len(unknown) > 1 else ""
+        raise InputError(f"`{shown(name)}`:{line}:{col} sets {shown(unknown[0])}{more}, which this grammar does "
+                         "not have" + (f": did you mean {close[0]}?" if close else
+                                       f" (its parameters: {', '.join(params.names)})"))  # fmt: skip
     if not keys:
         raise InputError(f"`{shown(name)}` sets none of this grammar's parameters ({', '.join(params.names)})")
     fixed = [k for k in keys if params[k].fixed]

@@ -61,6 +61,17 @@ def ended(req: FitRequest, res: FitResult) -> str:
     return f"converged after {n} iterations" if req.method in ITERATION_LIMITED else f"finished ({n} iterations)"
 
 
+def lowest_note(res: FitResult, npix: int) -> str:
+    """Where a fit ended above the lowest E it passed (plain gd can climb: its step is fixed),
+    which iteration that was, so the history slider can go back; else nothing."""
+    energies = np.array([h.energy for h in res.history])
+    if len(energies) < 2 or energies[-1] <= energies.min() * (1 + 1e-9):
+        return ""
+    k = int(energies.argmin())
+    return (f"; E was lowest at iteration {k} ({energies[k] * npix:,.1f}, against {energies[-1] * npix:,.1f} "
+            "at the end): the history slider goes back there")
+
+
 class Fitter:
     """The fit state of one workbench (shared by its tabs); its lists are replaced, never
     mutated in place, under the app's lock."""
@@ -180,7 +191,8 @@ class Fitter:
         self._publish(res.theta, obj)
         if obj.view is not None:
             self.app.set_camera(cameras_at(obj, res.theta), st.serial)
-        panels.fit_status(f"{req.method}: {ended(req, res)} in {res.seconds:.1f} s, {res.renders} renders")
+        panels.fit_status(f"{req.method}: {ended(req, res)} in {res.seconds:.1f} s, {res.renders} renders"
+                          + lowest_note(res, obj.npix))  # fmt: skip
 
     def stop(self) -> None:
         self._stop.set()

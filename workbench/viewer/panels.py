@@ -33,7 +33,8 @@ SETTINGS_OF = {  # which Fit settings each method reads
 
 
 def _slider_step(p) -> float:
-    """A key press moves 1/100 of the range unless the properties give a ``.step``."""
+    """A key press moves about 1/100 of the range (rounded up to 1, 2 or 5 × 10ⁿ) unless the
+    properties give a ``.step``."""
     span = p.max - p.min
     default = span / 1000 if span else 1e-3
     if span <= 0 or not np.isclose(p.step, default):

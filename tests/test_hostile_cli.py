@@ -1,0 +1,291 @@
+"""What a red-team pass over the command line found (2026-12-21), each shown fixed: a scene that
+asks for more memory than the machine has, a classifier file that would run code, TOML nested
+past Python's recursion limit, output paths that fail only after the work is done, a scene path
+that is not UTF-8, and camera files that made `synth` write a scene it cannot read."""
+
+import os
+import subprocess
+import sys
+
+import joblib
+import numpy as np
+import pytest
+from conftest import DATASETS, GRAMMARS, scene_copy
+
+from workbench.cli import main
+from workbench.scene import load_scene
+
+
+def _err(argv, capsys) -> tuple[int, str]:
+    rc = main([str(a) for a in argv])
+    err = capsys.readouterr().err
+    assert "Traceback" not in err, err
+    return rc, err
+
+
+def test_a_scene_whose_cost_volume_would_not_fit_is_refused_before_any_image_is_read(tmp_path, capsys):
+    d = scene_copy(tmp_path)
+    toml = (d / "scene.toml").read_text().replace("width = 640", "width = 8192").replace("height = 480", "height = 8192")
+    (d / "scene.toml").write_text(toml)
+    (d / "input.png").unlink()  # the photo is optional; the likelihoods are what would fill memory
+    toml = "\n".join(ln for ln in toml.splitlines() if not ln.startswith("image ="))
+    (d / "scene.toml").write_text(toml)
+    rc, err = _err(["render", d, "--out", tmp_path / "o"], capsys)
+    # 4 labels (background, north, south, east) × 8192² = 268,435,456 values
+    assert rc == 1 and "4 likelihood images of 8192×8192 make a cost volume of 268,435,456 values, more than " \
+                       "the 134,217,728 allowed" in err, err  # fmt: skip
+    assert "use a smaller camera" in err and not (tmp_path / "o").exists()
+
+
+class _Payload:
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (os.system, (f"echo ran > {self.marker}",))
+
+
+def test_a_classifier_file_that_names_another_function_is_refused_before_it_runs(tmp_path, capsys):
+    marker = tmp_path / "ran"
+    evil = tmp_path / "evil.joblib"
+    joblib.dump({"format": "workbench-classifier", "version": 2, "classifier": _Payload(marker)}, evil)
+    photo = tmp_path / "photo.png"
+    photo.write_bytes((DATASETS / "facade" / "input.png").read_bytes())
+    rc, err = _err(["parse", photo, "--grammar", GRAMMARS / "artdeco.psml", "--classifier", evil, "--quick",
+                    "--out", tmp_path / "o"], capsys)  # fmt: skip
+    assert rc == 1 and f"{evil}: not a classifier written by `workbench classify --save`: it refers to " \
+                       "posix.system" in err, err  # fmt: skip
+    assert not marker.exists() and not (tmp_path / "o").exists()
+
+
+def test_every_kind_of_stored_classifier_still_loads(tmp_path):
+    from workbench.classify import make_classifier
+    from workbench.parse import read_classifier, save_classifier
+
+    rng = np.random.default_rng(0)
+    img = rng.uniform(0, 255, (30, 40, 3)).astype(np.uint8)
+    target = rng.integers(-1, 3, (30, 40))
+    for kind in ("forest", "gmm"):
+        clf = make_classifier(kind, ("background", "a", "b")).fit([img], [target])
+        back, _ = read_classifier(save_classifier(clf, tmp_path / f"{kind}.joblib"))
+        assert type(back) is type(clf)
+        np.testing.assert_array_equal(back.predict_proba(img), clf.predict_proba(img))
+
+
+def test_toml_nested_past_the_recursion_limit_is_one_line(tmp_path, capsys):
+    d = scene_copy(tmp_path)
+    with open(d / "scene.toml", "a") as f:
+        f.write("\ndeep = " + "[" * 5000 + "]" * 5000 + "\n")
+    rc, err = _err(["render", d, "--out", tmp_path / "o"], capsys)
+    assert rc == 1 and f"{d / 'scene.toml'}: arrays or tables nested too deeply" in err, err
+
+
+def test_an_output_path_that_cannot_be_a_folder_is_refused_before_the_work(tmp_path, capsys):
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    (tmp_path / "afile").write_text("x")
+    for out, message in ((tmp_path / "dangling", "the output path is a symbolic link to nothing"),
+                         (tmp_path / "afile" / "sub", f"{tmp_path / 'afile'} is a file, so no folder can be made")):
+        rc, err = _err(["render", DATASETS / "three_blocks", "--out", out], capsys)
+        assert rc == 1 and message in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "dangling"]  # no stage left behind
+
+
+def test_a_scene_path_that_is_not_utf8_still_gets_its_results(tmp_path):
+    src = scene_copy(tmp_path)
+    odd = os.fsencode(tmp_path) + b"/sc\xff"
+    os.rename(src, odd)
+    out = tmp_path / "o"
+    p = subprocess.run([sys.executable, "-m", "workbench.cli", "fit", odd, "--method", "gd", "--max-iter", "1",
+                        "--out", str(out)], capture_output=True, timeout=120)  # fmt: skip
+    assert p.returncode == 0, p.stderr.decode(errors="replace")
+    header = (out / "params.properties").read_text(encoding="utf-8").splitlines()[1]
+    assert header.endswith("sc\\udcff/scene.toml"), header  # the byte shown, the file still UTF-8
+
+
+def test_synth_writes_camera_strings_as_toml_and_refuses_a_name_that_is_not_one(tmp_path, capsys):
+    cam = tmp_path / "cam.toml"
+    cam.write_text('[camera]\nwidth = 96\nheight = 72\neye = [20.0, 8.0, 22.0]\ntarget = [5.0, 2.0, 4.0]\n'
+                   'note = "made by bob\\nwho = \\"x\\""\n')  # fmt: skip
+    base = ["synth", GRAMMARS / "house.psml", "--truth", GRAMMARS / "house.properties", "--camera", cam]
+    rc, err = _err([*base, "--blob-radius", "1e300", "--out", tmp_path / "s"], capsys)  # a blob over everything
+    assert rc == 0, err
+    sc = load_scene(tmp_path / "s")
+    assert (sc.camera.width, sc.camera.height) == (96, 72)
+    assert 'note = "made by bob\\nwho = \\"x\\""' in (tmp_path / "s" / "scene.toml").read_text()
+    (tmp_path / "v.toml").write_text('name = 5\n[camera]\nwidth = 96\nheight = 72\neye = [20.0, 8.0, 22.0]\n'
+                                     'target = [5.0, 2.0, 4.0]\n')  # fmt: skip
+    base[-1] = tmp_path / "v.toml"
+    rc, err = _err([*base, "--camera", tmp_path / "v.toml", "--out", tmp_path / "s2"], capsys)
+    assert rc == 1 and "v.toml: the view's name must be a string, not 5" in err, err
+
+
+@pytest.mark.parametrize("argv, code, message", [
+    (["fit", "SCENE", "--seed", "2147483648", "--out", "O"], 2, "--seed: '2147483648': must be a finite number ≥ 0 "
+                                                                 "and ≤ 2147483647"),
+    (["fit", "SCENE", "--workers", "1000", "--out", "O"], 2, "--workers: '1000': must be a finite number ≥ 1 and ≤ 256"),
+    (["synth", "HOUSE", "--truth", "TRUTH", "--camera", "CAM", "--blobs", "1000000000", "--out", "O"], 2,
+     "--blobs: '1000000000'"),
+    (["classify", "--dataset", "O", "--facades", "1-3000000000", "--save", "O/x.joblib"], 1,
+     "--facades '1-3000000000': 1-3000000000 is not a range of facade numbers 1–9999, low to high"),
+    (["classify", "--dataset", "O", "--facades", "9-3", "--save", "O/x.joblib"], 1, "9-3 is not a range"),
+])  # fmt: skip
+def test_command_line_numbers_past_what_the_machine_can_do_are_refused(tmp_path, capsys, argv, code, message):
+    subs = {"SCENE": DATASETS / "three_blocks", "O": tmp_path / "o", "HOUSE": GRAMMARS / "house.psml",
+            "TRUTH": GRAMMARS / "house.properties", "CAM": tmp_path / "cam.toml"}  # fmt: skip
+    try:
+        rc = main([str(subs.get(a, a)) for a in argv])
+    except SystemExit as e:  # argparse
+        rc = e.code
+    err = capsys.readouterr().err
+    assert (rc, "Traceback" in err) == (code, False) and message in err, err
+
+
+def test_a_misspelt_properties_key_is_a_warning_at_its_line(tmp_path, capsys):
+    layer = tmp_path / "typo.properties"
+    layer.write_text("# my guess\nbuilding.width = 9\nbuilding.widht = 12\nbuilding.westwidht.max = 9\n")
+    rc = main(["check", str(GRAMMARS / "building_mass.psml"), "--properties", str(layer)])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert f"{layer}:3:" in out and "'building.widht' is no parameter this grammar reads, so it changes " \
+                                    "nothing (did you mean building.width?)" in out, out  # fmt: skip
+    assert f"{layer}:4:" in out and "did you mean building.westwidth?" in out
+    assert "'building.width'" not in out  # a real parameter is no warning
+
+
+def test_a_file_that_is_no_image_says_so_without_python_internals(tmp_path, capsys):
+    d = scene_copy(tmp_path)
+    (d / "likelihood" / "east.png").write_bytes(b"not an image at all")
+    rc, err = _err(["render", d, "--out", tmp_path / "o"], capsys)
+    assert rc == 1 and f"{d / 'likelihood' / 'east.png'}: not an image this reads" in err, err
+    assert "BytesIO" not in err
+
+
+def test_serve_refuses_a_missing_scene_or_root_before_any_server_starts(tmp_path):
+    from conftest import free_port, run_cli
+
+    for argv, message in ((["serve", tmp_path / "nosuch"], f"{tmp_path / 'nosuch'}: scene file not found"),
+                          (["serve", "--root", tmp_path / "nowhere"], f"{tmp_path / 'nowhere'}: the root folder does "
+                                                                      "not exist")):  # fmt: skip
+        rc, out, err = run_cli(*argv, "--port", free_port())
+        assert rc == 1 and message in err, err
+        assert "http" not in (out + err).lower() and "Traceback" not in err  # no banner of a server that is not up
+    assert not (tmp_path / "nowhere").exists()
+
+
+def test_parse_says_what_is_wrong_with_the_files_it_is_given(tmp_path, capsys):
+    photo = DATASETS / "facade" / "input.png"
+    (tmp_path / "fake.joblib").write_text("# not a pickle\n")
+    (tmp_path / "notes.txt").write_text("hello\n")
+    base = ["parse", photo, "--grammar", GRAMMARS / "artdeco.psml", "--quick", "--out", tmp_path / "o"]
+    for argv, message in (
+        ([*base[:1], tmp_path, *base[2:]], f"{tmp_path}: a folder, not a photo"),
+        ([*base, "--classifier", tmp_path / "notes.txt"], f"{tmp_path / 'notes.txt'}: not a .joblib file"),
+        ([*base, "--classifier", tmp_path / "fake.joblib"],
+         f"{tmp_path / 'fake.joblib'}: not a classifier file written by `workbench classify --save` (it does not "
+         "read as one"),
+    ):  # fmt: skip
+        rc, err = _err(argv, capsys)
+        assert rc == 1 and message in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_classify_dataset_with_forest_trains_a_forest(tmp_path, capsys):
+    from test_learning import FIXTURES
+
+    from workbench.autocontext import AutoContextForest
+    from workbench.classify import ForestClassifier
+    from workbench.parse import read_classifier
+
+    for kind, cls in (("forest", ForestClassifier), (None, AutoContextForest)):
+        path = tmp_path / f"{kind}.joblib"
+        argv = ["classify", "--dataset", FIXTURES, "--facades", "1-2", "--save", path]
+        rc, err = _err([*argv, "--classifier", kind] if kind else argv, capsys)
+        assert rc == 0, err
+        clf, about = read_classifier(path)
+        assert type(clf) is cls and about["classifier"] == (kind or "autocontext")
+
+
+def test_a_reader_that_stops_early_is_no_error():
+    # 270 KB of JSON outgrows the pipe's 64 KiB, so the writer is still writing when `head` stops
+    argv = ["derive", str(GRAMMARS / "artdeco.psml"), "--set", "bays=10", "--set", "floors=8"]
+    p = subprocess.Popen([sys.executable, "-m", "workbench.cli", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert p.stdout.read(10) == b'{\n  "param'
+    p.stdout.close()
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=60) == 0 and err == "", err
+
+
+def test_ctrl_c_in_a_fit_says_so_and_leaves_the_earlier_results_whole(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "o"
+    assert main(["render", str(DATASETS / "facade"), "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
+    p = subprocess.Popen([sys.executable, "-m", "workbench.cli", "fit", str(DATASETS / "facade"), "--out", str(out)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+    time.sleep(4)  # into the fit
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130 and "interrupted (a result set not yet finished was not written; an earlier one " \
+                                   "is as it was)" in err and "Traceback" not in err, err  # fmt: skip
+    assert {q.name: q.read_bytes() for q in out.iterdir() if q.is_file()} == before
+    assert sorted(q.name for q in tmp_path.iterdir()) == ["o"]  # no stage left behind
+
+
+def test_a_photo_whose_frame_the_grammar_cannot_hold_says_which_bound_and_why():
+    from workbench.artdeco import grammar_for
+    from workbench.psml import PSMLError
+
+    with pytest.raises(PSMLError) as info:  # facade.psml bounds facade.width to [8, 20]
+        grammar_for(420, 689, GRAMMARS / "facade.psml")
+    e = info.value
+    assert e.file == str(GRAMMARS / "facade.psml")
+    assert "a photo of 420×689 pixels sets facade.width = 6.096 (the frame is 10 units high, as wide as the " \
+           "photo's shape), outside this grammar's bounds [8, 20]" in e.message, e.message  # fmt: skip
+    assert "widen facade.width.min / facade.width.max" in e.hint
+    width = grammar_for(420, 689, GRAMMARS / "artdeco.psml").parameters["facade.width"].value
+    assert width == pytest.approx(10 * 420 / 689)
+
+
+def test_a_photo_of_the_wrong_size_is_refused_from_its_header(tmp_path, capsys):
+    from PIL import Image
+
+    d = scene_copy(tmp_path)
+    Image.new("RGB", (4000, 3000)).save(d / "input.png")  # 36 MB decoded, a few KB on disk
+    rc, err = _err(["render", d, "--out", tmp_path / "o"], capsys)
+    assert rc == 1 and f"{d / 'input.png'}: image is 4000×3000; the scene's camera is 640×480" in err, err
+
+
+def test_an_error_on_a_very_long_line_quotes_the_part_around_its_column():
+    from workbench.psml import Grammar, PSMLError
+
+    pad = " " * 5000
+    text = f'grammar T {{ method main() {{ rules {{ Axiom::i("box", {{1, 1, 1}}){pad}{{a}} ; {pad}b ! c; }} }} }}'
+    with pytest.raises(PSMLError) as info:
+        Grammar(text, "long.psml").derive()
+    e = info.value
+    quoted, caret = str(e).splitlines()[1:3]
+    assert len(str(e)) < 600 and quoted.startswith("    …") and quoted.endswith("…")
+    assert quoted[len(caret) - 1] == text[e.column - 1] == "!"  # the caret still under the bad character
+
+
+def test_a_repeat_past_the_limit_says_how_many_in_a_few_digits():
+    from psml_util import program
+
+    from workbench.psml import Grammar, PSMLError
+
+    with pytest.raises(PSMLError) as info:
+        Grammar(program('Axiom::i("box", {1, 1, 1}){a}; a::repeat("x", 1e-300){b}; b::{j3d.terminal};'),
+                "r.psml").derive()  # fmt: skip
+    assert "repeat would make 1e+300 tiles (limit " in info.value.message and len(info.value.message) < 80
+
+
+@pytest.mark.parametrize("raw", ["1_0", "١٠", "0x10", "1e", "--1"])
+def test_a_properties_number_is_plain_ascii_decimal(raw):
+    from workbench.psml import PSMLError, parse_properties
+
+    p = parse_properties(f"a = {raw}\nb = -1.5e+2\nc = .5\n", "n.properties")
+    assert (p.number("b"), p.number("c")) == (-150.0, 0.5)
+    with pytest.raises(PSMLError, match=r"value of 'a' is not a finite number"):
+        p.number("a")
