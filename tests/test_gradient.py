@@ -5,9 +5,9 @@ scores each sub-pixel with its pixel's cost (the area-weighted energy), then dif
 ±h. θ is drawn uniformly inside the middle 80 % of every range, 20 per scene at full resolution.
 
 The direction must hold everywhere (cosine ≥ 0.99). Per component (those above 5 % of the norm)
-the error is ≤ 10 % at the median θ of every scene; the worst θ of facade, house and silo reach
-15–40 %, where tangent-continuous joins (a dome on its tower) and one-pixel reveals are
-approximated (README, "Exact gradient").
+the error is ≤ 10 % at every θ of every scene but the facade, whose worst θ reach 15–22 %: its
+slanted silhouettes are staircases of storeys sliding along them at different rates (README,
+"Exact gradient").
 """
 
 from __future__ import annotations
@@ -79,7 +79,8 @@ def test_exact_gradient_matches_supersampled_differences(name):
     assert skipped <= 4, f"{skipped} of 20 θ sit on a discrete jump"
     assert min(cosines) >= 0.99, (np.round(cosines, 4), name)
     assert np.median(worst) <= 0.10, (np.round(worst, 3), name)
-    assert max(worst) <= 0.5, (np.round(worst, 3), name)
+    # the issue's goal, ≤ 10 % at every θ, holds but on the facade (22 % at its worst θ: README)
+    assert max(worst) <= (0.25 if name == "facade" else 0.10), (np.round(worst, 3), name)
 
 
 def test_twins_need_the_same_view_too():

@@ -57,7 +57,7 @@ class Boundary:
     weight: np.ndarray
     terminal: np.ndarray  # (2, n)
     point: np.ndarray  # (2, n, 3)
-    beyond: np.ndarray  # (2, n, 3): each surface extended half a pixel past the edge
+    beyond: np.ndarray  # (2, n, 3): each surface extended a pixel past the edge
     slope: np.ndarray  # (2, n, 2)
     owner: np.ndarray  # (n,) 0 or 1
     touching: np.ndarray  # (n,) bool
@@ -114,6 +114,29 @@ def _slope(terminals: np.ndarray, depth: np.ndarray, i: np.ndarray, j: np.ndarra
     return out
 
 
+# pixel offsets around an axis-0 edge between (i, j) and (i, j + 1), symmetric about its midpoint
+_DI, _DJ = np.mgrid[-2:3, -1:3]
+_WEIGHT = np.exp(-(_DI**2 + (_DJ - 0.5) ** 2) / (2 * 1.5**2))
+
+
+def _edge_normal(lab: np.ndarray, i: np.ndarray, j: np.ndarray, axis: int) -> np.ndarray:
+    """(n, 2) unit image normals (x, y) of the label boundary at each pixel edge, from the first
+    pixel's side to the second: the first moment of the label sign (+1: the first pixel's label)
+    over a window symmetric about the edge's midpoint. Only good enough to tell the two sides of
+    a boundary apart (as a sum's normal it was worse than the edge's own: a few degrees off on a
+    straight line, a blend at corners). Where the window cannot tell, the edge's own normal."""
+    H, W = lab.shape
+    di, dj = (_DI, _DJ) if axis == 0 else (_DJ, _DI)
+    ni = np.clip(i[:, None, None] + di, 0, H - 1)
+    nj = np.clip(j[:, None, None] + dj, 0, W - 1)
+    sign = np.where(lab[ni, nj] == lab[i, j][:, None, None], 1.0, -1.0) * _WEIGHT
+    ci, cj = di - 0.5 * axis, dj - 0.5 * (1 - axis)  # offsets from the midpoint
+    n = -np.stack([(sign * cj).sum((1, 2)), (sign * ci).sum((1, 2))], axis=1)
+    norm = np.linalg.norm(n, axis=1)
+    ok = (norm > 1e-9) & (n[:, axis] > 0.0)
+    return np.where(ok[:, None], n / np.where(ok, norm, 1.0)[:, None], np.eye(2)[axis])
+
+
 def find_boundary(label_map: np.ndarray, terminals: np.ndarray, depth: np.ndarray,
                   cost: np.ndarray, camera: Camera) -> Boundary:  # fmt: skip
     """Every labelled edge of one render (``terminals`` −1 where background; ``cost`` (L, H, W))."""
@@ -133,17 +156,13 @@ def find_boundary(label_map: np.ndarray, terminals: np.ndarray, depth: np.ndarra
         weight = 0.5 * (cost[a, i, j] + cost[a, qi, qj]) - 0.5 * (cost[b, i, j] + cost[b, qi, qj])
         px = np.stack([j + 0.5, i + 0.5], axis=1).astype(np.float64)
         px[:, axis] += 0.5
-        side, past = [], []
+        side = []
         for si, sj, toward in ((i, j, 0.5), (qi, qj, -0.5)):
             g = _slope(terminals, raw, si, sj)
             d = depth[si, sj].astype(np.float64)
             # a planar face's window depth is affine in the image: extrapolate half a pixel
             d_e = d + toward * np.nan_to_num(g[:, axis])
-            t = terminals[si, sj]
-            side.append((t, d_e, g))
-            q = px.copy()
-            q[:, axis] += toward
-            past.append((q, d_e + toward * np.nan_to_num(g[:, axis])))
+            side.append((terminals[si, sj], d_e, g))
         (t0, d0, g0), (t1, d1, g1) = side
         owner = (d1 < d0).astype(np.intp)
         scale = np.nan_to_num(np.abs(g0).sum(1) + np.abs(g1).sum(1), nan=0.0)
@@ -151,6 +170,13 @@ def find_boundary(label_map: np.ndarray, terminals: np.ndarray, depth: np.ndarra
         touching &= np.abs(d0 - d1) <= 2.0 * scale + 1e-7
         # meeting at an angle: the depth slopes differ (coplanar neighbours share the edge)
         touching &= np.abs(g0 - g1).sum(1) > 0.05 * scale
+        # each surface a pixel past the edge (the boundary lies up to half a pixel either side of
+        # it), along the boundary's own normal, not the pixel edge's: across a staircase edge of a
+        # slanted boundary the grid's axis runs along the boundary. Only touching edges use it.
+        normal = np.tile(np.eye(2)[axis], (len(i), 1))
+        normal[touching] = _edge_normal(lab, i[touching], j[touching], axis)
+        past = [(px + 2 * toward * normal, d_e + 2 * toward * (np.nan_to_num(g) * normal).sum(1))
+                for toward, (_, d_e, g) in zip((0.5, -0.5), side)]  # fmt: skip
         keep = (t0 >= 0) | (t1 >= 0)  # both background: no edge (a label missing from the map)
 
         def at(p, d, keep=keep):
@@ -254,8 +280,9 @@ def _leaves(model: Model, terminal: np.ndarray, point: np.ndarray, beyond: np.nd
         return np.matmul((x - O[terminal])[:, None, :], A[terminal].transpose(0, 2, 1))[:, 0] / s
 
     u, v = scope(point), scope(beyond)
-    # a quarter of the step, in each axis's units: depth noise across a face stays far below it
-    tol = 0.25 * np.linalg.norm(beyond - point, axis=1)[:, None] / s + 1e-9
+    # an eighth of the step (a pixel), in each axis's units: depth noise across a face stays
+    # far below it, and a surface that ends between the two pixel centres goes out by 4× it
+    tol = 0.125 * np.linalg.norm(beyond - point, axis=1)[:, None] / s + 1e-9
     def outside(x):
         return np.maximum(np.maximum(lo - x, x - hi), 0.0)
 
