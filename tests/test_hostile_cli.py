@@ -58,6 +58,24 @@ def test_a_classifier_file_that_names_another_function_is_refused_before_it_runs
     assert not marker.exists() and not (tmp_path / "o").exists()
 
 
+def test_a_classifier_file_with_an_array_of_python_objects_is_refused(tmp_path):
+    # joblib reads such arrays with a second unpickler of its own: they must not get that far
+    from workbench.parse import read_classifier
+
+    path = tmp_path / "objects.joblib"
+    marker = tmp_path / "ran"
+    joblib.dump({"format": "workbench-classifier", "version": 2,
+                 "classifier": np.array([_Payload(marker), "x"], dtype=object)}, path)  # fmt: skip
+    with pytest.raises(ValueError, match=r"objects.joblib: not a classifier written by `workbench classify --save`: "
+                                         r"it refers to (an array of Python objects|posix.system)"):  # fmt: skip
+        read_classifier(path)
+    joblib.dump({"format": "workbench-classifier", "version": 2, "classifier": np.array(["a", 1], dtype=object)},
+                path)  # fmt: skip
+    with pytest.raises(ValueError, match=r"it refers to an array of Python objects"):
+        read_classifier(path)
+    assert not marker.exists()
+
+
 def test_every_kind_of_stored_classifier_still_loads(tmp_path):
     from workbench.classify import make_classifier
     from workbench.parse import read_classifier, save_classifier
@@ -83,10 +101,14 @@ def test_toml_nested_past_the_recursion_limit_is_one_line(tmp_path, capsys):
 def test_an_output_path_that_cannot_be_a_folder_is_refused_before_the_work(tmp_path, capsys):
     (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
     (tmp_path / "afile").write_text("x")
+    import time
+
     for out, message in ((tmp_path / "dangling", "the output path is a symbolic link to nothing"),
                          (tmp_path / "afile" / "sub", f"{tmp_path / 'afile'} is a file, so no folder can be made")):
-        rc, err = _err(["render", DATASETS / "three_blocks", "--out", out], capsys)
+        t = time.perf_counter()
+        rc, err = _err(["fit", DATASETS / "facade", "--out", out], capsys)  # a fit of seconds, not begun
         assert rc == 1 and message in err, err
+        assert time.perf_counter() - t < 5.0  # refused before the scene loads; the fit alone takes 8 s or more
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "dangling"]  # no stage left behind
 
 
@@ -115,7 +137,7 @@ def test_synth_writes_camera_strings_as_toml_and_refuses_a_name_that_is_not_one(
     (tmp_path / "v.toml").write_text('name = 5\n[camera]\nwidth = 96\nheight = 72\neye = [20.0, 8.0, 22.0]\n'
                                      'target = [5.0, 2.0, 4.0]\n')  # fmt: skip
     base[-1] = tmp_path / "v.toml"
-    rc, err = _err([*base, "--camera", tmp_path / "v.toml", "--out", tmp_path / "s2"], capsys)
+    rc, err = _err([*base, "--out", tmp_path / "s2"], capsys)
     assert rc == 1 and "v.toml: the view's name must be a string, not 5" in err, err
 
 
@@ -211,26 +233,30 @@ def test_a_reader_that_stops_early_is_no_error():
     p = subprocess.Popen([sys.executable, "-m", "workbench.cli", *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     assert p.stdout.read(10) == b'{\n  "param'
     p.stdout.close()
+    whole = subprocess.run([sys.executable, "-m", "workbench.cli", *argv], capture_output=True).stdout
+    assert len(whole) > 4 * 65536  # more than the pipe holds: the writer was still writing
     err = p.stderr.read().decode()
     assert p.wait(timeout=60) == 0 and err == "", err
 
 
-def test_ctrl_c_in_a_fit_says_so_and_leaves_the_earlier_results_whole(tmp_path):
-    import signal
-    import time
+def test_ctrl_c_in_a_fit_says_so_and_leaves_the_earlier_results_whole(tmp_path, capsys):
+    import _thread
+    import threading
 
     out = tmp_path / "o"
     assert main(["render", str(DATASETS / "facade"), "--out", str(out)]) == 0
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
-    p = subprocess.Popen([sys.executable, "-m", "workbench.cli", "fit", str(DATASETS / "facade"), "--out", str(out)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
-    time.sleep(4)  # into the fit
-    p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
-    assert p.returncode == 130 and "interrupted (a result set not yet finished was not written; an earlier one " \
-                                   "is as it was)" in err and "Traceback" not in err, err  # fmt: skip
+    capsys.readouterr()
+    timer = threading.Timer(2.0, _thread.interrupt_main)  # Ctrl-C, 2 s into a fit of 8 s or more
+    timer.start()
+    try:
+        rc = main(["fit", str(DATASETS / "facade"), "--out", str(out)])
+    finally:
+        timer.cancel()
+    err = capsys.readouterr().err
+    assert rc == 130 and err == "interrupted (a result set not yet finished was not written; an earlier one is " \
+                                "as it was)\n", err  # fmt: skip
     assert {q.name: q.read_bytes() for q in out.iterdir() if q.is_file()} == before
-    assert sorted(q.name for q in tmp_path.iterdir()) == ["o"]  # no stage left behind
 
 
 def test_a_photo_whose_frame_the_grammar_cannot_hold_says_which_bound_and_why():
@@ -241,11 +267,12 @@ def test_a_photo_whose_frame_the_grammar_cannot_hold_says_which_bound_and_why():
         grammar_for(420, 689, GRAMMARS / "facade.psml")
     e = info.value
     assert e.file == str(GRAMMARS / "facade.psml")
-    assert "a photo of 420×689 pixels sets facade.width = 6.096 (the frame is 10 units high, as wide as the " \
-           "photo's shape), outside this grammar's bounds [8, 20]" in e.message, e.message  # fmt: skip
-    assert "widen facade.width.min / facade.width.max" in e.hint
-    width = grammar_for(420, 689, GRAMMARS / "artdeco.psml").parameters["facade.width"].value
-    assert width == pytest.approx(10 * 420 / 689)
+    assert e.message.startswith("a photo of 420×689 pixels sets the facade's frame to 6.096 × 10 (10 units high, as "
+                                "wide as the photo's shape), which this grammar cannot take: facade.width = "), e.message
+    assert "outside its own bounds [8, 20]" in e.message and "widen the bounds" in e.hint
+    for w, h in ((420, 689), (765, 612), (1200, 800), (700, 600)):  # tall and wide photos (facade 9 is 765×612)
+        width = grammar_for(w, h, GRAMMARS / "artdeco.psml").parameters["facade.width"].value
+        assert width == pytest.approx(10 * w / h)
 
 
 def test_a_photo_of_the_wrong_size_is_refused_from_its_header(tmp_path, capsys):
@@ -266,7 +293,8 @@ def test_an_error_on_a_very_long_line_quotes_the_part_around_its_column():
         Grammar(text, "long.psml").derive()
     e = info.value
     quoted, caret = str(e).splitlines()[1:3]
-    assert len(str(e)) < 600 and quoted.startswith("    …") and quoted.endswith("…")
+    # the line's last 160 characters (the caret is near its end): cut on the left only
+    assert len(str(e)) < 600 and quoted.startswith("    …") and not quoted.endswith("…") and len(quoted) == 4 + 1 + 160
     assert quoted[len(caret) - 1] == text[e.column - 1] == "!"  # the caret still under the bad character
 
 

@@ -178,3 +178,12 @@ def test_a_parameter_written_without_its_at_sign_is_told_to_add_it():
     assert e.message == "unknown name 'width'" and e.line is not None
     assert e.hint.startswith("write @width: a parameter is read with @")
     assert text.splitlines()[e.line - 1][e.column - 1:].startswith("width,")
+
+
+def test_a_missing_semicolon_is_named_at_the_end_of_its_line():
+    text = ALG1.replace("{mainmass};", "{mainmass}", 1)
+    assert text != ALG1
+    e = error_of(text)
+    line = text.splitlines()[e.line - 1]
+    assert e.message == f"missing ';' at the end of line {e.line}" and line.rstrip().endswith("{mainmass}")
+    assert e.column == len(line.rstrip()) + 1 and e.hint == f"line {e.line + 1} starts a new statement"

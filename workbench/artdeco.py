@@ -123,16 +123,19 @@ def grammar_for(width_px: int, height_px: int, path: Path | str = GRAMMAR,
     facade.width = 10 · w / h, facade.height = 10. A grammar without those two parameters, or
     one that makes labels other than ``labels``, is refused (a PSMLError)."""
     W, H = facade_size(width_px, height_px)
-    own = Grammar.from_file(path).parameters  # its bounds, to say why a photo's frame is outside them
-    for k, v in zip(FRAME, (W, H)):
-        if k in own.names and not own[k].min <= v <= own[k].max:
-            raise PSMLError(f"a photo of {width_px}×{height_px} pixels sets {k} = {v:.4g} (the frame is 10 units "
-                            f"high, as wide as the photo's shape), outside this grammar's bounds [{own[k].min:g}, "
-                            f"{own[k].max:g}]", file=str(path),
-                            hint=f"widen {k}.min / {k}.max in the properties the grammar reads, or use one "
-                                 "made for facade photos (grammars/artdeco.psml)")  # fmt: skip
     frame = "".join(f"{k} = {v!r}\n{k}.fixed = true\n" for k, v in zip(FRAME, (W, H)))  # the photo's, not fitted
-    g = Grammar.from_file(path, parse_properties(frame))
+    layer = f"<the frame of a {width_px}×{height_px} photo>"
+    try:
+        g = Grammar.from_file(path, parse_properties(frame, layer))
+        g.parameters  # noqa: B018 (computed here, so a frame outside the bounds is named here)
+    except PSMLError as e:
+        if e.file != layer:
+            raise
+        raise PSMLError(f"a photo of {width_px}×{height_px} pixels sets the facade's frame to {W:.4g} × {H:.4g} "
+                        f"(10 units high, as wide as the photo's shape), which this grammar cannot take: "
+                        f"{e.message}", file=str(path),
+                        hint="widen the bounds in the properties the grammar reads (KEY.min, KEY.max), or use a "
+                             "grammar made for facade photos (grammars/artdeco.psml)") from None  # fmt: skip
     missing = [k for k in FRAME if k not in g.parameters.names]
     if missing:
         raise PSMLError(f"the grammar has no {' or '.join(missing)} parameter: the facade's frame is set "

@@ -52,6 +52,7 @@ COUNT, POSITIVE_COUNT = _number(int, 0), _number(int, 1)
 SEED = _number(int, 0, hi=2**31 - 1)  # what every random generator here takes, seed + k included
 # a process each, with its own GL context (≈ 0.3 GB): more than this is a typo, not a machine
 WORKERS = _number(int, 1, hi=256)
+BLOBS = _number(int, 0, hi=10_000)  # synth's noise blobs per label: each is a pass over the image
 PORT = _number(int, 0, hi=65535)
 
 
@@ -329,7 +330,7 @@ def register(sub) -> None:
     c.add_argument("--seed", type=SEED, default=0)
     c.add_argument("--shift", type=NONNEGATIVE, default=3.0, help="labelling noise: max shift (px)")
     c.add_argument("--morph", type=COUNT, default=3, help="labelling noise: erode/dilate radius")
-    c.add_argument("--blobs", type=_number(int, 0, hi=10_000), default=4,
+    c.add_argument("--blobs", type=BLOBS, default=4,
                    help="labelling noise: wrong blobs per label")
     c.add_argument("--blob-radius", dest="blob_radius", type=POSITIVE, default=10.0)
     c.add_argument("--out", required=True, metavar="DIR")

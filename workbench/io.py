@@ -258,6 +258,26 @@ def _inside(out: Path, f: str) -> bool:
     return (out / f).parent.resolve().is_relative_to(out.resolve()) and not (out / f).is_symlink()
 
 
+def check_out(out: str | os.PathLike) -> Path:
+    """``out`` as a Path if a result set can go there, else the error :func:`result_set` would
+    raise after the work: the command line calls this first, before any fit."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise _error("the output path is a file, not a folder", out, hint="give --out a folder")
+    if out.is_symlink() and not out.exists():
+        raise _error("the output path is a symbolic link to nothing", out,
+                     hint="remove the link, or give --out a folder")  # fmt: skip
+    for up in out.absolute().parents:
+        if up.exists():
+            if not up.is_dir():
+                raise _error(f"{up} is a file, so no folder can be made under it", out,
+                             hint="give --out a folder path")  # fmt: skip
+            if not os.access(up, os.W_OK | os.X_OK):
+                raise _error(f"cannot write in {up}", out, hint="give --out a folder you can write")
+            break
+    return out
+
+
 @contextlib.contextmanager
 def result_set(out: str | os.PathLike) -> Iterator[Path]:
     """Stage a command's output files in a hidden sibling folder; on success move them into
@@ -269,18 +289,7 @@ def result_set(out: str | os.PathLike) -> Iterator[Path]:
     renamed: the new files are moved in one by one, files of the earlier set that this one lacks
     are removed, and the manifest is written last.
     """
-    out = Path(out)
-    if out.exists() and not out.is_dir():
-        raise _error("the output path is a file, not a folder", out, hint="give --out a folder")
-    if out.is_symlink() and not out.exists():  # found now, not when the work is done
-        raise _error("the output path is a symbolic link to nothing", out,
-                     hint="remove the link, or give --out a folder")  # fmt: skip
-    for up in out.absolute().parents:
-        if up.exists():
-            if not up.is_dir():
-                raise _error(f"{up} is a file, so no folder can be made under it", out,
-                             hint="give --out a folder path")  # fmt: skip
-            break
+    out = check_out(out)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         stage = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent))

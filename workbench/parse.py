@@ -47,7 +47,9 @@ def save_classifier(clf, path, about: dict | None = None) -> Path:
     """Store a trained classifier (joblib; atomically) with ``about``: what it was trained on
     (``facades``, the dataset's photos, lets ``bench artdeco --classifier FILE`` check that it
     scores only facades the classifier never saw). It is a pickle; :func:`read_classifier`
-    resolves only the names such a file holds, so loading one cannot run other code."""
+    resolves only the names such a file holds, so a file cannot name other code to run; a
+    crafted forest can still misbehave when it predicts (a tree's node indices are not checked),
+    so load files you have reason to trust."""
     import io
 
     import joblib
@@ -89,17 +91,26 @@ _CLASSIFIER_GLOBALS = frozenset({
 
 
 def _load_restricted(path: Path):
-    """joblib.load, but a global outside :data:`_CLASSIFIER_GLOBALS` refuses the file before
-    anything it names is called. (A pickle runs whatever callables it names; a classifier's
-    names are these, so a file from someone else cannot run code here.)"""
+    """joblib.load, but a global outside :data:`_CLASSIFIER_GLOBALS`, or an array of Python
+    objects (joblib reads those with a second, plain unpickler), refuses the file before anything
+    it names is called. A pickle runs whatever callables it names; a classifier's are these.
+    (joblib ≥ 1.6: the unpickler and the file check below are its own, of that version.)"""
     import pickle
 
     from joblib import numpy_pickle as jp
+
+    class PlainArray(jp.NumpyArrayWrapper):
+        def read(self, unpickler, *args, **kw):
+            if np.dtype(self.dtype).hasobject:
+                raise _Foreign("an array of Python objects")
+            return super().read(unpickler, *args, **kw)
 
     class Restricted(jp.NumpyUnpickler):
         def find_class(self, module, name):
             if (module, name) not in _CLASSIFIER_GLOBALS:
                 raise _Foreign(f"{module}.{name}")
+            if (module, name) == ("joblib.numpy_pickle", "NumpyArrayWrapper"):
+                return PlainArray
             return super().find_class(module, name)
 
     with open(path, "rb") as f, jp._validate_fileobject_and_memmap(f, str(path), None) as (fobj, _):

@@ -106,7 +106,8 @@ def camera_toml(camera_table: dict) -> str:
         if isinstance(v, (int, float)):
             return repr(float(v)) if isinstance(v, float) else str(v)
         if isinstance(v, str):
-            return json.dumps(v, ensure_ascii=False)  # JSON's escapes are TOML's basic-string ones
+            # JSON's escapes are TOML's basic-string ones, but TOML forbids DEL too
+            return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
         if isinstance(v, (list, tuple)):
             return "[" + ", ".join(repr(float(x)) for x in v) + "]"
         raise PSMLError(f"[camera] {k} = {v!r}: not a number, string or list of numbers", file="<synth>")

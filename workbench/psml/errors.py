@@ -45,7 +45,8 @@ class PSMLError(Exception):
                 col = max(1, self.column or 1)
                 if len(src) > QUOTE_CHARS:  # a megabyte on one line: quote the part around the caret
                     start = min(max(0, col - 1 - QUOTE_CHARS // 2), len(src) - QUOTE_CHARS)
-                    src = ("…" if start else "") + src[start : start + QUOTE_CHARS] + "…"
+                    more = start + QUOTE_CHARS < len(src)
+                    src = ("…" if start else "") + src[start : start + QUOTE_CHARS] + ("…" if more else "")
                     col -= start - (1 if start else 0)
                 text += f"\n    {src}\n    {' ' * (col - 1)}^"
         if self.hint:

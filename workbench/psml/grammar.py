@@ -16,7 +16,7 @@ from . import ast
 from .errors import PSMLError, PSMLWarning
 from .interp import Derivation, Interpreter, Limits
 from .parser import param_refs, parse
-from .properties import ParameterSet, Properties, make_parameter, read_properties
+from .properties import META_SUFFIXES, ParameterSet, Properties, make_parameter, read_properties
 
 
 class Grammar:
@@ -145,15 +145,12 @@ def _unread(program: ast.Program, read) -> list[PSMLWarning]:
     return out
 
 
-METADATA = (".min", ".max", ".step", ".fixed")
-
-
 def _unused(layer: Properties, read) -> list[PSMLWarning]:
     """A warning at each key of a properties layer (``--properties``) that no parameter the
     derivation read is named by: a misspelt name would otherwise change nothing, silently."""
     out = []
     for key in layer.keys():  # noqa: SIM118 (a Properties, not a dict)
-        suffix = next((m for m in METADATA if key.endswith(m)), "")
+        suffix = next((m for m in META_SUFFIXES if key.endswith(m)), "")
         name = key[: len(key) - len(suffix)]
         if name not in read:
             close = difflib.get_close_matches(name, list(read), 1)

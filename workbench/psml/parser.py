@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import re
 
 from lark import Lark, Token, Transformer_NonRecursive, v_args
 from lark.exceptions import UnexpectedCharacters, UnexpectedEOF, UnexpectedInput, UnexpectedToken
@@ -211,6 +212,10 @@ def _syntax_error(err: UnexpectedInput, text: str, file: str) -> PSMLError:
     exp = ", ".join(expected[:8]) + (" …" if len(expected) > 8 else "")
     if isinstance(err, UnexpectedToken) and err.token.type != "$END":
         tok = err.token
+        end = _previous_line_end(text, tok.line, tok.column)
+        if "';'" in expected and end is not None:  # the usual cause: a statement left open above
+            return PSMLError(f"missing ';' at the end of line {end[0]}", file=file, line=end[0], column=end[1],
+                             source=text, hint=f"line {tok.line} starts a new statement")  # fmt: skip
         shown = _display(tok.type, parser)
         msg = f"unexpected {shown}" if shown.startswith("'") else f"unexpected {shown} {str(tok)!r}"
         if str(tok) == "/" and text.startswith("/*", tok.start_pos or 0):
@@ -221,6 +226,19 @@ def _syntax_error(err: UnexpectedInput, text: str, file: str) -> PSMLError:
     lines = text.splitlines() or [""]
     msg = "unexpected end of input" + (f"; expected {exp}" if exp else "")
     return PSMLError(msg, file=file, line=len(lines), column=len(lines[-1]) + 1, source=text)
+
+
+def _previous_line_end(text: str, line: int, column: int) -> tuple[int, int] | None:
+    """(line, column) just past the last code before the token at (``line``, ``column``) when it is
+    the first on its line (a ``//`` comment left out); None if code comes before it there."""
+    lines = text.splitlines()
+    if not 1 <= line <= len(lines) or lines[line - 1][: max(column - 1, 0)].strip():
+        return None
+    for n in range(line - 1, 0, -1):
+        code = re.sub(r"//.*", "", lines[n - 1]).rstrip()
+        if code.strip():
+            return n, len(code) + 1
+    return None
 
 
 def _check_nesting(text: str, file: str) -> None:

@@ -18,6 +18,7 @@ from ..fit import FitResult, write_fit
 from ..io import child, write_text_atomic
 from ..optimize import Iteration
 from ..psml import format_properties, parse_properties, write_properties
+from ..psml.properties import META_SUFFIXES
 from .inputs import MAX_UPLOAD_BYTES, InputError, inside, shown
 
 MAX_GRAMMAR_BYTES = 256 << 10
@@ -35,7 +36,7 @@ def theta_from_properties(name: str, content: bytes, params) -> np.ndarray:
         raise InputError(f"`{shown(name)}` is not UTF-8 text: upload a .properties file") from None
     props = parse_properties(text, shown(name))
     known = set(params.names)
-    keys = [k for k in props.keys() if not k.endswith((".min", ".max", ".step", ".fixed"))]  # noqa: SIM118
+    keys = [k for k in props.keys() if not k.endswith(META_SUFFIXES)]  # noqa: SIM118
     unknown = [k for k in keys if k not in known]  # in file order: the first is the one shown
     if unknown:
         line, col = props.positions.get(unknown[0], (None, None))

@@ -68,8 +68,9 @@ def lowest_note(res: FitResult, npix: int) -> str:
     if len(energies) < 2 or energies[-1] <= energies.min() * (1 + 1e-9):
         return ""
     k = int(energies.argmin())
-    return (f"; E was lowest at iteration {k} ({energies[k] * npix:,.1f}, against {energies[-1] * npix:,.1f} "
-            "at the end): the history slider goes back there")
+    low, end = energies[k] * npix, energies[-1] * npix
+    return (f"; E was lowest at iteration {res.history[k].index} ({low:,.1f}, against {end:,.1f} at the end): "
+            "the history slider goes back there")
 
 
 class Fitter:
