@@ -241,18 +241,22 @@ def test_a_reader_that_stops_early_is_no_error():
 
 def test_ctrl_c_in_a_fit_says_so_and_leaves_the_earlier_results_whole(tmp_path, capsys):
     import _thread
+    import signal
     import threading
 
     out = tmp_path / "o"
     assert main(["render", str(DATASETS / "facade"), "--out", str(out)]) == 0
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     capsys.readouterr()
+    # a background job's SIGINT may be ignored (CI's shell), and interrupt_main then does nothing
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     timer = threading.Timer(2.0, _thread.interrupt_main)  # Ctrl-C, 2 s into a fit of 8 s or more
     timer.start()
     try:
         rc = main(["fit", str(DATASETS / "facade"), "--out", str(out)])
     finally:
         timer.cancel()
+        signal.signal(signal.SIGINT, previous)
     err = capsys.readouterr().err
     assert rc == 130 and err == "interrupted (a result set not yet finished was not written; an earlier one is " \
                                 "as it was)\n", err  # fmt: skip
