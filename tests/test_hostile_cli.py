@@ -3,6 +3,7 @@ asks for more memory than the machine has, a classifier file that would run code
 past Python's recursion limit, output paths that fail only after the work is done, a scene path
 that is not UTF-8, and camera files that made `synth` write a scene it cannot read."""
 
+import json
 import os
 import subprocess
 import sys
@@ -239,15 +240,12 @@ def test_a_reader_that_stops_early_is_no_error():
     assert p.wait(timeout=60) == 0 and err == "", err
 
 
-def test_ctrl_c_in_a_fit_says_so_and_leaves_the_earlier_results_whole(tmp_path, capsys):
+def test_ctrl_c_stops_a_fit_at_its_next_iteration_and_writes_it(tmp_path, capsys):
     import _thread
     import signal
     import threading
 
     out = tmp_path / "o"
-    assert main(["render", str(DATASETS / "facade"), "--out", str(out)]) == 0
-    before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
-    capsys.readouterr()
     # a background job's SIGINT may be ignored (CI's shell), and interrupt_main then does nothing
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     timer = threading.Timer(2.0, _thread.interrupt_main)  # Ctrl-C, 2 s into a fit of 8 s or more
@@ -258,9 +256,34 @@ def test_ctrl_c_in_a_fit_says_so_and_leaves_the_earlier_results_whole(tmp_path, 
         timer.cancel()
         signal.signal(signal.SIGINT, previous)
     err = capsys.readouterr().err
-    assert rc == 130 and err == "interrupted (a result set not yet finished was not written; an earlier one is " \
-                                "as it was)\n", err  # fmt: skip
-    assert {q.name: q.read_bytes() for q in out.iterdir() if q.is_file()} == before
+    doc = json.loads((out / "result.json").read_text())
+    assert rc == 130 and err.startswith(f"stopped by Ctrl-C after {doc['iterations']} iterations: Energy "), err
+    assert f"the fit so far → {out}" in err and "Traceback" not in err
+    assert doc["stopped"] is True and doc["method"] == "robust" and doc["energy"] <= doc["initial_energy"]
+    assert (out / "params.properties").is_file()
+
+
+def test_a_second_ctrl_c_aborts():
+    import signal
+
+    from workbench.commands import CtrlCStops
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with CtrlCStops() as ctrl_c:
+            assert not ctrl_c.is_set()
+            signal.raise_signal(signal.SIGINT)  # the first: a request, no exception
+            assert ctrl_c.is_set()
+            with pytest.raises(KeyboardInterrupt):
+                signal.raise_signal(signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # put back
+        with pytest.raises(KeyboardInterrupt):  # and Ctrl-C is Ctrl-C again
+            signal.raise_signal(signal.SIGINT)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        with CtrlCStops() as ctrl_c:  # a job that ignores SIGINT keeps ignoring it
+            assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def test_a_photo_whose_frame_the_grammar_cannot_hold_says_which_bound_and_why():

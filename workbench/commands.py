@@ -6,7 +6,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import signal
 import sys
+import threading
 from pathlib import Path
 
 from . import learning_cli
@@ -137,6 +139,35 @@ def cmd_render(args) -> int:
     return 0
 
 
+class CtrlCStops:
+    """While open, the first Ctrl-C asks a fit to stop at its next iteration (``is_set``), so its
+    best θ so far is written; a second one aborts as Ctrl-C does elsewhere. Only where Python
+    handles SIGINT itself (not in a background job, which ignores it) and on the main thread."""
+
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self._previous = None
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def _handle(self, signum, frame) -> None:  # no printing here: the handler may interrupt a write
+        if self.event.is_set():
+            raise KeyboardInterrupt
+        self.event.set()
+
+    def __enter__(self) -> CtrlCStops:
+        if threading.current_thread() is threading.main_thread() and \
+                signal.getsignal(signal.SIGINT) is signal.default_int_handler:  # fmt: skip
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
+            self._previous = None
+
+
 def cmd_fit(args) -> int:
     from .fit import fit, objective_for, write_fit
 
@@ -165,12 +196,18 @@ def cmd_fit(args) -> int:
             bar.set_postfix(E=f"{step.energy * obj.npix:.4g}", renders=step.renders)
 
     try:
-        result = fit(scene, args.method, theta0=theta, objective=obj, on_iteration=on_iteration, workers=args.workers,
-                     **settings)  # fmt: skip
+        with CtrlCStops() as ctrl_c:
+            result = fit(scene, args.method, theta0=theta, objective=obj, on_iteration=on_iteration,
+                         should_stop=ctrl_c.is_set, workers=args.workers, **settings)  # fmt: skip
     finally:
         if bar is not None:
             bar.close()
     doc = write_fit(scene, obj, result, args.out)
+    if ctrl_c.is_set():
+        print(f"stopped by Ctrl-C after {doc['iterations']} iterations: Energy {doc['initial_energy']:.1f} → "
+              f"{doc['energy']:.1f}, the fit so far → {args.out} (result.json: \"stopped\": true)",
+              file=sys.stderr)  # fmt: skip
+        return 130
     if not args.quiet:
         print(
             f"{args.method}: Energy {doc['initial_energy']:.1f} → {doc['energy']:.1f} in "
