@@ -344,3 +344,21 @@ def test_a_properties_number_is_plain_ascii_decimal(raw):
     assert (p.number("b"), p.number("c")) == (-150.0, 0.5)
     with pytest.raises(PSMLError, match=r"value of 'a' is not a finite number"):
         p.number("a")
+
+
+def test_ctrl_c_to_the_process_group_stops_a_fit_with_worker_processes_too(tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "o"
+    # Python's own SIGINT handler first: CI's background shell may hand the child SIGINT ignored
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from workbench.cli import main; sys.exit(main(sys.argv[1:]))")  # fmt: skip
+    p = subprocess.Popen([sys.executable, "-c", code, "fit", str(DATASETS / "facade"), "--workers", "2", "--out",
+                          str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         start_new_session=True)  # fmt: skip
+    time.sleep(8)  # the workers are up (spawning takes 2-3 s) and evaluating
+    os.killpg(p.pid, signal.SIGINT)  # as a terminal's Ctrl-C does: the parent and its workers
+    _, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and "stopped by Ctrl-C after" in err and "Traceback" not in err, err
+    assert json.loads((out / "result.json").read_text())["stopped"] is True

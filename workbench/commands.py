@@ -140,8 +140,8 @@ def cmd_render(args) -> int:
 
 
 class CtrlCStops:
-    """While open, the first Ctrl-C asks a fit to stop at its next iteration (``is_set``), so its
-    best θ so far is written; a second one aborts as Ctrl-C does elsewhere. Only where Python
+    """While open, the first Ctrl-C asks a fit to stop at its next iteration (``is_set``), so
+    the fit so far is written; a second one aborts as Ctrl-C does elsewhere. Only where Python
     handles SIGINT itself (not in a background job, which ignores it) and on the main thread."""
 
     def __init__(self) -> None:

@@ -7,6 +7,7 @@ not forked: a forked GL context is not safe to use.
 
 from __future__ import annotations
 
+import signal
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 
@@ -18,6 +19,9 @@ _SCALED: dict = {}
 
 def _init(state: tuple) -> None:
     global _BASE
+    # Ctrl-C reaches the whole process group: it is the parent's to act on (stop the fit and
+    # write it); a worker that took it would break the pool under that fit
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     cls, spec = state
     _BASE = cls.rebuild(spec)
 
