@@ -124,7 +124,8 @@ def _edge_normal(lab: np.ndarray, i: np.ndarray, j: np.ndarray, axis: int) -> np
     pixel's side to the second: the first moment of the label sign (+1: the first pixel's label)
     over a window symmetric about the edge's midpoint. Only good enough to tell the two sides of
     a boundary apart (as a sum's normal it was worse than the edge's own: exact along the axes,
-    up to 20° off on a straight line at 45°, a blend at corners). Where the window cannot tell, the edge's own normal."""
+    up to 20° off on a straight line at 45°, a blend at corners). Where the window cannot tell,
+    the edge's own normal."""
     H, W = lab.shape
     di, dj = (_DI, _DJ) if axis == 0 else (_DJ, _DI)
     ni = np.clip(i[:, None, None] + di, 0, H - 1)
