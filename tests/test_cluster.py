@@ -145,3 +145,45 @@ def test_the_local_cluster_does_not_profile_its_workers():
 
     with LocalCluster(n_workers=1, processes=True, host="127.0.0.1", dashboard_address=None) as c, Client(c) as cl:
         assert cl.submit(_profiling).result() is True  # Dask's default, which the test must tell apart
+
+
+def test_ctrl_c_keeps_the_finished_scenes_and_a_second_run_fits_the_rest(scenes, tmp_path):
+    """SIGINT to the whole process group, as a terminal's Ctrl-C, once the first scene's result
+    set is in place while the others wait for the one worker."""
+    import os
+    import signal
+
+    good, _ = scenes
+    out = tmp_path / "out"
+    argv = ["fit-many", *map(str, good), "--out", str(out), "--workers", "1", *ARGS]
+    # Python's own SIGINT handler first: CI's background shell may hand the child SIGINT ignored
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from workbench.cli import main; sys.exit(main(sys.argv[1:]))")  # fmt: skip
+    p = subprocess.Popen([sys.executable, "-c", code, *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                         text=True, start_new_session=True)  # fmt: skip
+    try:
+        wait_for(lambda: p.poll() is not None or any((out / d.name / "result.json").is_file() for d in good),
+                 timeout=240, every=0.02)  # fmt: skip
+        os.killpg(p.pid, signal.SIGINT)  # the parent and the Dask worker processes
+        _, err = p.communicate(timeout=120)
+    finally:
+        p.kill()
+    assert p.returncode == 130 and "Traceback" not in err, err
+    doc = json.loads((out / "summary.json").read_text())
+    status = {n: r["status"] for n, r in doc["scenes"].items()}
+    finished = {n for n, v in status.items() if v == "done"}
+    assert set(status.values()) == {"done", "interrupted"}, status
+    for name in finished:  # each with its result set, and its numbers in the summary
+        result = json.loads((out / name / "result.json").read_text())
+        assert doc["scenes"][name]["energy"] == result["energy"]
+    assert f"interrupted: {len(finished)} of {len(good)} scenes finished" in err and "cancelled" in err
+    # a cancelled task already running may still finish and write its set: a second run skips it too
+    existing = {d.name for d in good if (out / d.name / "result.json").is_file()}
+    assert finished <= existing and len(existing) < len(good)  # the queued one never started
+    rc, _, err = run_cli(*argv, timeout=300)
+    assert rc == 0, err
+    again = json.loads((out / "summary.json").read_text())["scenes"]
+    for d in good:
+        result = json.loads((out / d.name / "result.json").read_text())
+        assert again[d.name]["status"] == ("skipped" if d.name in existing else "done")
+        assert again[d.name]["energy"] == result["energy"]  # a skipped scene's numbers from its own result set

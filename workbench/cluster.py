@@ -11,6 +11,8 @@ go on.
 from __future__ import annotations
 
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -43,10 +45,27 @@ def engine(scheduler: str | None = None, workers: int | None = None) -> Iterator
     # no statistical profiler in the workers (a thread sampling every task's stack each 10 ms,
     # for a dashboard this cluster does not have): an Art-deco fit took 28-31 s in a worker with
     # it, 24-27 s without in two runs of three (README, Speed)
-    with dask.config.set({"distributed.worker.profile.enabled": False}), \
-            LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                         dashboard_address=None) as cluster, Client(cluster) as client:  # fmt: skip
-        yield client
+    with dask.config.set({"distributed.worker.profile.enabled": False}):
+        with _sigint_ignored():  # the worker processes start now and keep it (a spawn inherits it)
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                   dashboard_address=None)  # fmt: skip
+        with cluster, Client(cluster) as client:
+            yield client
+
+
+@contextmanager
+def _sigint_ignored() -> Iterator[None]:
+    """SIGINT ignored meanwhile (on the main thread, where Python handles it): a terminal's Ctrl-C
+    reaches the whole process group, and it is the parent's to act on (write the summary); a
+    worker that took it printed a traceback per process. A Ctrl-C while the workers start is lost."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def n_workers(client) -> int:
@@ -60,7 +79,11 @@ def fit_one(scene_path: str, out: str, method: str, settings: dict) -> dict:
 
     scene = load_scene(scene_path)
     obj = objective_for(scene)
-    doc = write_fit(scene, obj, fit(scene, method, objective=obj, **settings), out)
+    return summary_row(write_fit(scene, obj, fit(scene, method, objective=obj, **settings), out))
+
+
+def summary_row(doc: dict) -> dict:
+    """A scene's row of ``summary.json`` from its ``result.json`` document."""
     row = {k: doc[k] for k in ("energy", "initial_energy", "iterations", "renders", "seconds")}
     truth = doc.get("truth") or {}
     for k in ("max_error_pct", "pixel_accuracy", "mean_iou"):
@@ -83,8 +106,11 @@ def fit_many(scenes: list[Path], out: Path, client, *, method: str = "robust", s
              force: bool = False, on_done: Callable[[str, dict], None] | None = None) -> dict:  # fmt: skip
     """Fit every scene on ``client`` into ``out/<name>/``; the ``summary.json`` document.
 
-    A scene whose ``out/<name>/result.json`` exists is skipped unless ``force``. ``on_done(name,
-    row)`` is called as each task completes (a progress bar)."""
+    A scene whose ``out/<name>/result.json`` exists is skipped unless ``force`` (its row keeps the
+    numbers of the run that fitted it). ``on_done(name, row)`` is called as each task completes
+    (a progress bar). On Ctrl-C the scenes not yet finished are cancelled and ``summary.json`` is
+    written with what finished (the others ``"interrupted"``) and :class:`Interrupted` raised:
+    every finished scene's result set is already in place, so a second run fits only the rest."""
     from distributed import as_completed
 
     from .io import write_json_atomic
@@ -94,11 +120,11 @@ def fit_many(scenes: list[Path], out: Path, client, *, method: str = "robust", s
     settings = dict(settings or {})
     rows: dict[str, dict] = {}
     futures = {}
-    t0 = time.perf_counter()
+    t0, started = time.perf_counter(), time.time()
     earlier = _earlier_rows(out / "summary.json")
     for name, path in zip(scene_names(scenes), scenes):
         if not force and (out / name / "result.json").is_file():
-            row = earlier.get(name, {})  # its numbers stay in the summary this run rewrites
+            row = _finished_row(out / name / "result.json", path) or earlier.get(name, {})
             row = row if row.get("scene") == str(path) and "energy" in row else {}
             rows[name] = {**row, "scene": str(path), "status": "skipped", "note": "finished before (--force fits again)"}
             if on_done:
@@ -107,21 +133,55 @@ def fit_many(scenes: list[Path], out: Path, client, *, method: str = "robust", s
         key = f"fit-{name}-{time.time_ns()}"  # unique: the scheduler may hold an earlier run's task
         fut = client.submit(fit_one, str(path), str(out / name), method, settings, pure=False, key=key)
         futures[fut] = (name, path)
-    for fut in as_completed(futures):
-        name, path = futures[fut]
-        try:
-            rows[name] = {"scene": str(path), "status": "done", **fut.result()}
-        except Exception as e:  # the scene's own error (a PSMLError names file:line:col); the others go on
-            rows[name] = {"scene": str(path), "status": "failed", "error": f"{type(e).__name__}: {e}"}
-        if on_done:
-            on_done(name, rows[name])
-    order = scene_names(scenes)
-    doc = {"method": method, "settings": settings, "workers": n_workers(client),
-           "wall_seconds": time.perf_counter() - t0,
-           "failed": sum(r["status"] == "failed" for r in rows.values()),
-           "scenes": {n: rows[n] for n in order}}  # fmt: skip
-    write_json_atomic(out / "summary.json", doc)
-    return doc
+
+    def summary() -> dict:
+        doc = {"method": method, "settings": settings, "workers": n_workers(client),
+               "wall_seconds": time.perf_counter() - t0,
+               "failed": sum(r["status"] == "failed" for r in rows.values()),
+               "scenes": {n: rows[n] for n in scene_names(scenes)}}  # fmt: skip
+        write_json_atomic(out / "summary.json", doc)
+        return doc
+
+    try:
+        for fut in as_completed(futures):
+            name, path = futures[fut]
+            try:
+                rows[name] = {"scene": str(path), "status": "done", **fut.result()}
+            except Exception as e:  # the scene's own error (a PSMLError names file:line:col); the others go on
+                rows[name] = {"scene": str(path), "status": "failed", "error": f"{type(e).__name__}: {e}"}
+            if on_done:
+                on_done(name, rows[name])
+    except KeyboardInterrupt:
+        left = {fut: v for fut, v in futures.items() if v[0] not in rows}
+        client.cancel(list(left))
+        for name, path in left.values():  # one may have finished before the scheduler said so
+            row = _finished_row(out / name / "result.json", path, since=started)
+            rows[name] = {**row, "status": "done"} if row else {"scene": str(path), "status": "interrupted",
+                                                              "note": "Ctrl-C before it finished"}  # fmt: skip
+        raise Interrupted(summary()) from None
+    return summary()
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C in :func:`fit_many`, after ``summary.json`` was written (``doc``)."""
+
+    def __init__(self, doc: dict) -> None:
+        super().__init__()
+        self.doc = doc
+
+
+def _finished_row(result: Path, scene: Path, since: float | None = None) -> dict:
+    """The summary row of a finished scene's own ``result.json`` ({} if unreadable, another
+    scene's, or older than ``since``, a time.time(): an earlier run's, under ``--force``)."""
+    import json
+
+    try:
+        if since is not None and result.stat().st_mtime < since:
+            return {}
+        doc = json.loads(result.read_text(encoding="utf-8"))
+        return {"scene": str(scene), **summary_row(doc)} if doc.get("scene") == str(scene) else {}
+    except (OSError, ValueError, AttributeError, KeyError, TypeError):
+        return {}
 
 
 def _earlier_rows(path: Path) -> dict[str, dict]:
@@ -149,4 +209,4 @@ def table(doc: dict) -> str:
     return "\n".join(lines)
 
 
-__all__ = ["engine", "fit_many", "fit_one", "scene_names", "table"]
+__all__ = ["Interrupted", "engine", "fit_many", "fit_one", "scene_names", "summary_row", "table"]

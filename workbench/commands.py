@@ -227,7 +227,7 @@ def cmd_fit(args) -> int:
 
 
 def cmd_fit_many(args) -> int:
-    from .cluster import engine, fit_many, table
+    from .cluster import Interrupted, engine, fit_many, table
 
     paths = []
     for text in args.scenes:
@@ -258,6 +258,13 @@ def cmd_fit_many(args) -> int:
         with engine(args.scheduler, args.workers) as client:
             doc = fit_many(paths, Path(args.out), client, method=args.method, settings=settings, force=args.force,
                            on_done=on_done)  # fmt: skip
+    except Interrupted as e:
+        rows = e.doc["scenes"].values()
+        left = sum(r["status"] == "interrupted" for r in rows)
+        print(f"interrupted: {len(paths) - left} of {len(paths)} scenes finished (their result sets and rows in "
+              f"{Path(args.out) / 'summary.json'}), {left} cancelled; the same command again skips the finished ones",
+              file=sys.stderr)  # fmt: skip
+        return 130
     finally:
         if bar is not None:
             bar.close()
