@@ -179,6 +179,7 @@ def test_bench_artdeco_cli_on_a_fixture_facade(tmp_path, capsys):
     assert rc == 0
     doc = json.loads(out.read_text())
     assert doc["images"] == 1 and doc["split"] == "test" and doc["settings"]["quick"]
+    assert doc["settings"]["guided"] == "learned"  # auto-context trained here: the learned guided stage
     rows = ("classifier", "grammar", "instances", "guided", "oracle", "oracle_instances", "perspective")
     acc = {v: doc[v]["pixel_accuracy_pooled"] for v in rows}
     # trained on two photos, auto-context's last stage already beats its first on a held-out
@@ -222,7 +223,7 @@ def test_bench_artdeco_cross_validation_folds(tmp_path, capsys):
     doc = run(FIXTURES, limit=1, workers=1, classifier="forest", skip=("oracle", "perspective"), cv5=True,
               fit=tiny, log=lambda *a: None)  # fmt: skip
     assert not {"oracle", "oracle_instances", "perspective"} & set(doc)
-    assert doc["settings"]["skipped"] == ["oracle", "perspective"]
+    assert doc["settings"]["skipped"] == ["oracle", "perspective"] and doc["settings"]["guided"] == "fusion"
     cv = doc["cv5"]
     assert [f["facades"] for f in cv["folds"]] == [[1], [2], [50]] and cv["images"] == 3
     for v in ("classifier", "grammar", "instances", "guided"):
@@ -257,6 +258,59 @@ def test_guided_labels_by_hand():
     np.testing.assert_allclose(prior.sum(0), 1.0, rtol=1e-5)
     with pytest.raises(ValueError, match=r"likelihoods \(1, 1\) and label map \(100, 4\) differ in size"):
         guided_labels(post, lm)
+
+
+def test_grammar_features_by_hand():
+    from workbench.guided import REACH, grammar_features
+
+    lm = np.zeros((100, 40), int)
+    lm[20:30, 10:14] = 1  # a 10 × 4 window in wall
+    f = grammar_features(lm, 3)
+    assert f.shape[:2] == lm.shape
+    d = f[..., :3]  # signed distances to each label's region, in photo heights
+    assert d[25, 17, 1] == pytest.approx(0.04)  # 4 columns right of the window's last one
+    assert d[25, 11, 1] == pytest.approx(-0.02)  # inside, 2 columns in from the left edge (9 is out)
+    assert d[25, 30, 1] == pytest.approx(REACH) and d[0, 0, 1] == pytest.approx(REACH)  # far: clipped
+    assert d[25, 11, 0] == pytest.approx(0.02) and d[50, 20, 0] == pytest.approx(-REACH)
+    assert (d[..., 2] == REACH).all()  # a label the map lacks is far everywhere
+    assert f[25, 11, 3:6].tolist() == [0.0, 1.0, 0.0]  # then the one-hot at the pixel, the context after
+
+
+def test_the_guided_forest_follows_whichever_input_is_right():
+    """Trained where the fitted map is the truth and the posteriors say nothing, it follows the
+    map on a new photo; trained the other way round, the posteriors. Either way it must beat the
+    input it learned to ignore, by far (2 labels; accuracy balanced over them)."""
+    from workbench.guided import GuidedForest
+
+    rng = np.random.default_rng(0)
+
+    def photo(k):
+        truth = np.zeros((60, 40), int)
+        for _ in range(6):  # rectangles of label 1
+            r, c = rng.integers(0, 50), rng.integers(0, 32)
+            truth[r:r + rng.integers(4, 10), c:c + rng.integers(3, 8)] = 1
+        good = np.stack([truth == 0, truth == 1]).astype(np.float32) * 0.8 + 0.1
+        noise = rng.dirichlet([1.0, 1.0], truth.shape).transpose(2, 0, 1).astype(np.float32)
+        garbage = rng.integers(0, 2, truth.shape)  # a coin per pixel
+        img = rng.integers(0, 255, truth.shape + (3,), dtype=np.uint8)  # pixels say nothing
+        return img, truth, good, noise, garbage
+
+    def balanced(pred, truth):  # the mean of the two labels' recalls: 0.5 for a constant answer
+        return np.mean([(pred[truth == k] == k).mean() for k in (0, 1)])
+
+    data = [photo(k) for k in range(8)]
+    pixel = lambda img: img.astype(np.float32)[..., :1] / 255.0  # noqa: E731
+    imgs, truths = [d[0] for d in data], [d[1] for d in data]
+    img, truth, good, noise, garbage = photo(99)
+    labels = ("background", "window")
+    trust_map = GuidedForest(labels, per_class=300, n_estimators=20).fit(
+        imgs, truths, [d[3] for d in data], truths, pixel)  # fmt: skip
+    acc = balanced(trust_map.predict(pixel(img), noise, truth, stride=1), truth)
+    assert acc > 0.95 and balanced(noise.argmax(0), truth) < 0.6, acc
+    trust_pixels = GuidedForest(labels, per_class=300, n_estimators=20).fit(
+        imgs, truths, [d[2] for d in data], [d[4] for d in data], pixel)  # fmt: skip
+    acc = balanced(trust_pixels.predict(pixel(img), good, garbage, stride=1), truth)
+    assert acc > 0.95 and balanced(garbage, truth) < 0.6, acc
 
 
 def test_auto_context_features_are_the_posteriors_around_each_pixel():

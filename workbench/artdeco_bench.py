@@ -14,8 +14,11 @@ scores these label maps against the ground truth (unlabelled pixels left out):
   (:mod:`workbench.profiles`) — the paper's output;
 - ``instances``: the fitted label map with each window, balcony, door and shop moved to those
   likelihoods on its own (:mod:`workbench.instances`), in its own row;
-- ``guided``: those likelihoods with the fitted label map as a prior (:mod:`workbench.guided`),
-  in its own row;
+- ``guided``: the learned grammar-guided stage (:class:`~workbench.guided.GuidedForest`, trained
+  here after the auto-context chain on the training facades' held-out posteriors and their
+  grammar fits; in cv5 per fold), or, with a stored ``FILE.joblib`` or the pixel forest, those
+  likelihoods with the fitted label map as a prior (:func:`~workbench.guided.guided_labels`); in
+  its own row;
 - ``oracle``: the grammar fitted to likelihoods made from the truth — what the grammar can express;
   ``oracle_instances``: its instances moved to the truth the same way;
 - ``perspective``: photo and truth warped to a turned camera, classified and fitted there.
@@ -51,12 +54,52 @@ CLASSIFIER = "autocontext"  # the default likelihoods: the last stage of the aut
 def train_classifier(data: Path, indices=A.TRAIN, seed: int = 0, log=print, kind: str = CLASSIFIER):
     """The likelihoods on facades ``indices`` (pixels drawn uniformly: the label frequencies are
     the prior): ``kind`` "forest" (pixel features only) or "autocontext" (:mod:`workbench.autocontext`)."""
-    from .autocontext import AutoContextForest
     from .classify import ForestClassifier
 
     if kind not in ("forest", "autocontext"):
         raise ValueError(f"unknown classifier {kind!r} for labelled photos; choose forest or autocontext")
     t = time.perf_counter()
+    indices, imgs, targets = _training_photos(data, indices)
+    if kind == "forest":
+        clf = ForestClassifier(A.LABELS, balanced=False, per_class=500, seed=seed).fit(imgs, targets)
+    else:
+        clf = _chain(seed).fit(imgs, targets, log=log)
+    _trained(log, kind, indices, clf, t)
+    return clf
+
+
+def train_guided(data: Path, client, indices=A.TRAIN, *, settings: dict = FIT, grammar: Path | str = A.GRAMMAR,
+                 seed: int = 0, log=print):  # fmt: skip
+    """The auto-context chain on facades ``indices`` and the learned guided stage after it
+    (:class:`~workbench.guided.GuidedForest`): the chain keeps each photo's posteriors from
+    forests that did not see it, the grammar is fitted to each on ``client`` (as a test facade's
+    is), and the guided forest learns from both. Returns (chain, guided)."""
+    from .guided import GuidedForest
+
+    t = time.perf_counter()
+    indices, imgs, targets = _training_photos(data, indices)
+    clf = _chain(seed)
+    held = clf.fit_held_out(imgs, targets, log=log, keep=True)
+    _trained(log, "autocontext", indices, clf, t)
+    t = time.perf_counter()
+    jobs = [(str(data), i, settings, str(grammar), clf.prior) for i in indices]
+    posteriors = client.scatter(held)  # to the workers directly, not inside the task graph (400 MB)
+    maps = client.gather(client.map(_training_fit, jobs, posteriors, pure=False))
+    log(f"guided: the grammar fitted to {len(maps)} training facades' held-out likelihoods, "
+        f"{time.perf_counter() - t:.0f} s")  # fmt: skip
+    t = time.perf_counter()
+    guided = GuidedForest(A.LABELS).fit(imgs, targets, held, maps, clf.chain[0].features)
+    log(f"guided: trained on {guided.forest.trained_on} pixels, {time.perf_counter() - t:.0f} s")
+    return clf, guided
+
+
+def _chain(seed: int):
+    from .autocontext import AutoContextForest
+
+    return AutoContextForest(A.LABELS, seed=seed)
+
+
+def _training_photos(data: Path, indices) -> tuple[tuple[int, ...], list, list]:
     indices = available(data, indices)
     if not indices:
         raise ValueError(f"{data}: none of the training facades {A.TRAIN[0]}–{A.TRAIN[-1]} is there")
@@ -65,13 +108,19 @@ def train_classifier(data: Path, indices=A.TRAIN, seed: int = 0, log=print, kind
         img, lab = A.load_facade(data, i)
         imgs.append(img)
         targets.append(A.to_targets(lab))
-    if kind == "forest":
-        clf = ForestClassifier(A.LABELS, balanced=False, per_class=500, seed=seed).fit(imgs, targets)
-    else:
-        clf = AutoContextForest(A.LABELS, seed=seed).fit(imgs, targets, log=log)
+    return indices, imgs, targets
+
+
+def _trained(log, kind: str, indices, clf, t: float) -> None:
     log(f"{kind} trained on {len(indices)} facades, {clf.trained_on} pixels, T = {clf.temperature:.2f}, "
         f"{time.perf_counter() - t:.0f} s")  # fmt: skip
-    return clf
+
+
+def _training_fit(job: tuple, posterior: np.ndarray) -> np.ndarray:
+    """A training facade's grammar fit to its held-out posteriors (runs in a worker)."""
+    data, i, settings, grammar, prior = job
+    fitted, _ = fit_labels(A.problem(Path(data), i), A.pixel_likelihoods(posterior, prior), settings, grammar)
+    return fitted.astype(np.uint8)
 
 
 def stored_classifier(path: Path | str, scored=()) -> tuple[object, dict]:
@@ -115,15 +164,15 @@ def fit_labels(problem: A.Problem, prob: np.ndarray, settings: dict = FIT,
     return full.label_map(res.theta), info
 
 
-def _facade(job: tuple, clf) -> dict:
+def _facade(job: tuple, clf, guided=None) -> dict:
     import warnings
 
     with warnings.catch_warnings():  # one facade per worker: its forests run on one core, as meant
         warnings.filterwarnings("ignore", "Inside a Dask worker", UserWarning)
-        return _one_facade(job, clf)
+        return _one_facade(job, clf, guided)
 
 
-def _one_facade(job: tuple, clf) -> dict:
+def _one_facade(job: tuple, clf, guided=None) -> dict:
     from .guided import guided_labels
     from .instances import refine_instances
 
@@ -132,7 +181,8 @@ def _one_facade(job: tuple, clf) -> dict:
     out: dict = {"index": i, "cm": {}, "maps": {}, "fits": {}, "seconds": {}}
     front = A.problem(Path(data), i)
     t = time.perf_counter()
-    prob, stage1 = clf.predict_stages(front.image) if hasattr(clf, "predict_stages") else (
+    f1 = clf.chain[0].features(front.image) if guided is not None else None  # the guided stage's too
+    prob, stage1 = clf.predict_stages(front.image, features=f1) if hasattr(clf, "predict_stages") else (
         clf.predict_proba(front.image), None)  # fmt: skip
     out["seconds"]["classifier"] = time.perf_counter() - t
     out["maps"]["classifier"] = A.to_classes(prob.argmax(0))
@@ -141,8 +191,9 @@ def _one_facade(job: tuple, clf) -> dict:
     lik = A.pixel_likelihoods(prob, clf.prior)
     fitted, out["fits"]["grammar"] = fit_labels(front, lik, settings, grammar)
     out["maps"]["grammar"] = A.to_classes(fitted)
-    t = time.perf_counter()  # the likelihoods as the fit saw them (clipped below at EPS)
-    out["maps"]["guided"] = A.to_classes(guided_labels(np.clip(lik, EPS, 1.0), fitted))
+    t = time.perf_counter()  # learned, or the fusion with the likelihoods as the fit saw them (clipped at EPS)
+    out["maps"]["guided"] = A.to_classes(guided.predict(f1, prob, fitted) if guided is not None
+                                         else guided_labels(np.clip(lik, EPS, 1.0), fitted))  # fmt: skip
     out["seconds"]["guided"] = time.perf_counter() - t
     t = time.perf_counter()
     out["maps"]["instances"] = A.to_classes(refine_instances(fitted, lik, A.LABELS))
@@ -209,12 +260,13 @@ def side_by_side(r: dict) -> np.ndarray:
 
 
 def _fits(client, data: Path, indices, clf, settings: dict, skip, yaw: float, pitch: float, log,
-          on_result=None, grammar: Path | str = A.GRAMMAR) -> list[dict]:  # fmt: skip
+          on_result=None, grammar: Path | str = A.GRAMMAR, guided=None) -> list[dict]:  # fmt: skip
     """``_facade`` for each of ``indices`` on the cluster; the results without images and maps."""
     shared = client.scatter(clf, broadcast=True)  # sent to every worker once
+    stage = client.scatter(guided, broadcast=True) if guided is not None else None
     jobs = [(str(data), i, yaw, pitch, settings, tuple(skip), str(grammar)) for i in indices]
     results = []
-    for fut in client.map(_facade, jobs, clf=shared, pure=False):
+    for fut in client.map(_facade, jobs, clf=shared, guided=stage, pure=False):
         r = fut.result()
         acc = {k: np.trace(c) / max(c.sum(), 1) for k, c in r["cm"].items()}
         log(f"facade_{r['index']:<3} " + "  ".join(f"{k} {acc[k]:.3f}" for k in VARIANTS if k in acc)
@@ -240,14 +292,22 @@ def cross_validate(data: Path, client, *, settings: dict, classifier: str, limit
         if not test or len(train) < 2:
             continue
         log(f"cv5 fold {k + 1}/5: train on {len(train)} facades, score {len(test)}")
-        clf = train_classifier(data, train, log=log, kind=classifier)
-        fold_results = _fits(client, data, test, clf, settings, OPTIONAL, 0.0, 0.0, log, grammar=grammar)
+        clf, guided = _train(data, client, train, classifier, settings, grammar, log)
+        fold_results = _fits(client, data, test, clf, settings, OPTIONAL, 0.0, 0.0, log, grammar=grammar,
+                             guided=guided)  # fmt: skip
         folds.append({"fold": k, "facades": list(test), **{v: s["pixel_accuracy_pooled"]
                       for v, s in _scored(fold_results, CV5).items()}})  # fmt: skip
         results += fold_results
     if not results:
         raise ValueError(f"{data}: too few facades for a cross-validation (each fold needs two training photos)")
     return {"images": len(results), "folds": folds, **_scored(results, CV5)}
+
+
+def _train(data: Path, client, indices, classifier: str, settings: dict, grammar, log):
+    """(likelihoods, guided stage): auto-context gets the learned guided stage, a pixel forest none."""
+    if classifier == "autocontext":
+        return train_guided(data, client, indices, settings=settings, grammar=grammar, log=log)
+    return train_classifier(data, indices, log=log, kind=classifier), None
 
 
 def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None = None, limit: int | None = None,
@@ -275,8 +335,8 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
         # (--split train scores the training facades in-sample by design, a stored classifier's too)
         clf, about = stored_classifier(classifier, indices if split == "test" else ())
         train, classifier = list(about["facades"]), about.get("classifier", CLASSIFIER)  # cv5 trains this kind
-    else:
-        clf, train = train_classifier(data, log=log, kind=classifier), list(A.TRAIN)
+    elif classifier not in ("forest", "autocontext"):
+        raise ValueError(f"unknown classifier {classifier!r} for labelled photos; choose forest or autocontext")
     settings = fit or (QUICK_FIT if quick else FIT)
 
     def example(r, k):
@@ -284,8 +344,12 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
             write_image_atomic(Path(out) / f"facade_{r['index']}.png", side_by_side(r))
 
     with engine(scheduler, workers) as client:  # one task per facade, on Dask (cluster.py)
+        guided = None  # a stored classifier has no held-out posteriors to train one: the fusion
+        if not classifier_file:
+            train = list(available(data, A.TRAIN))
+            clf, guided = _train(data, client, train, classifier, settings, grammar, log)
         t_fits = time.perf_counter()
-        results = _fits(client, data, indices, clf, settings, skip, yaw, pitch, log, example, grammar)
+        results = _fits(client, data, indices, clf, settings, skip, yaw, pitch, log, example, grammar, guided)
         wall = (time.perf_counter() - t_fits) / len(results)  # every variant of a facade, all workers
         workers = n_workers(client)  # a --scheduler cluster has its own count
         block = cross_validate(data, client, settings=settings, classifier=classifier, limit=limit,
@@ -302,7 +366,7 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     forest = {"kind": classifier, "temperature": clf.temperature, "pixels": clf.trained_on,
               "file": classifier_file, "facades": list(train)}
     doc["settings"] = {"fit": settings, "grammar": str(grammar), "quick": quick, "yaw_deg": yaw, "pitch_deg": pitch,
-                       "skipped": list(skip),
+                       "skipped": list(skip), "guided": "fusion" if guided is None else "learned",
                        "train": [min(train), max(train)], "classifier": forest,
                        "folds": [list(f) for f in FOLDS] if cv5 else None}  # fmt: skip
     doc["per_image"] = {f"facade_{r['index']}": {k: float(np.trace(c) / max(c.sum(), 1)) for k, c in r["cm"].items()}

@@ -12,9 +12,16 @@ blurred by a Gaussian of σ = ``blur`` × the photo's height (a fit's boundaries
 few pixels, and the blur lets evidence win near them) and mixed with ``floor`` (no label is ruled
 out). Nothing depends on pixel sizes. The constants below were chosen on facades 40–49 with a
 classifier trained on 1–39 (see the README); never on the held-out 50–79.
+
+:class:`GuidedForest` is the learned alternative, which ``bench artdeco`` uses where it trains the
+auto-context chain itself: one more forest that sees the chain's pixel features, its posteriors
+in context and the fitted map (:func:`grammar_features`), trained on photos neither input has
+seen. It needs a grammar fit per training photo; the fusion needs none.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -43,3 +50,80 @@ def guided_labels(likelihood: np.ndarray, label_map: np.ndarray, weight: float =
         raise ValueError(f"likelihoods {p.shape[1:]} and label map {np.shape(label_map)} differ in size")
     score = np.log(np.maximum(p, 1e-12)) + weight * np.log(grammar_prior(label_map, len(p), blur, floor))
     return score.argmax(0).astype(np.uint8)
+
+
+# the learned guided stage: distances to each label's region are clipped at this fraction of the
+# photo's height (beyond it a region says nothing more about a pixel)
+REACH = 0.05
+
+
+def grammar_features(label_map: np.ndarray, n_labels: int) -> np.ndarray:
+    """(H, W, F) float32: the fitted map's layout around each pixel, in fractions of the photo's
+    height: for each label, the signed distance to its region (negative inside, clipped at
+    ±:data:`REACH`), and the map one-hot in the auto-context's context (at the pixel, box means
+    around it and at offsets in eight directions, its row and column means)."""
+    from scipy.ndimage import distance_transform_edt
+
+    from .autocontext import context_features
+
+    lm = np.asarray(label_map)
+    h = lm.shape[0]
+    onehot = (lm[None] == np.arange(n_labels)[:, None, None]).astype(np.float32)
+    dist = np.empty(lm.shape + (n_labels,), np.float32)
+    for k in range(n_labels):
+        inside = onehot[k] > 0
+        if not inside.any():
+            dist[..., k] = REACH
+            continue
+        d = np.where(inside, -distance_transform_edt(inside), distance_transform_edt(~inside)) / h
+        dist[..., k] = np.clip(d, -REACH, REACH)
+    return np.concatenate([dist, context_features(onehot)], -1)
+
+
+@dataclass
+class GuidedForest:
+    """The learned grammar-guided segmentation: one more forest after an auto-context chain that
+    sees, per pixel, the chain's first-stage pixel features, its last stage's posteriors in context
+    (:func:`~workbench.autocontext.context_features`) and the fitted grammar's label map
+    (:func:`grammar_features`). Trained on photos whose posteriors come from forests that did not
+    see them (``AutoContextForest.fit_held_out``) and whose grammar fits were made on those, so it
+    learns where to trust the fit over the pixels on photos like the ones it will be given."""
+
+    labels: tuple[str, ...]
+    per_class: int = 500
+    n_estimators: int = 60
+    seed: int = 7
+    forest: object = field(default=None, repr=False)
+
+    def features(self, pixel_features: np.ndarray, posterior: np.ndarray, label_map: np.ndarray) -> np.ndarray:
+        from .autocontext import context_features
+
+        return np.concatenate([pixel_features, context_features(posterior),
+                               grammar_features(label_map, len(self.labels))], -1)  # fmt: skip
+
+    def fit(self, images: list[np.ndarray], targets: list[np.ndarray], posteriors: list[np.ndarray],
+            label_maps: list[np.ndarray], pixel_features) -> GuidedForest:  # fmt: skip
+        """Train on each photo's pixels with a target ≥ 0: ``posteriors`` held out (L, H, W),
+        ``label_maps`` the grammar fitted to them, ``pixel_features(image)`` the chain's first
+        stage's (computed one photo at a time: only the sampled rows are kept)."""
+        from .classify import ForestClassifier
+
+        forest = ForestClassifier(self.labels, balanced=False, per_class=self.per_class, seed=self.seed,
+                                  n_estimators=self.n_estimators)  # fmt: skip
+        picked = forest.sample(targets)
+        X = []
+        for img, p, m, i in zip(images, posteriors, label_maps, picked):
+            x = self.features(pixel_features(img), p, m)
+            X.append(x.reshape(-1, x.shape[-1])[i])
+        y = np.concatenate([t.ravel()[i] for t, i in zip(targets, picked)])
+        self.forest = forest.fit_samples(np.concatenate(X), y, targets)
+        return self
+
+    def predict(self, pixel_features: np.ndarray, posterior: np.ndarray, label_map: np.ndarray,
+                stride: int = 2) -> np.ndarray:  # fmt: skip
+        """The guided label map (H, W; indices into ``labels``), every ``stride``-th pixel
+        classified and the probabilities interpolated between."""
+        f = self.features(pixel_features, posterior, label_map)
+        p = self.forest.predict_sampled(f[::stride, ::stride], f.shape[:2], stride)
+        return p.argmax(0).astype(np.uint8)
+
