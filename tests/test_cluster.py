@@ -164,6 +164,7 @@ def test_ctrl_c_keeps_the_finished_scenes_and_a_second_run_fits_the_rest(scenes,
     try:
         wait_for(lambda: p.poll() is not None or any((out / d.name / "result.json").is_file() for d in good),
                  timeout=240, every=0.02)  # fmt: skip
+        assert p.poll() is None, p.communicate()  # still fitting the others
         os.killpg(p.pid, signal.SIGINT)  # the parent and the Dask worker processes
         _, err = p.communicate(timeout=120)
     finally:
@@ -176,10 +177,11 @@ def test_ctrl_c_keeps_the_finished_scenes_and_a_second_run_fits_the_rest(scenes,
     for name in finished:  # each with its result set, and its numbers in the summary
         result = json.loads((out / name / "result.json").read_text())
         assert doc["scenes"][name]["energy"] == result["energy"]
-    assert f"interrupted: {len(finished)} of {len(good)} scenes finished" in err and "cancelled" in err
+    assert f"interrupted: {len(finished)} of {len(good)} scenes fitted" in err and "cancelled" in err
     # a cancelled task already running may still finish and write its set: a second run skips it too
     existing = {d.name for d in good if (out / d.name / "result.json").is_file()}
     assert finished <= existing and len(existing) < len(good)  # the queued one never started
+    (out / "summary.json").unlink()  # the skipped scenes' numbers must come from their own result sets
     rc, _, err = run_cli(*argv, timeout=300)
     assert rc == 0, err
     again = json.loads((out / "summary.json").read_text())["scenes"]

@@ -224,6 +224,9 @@ def test_bench_artdeco_cross_validation_folds(tmp_path, capsys):
               fit=tiny, log=lambda *a: None)  # fmt: skip
     assert not {"oracle", "oracle_instances", "perspective"} & set(doc)
     assert doc["settings"]["skipped"] == ["oracle", "perspective"] and doc["settings"]["guided"] == "fusion"
+    # each fold trains a pixel forest: no held-out posteriors (an auto-context fold trains the learned
+    # stage through the same _train as the fixed split, tested above; here it took 139 s against 29)
+    assert doc["cv5"]["guided_method"] == "fusion"
     cv = doc["cv5"]
     assert [f["facades"] for f in cv["folds"]] == [[1], [2], [50]] and cv["images"] == 3
     for v in ("classifier", "grammar", "instances", "guided"):
@@ -274,6 +277,9 @@ def test_grammar_features_by_hand():
     assert d[25, 11, 0] == pytest.approx(0.02) and d[50, 20, 0] == pytest.approx(-REACH)
     assert (d[..., 2] == REACH).all()  # a label the map lacks is far everywhere
     assert f[25, 11, 3:6].tolist() == [0.0, 1.0, 0.0]  # then the one-hot at the pixel, the context after
+    assert (grammar_features(np.ones((30, 20), int), 3)[..., 1] == -REACH).all()  # one label everywhere
+    flat = np.array([25 * 40 + 17, 0, 50 * 40 + 20])  # some pixels only: the same rows
+    np.testing.assert_array_equal(grammar_features(lm, 3, flat), f.reshape(-1, f.shape[-1])[flat])
 
 
 def test_the_guided_forest_follows_whichever_input_is_right():

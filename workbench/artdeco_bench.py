@@ -84,11 +84,20 @@ def train_guided(data: Path, client, indices=A.TRAIN, *, settings: dict = FIT, g
     t = time.perf_counter()
     jobs = [(str(data), i, settings, str(grammar), clf.prior) for i in indices]
     posteriors = client.scatter(held)  # to the workers directly, not inside the task graph (400 MB)
-    maps = client.gather(client.map(_training_fit, jobs, posteriors, pure=False))
+    keep, maps = [], []
+    for k, fut in enumerate(client.map(_training_fit, jobs, posteriors, pure=False)):
+        try:
+            maps.append(fut.result())
+            keep.append(k)
+        except Exception as e:  # one facade's fit must not throw the chain's training away
+            log(f"guided: facade_{indices[k]} left out of the guided stage's training: {type(e).__name__}: {e}")
     log(f"guided: the grammar fitted to {len(maps)} training facades' held-out likelihoods, "
         f"{time.perf_counter() - t:.0f} s")  # fmt: skip
     t = time.perf_counter()
-    guided = GuidedForest(A.LABELS).fit(imgs, targets, held, maps, clf.chain[0].features)
+    # (the held-out posteriors are classified at every pixel, a test photo's at every 2nd and
+    # interpolated: the guided forest sees a little smoother ones at test time)
+    guided = GuidedForest(A.LABELS).fit([imgs[k] for k in keep], [targets[k] for k in keep],
+                                        [held[k] for k in keep], maps, clf.chain[0].features)  # fmt: skip
     log(f"guided: trained on {guided.forest.trained_on} pixels, {time.perf_counter() - t:.0f} s")
     return clf, guided
 
@@ -300,7 +309,12 @@ def cross_validate(data: Path, client, *, settings: dict, classifier: str, limit
         results += fold_results
     if not results:
         raise ValueError(f"{data}: too few facades for a cross-validation (each fold needs two training photos)")
-    return {"images": len(results), "folds": folds, **_scored(results, CV5)}
+    return {"images": len(results), "folds": folds, "guided_method": _guided_kind(classifier), **_scored(results, CV5)}
+
+
+def _guided_kind(classifier: str) -> str:
+    """What the guided row is when the run trains ``classifier`` itself (see :func:`_train`)."""
+    return "learned" if classifier == "autocontext" else "fusion"
 
 
 def _train(data: Path, client, indices, classifier: str, settings: dict, grammar, log):

@@ -122,17 +122,6 @@ def fit_many(scenes: list[Path], out: Path, client, *, method: str = "robust", s
     futures = {}
     t0, started = time.perf_counter(), time.time()
     earlier = _earlier_rows(out / "summary.json")
-    for name, path in zip(scene_names(scenes), scenes):
-        if not force and (out / name / "result.json").is_file():
-            row = _finished_row(out / name / "result.json", path) or earlier.get(name, {})
-            row = row if row.get("scene") == str(path) and "energy" in row else {}
-            rows[name] = {**row, "scene": str(path), "status": "skipped", "note": "finished before (--force fits again)"}
-            if on_done:
-                on_done(name, rows[name])
-            continue
-        key = f"fit-{name}-{time.time_ns()}"  # unique: the scheduler may hold an earlier run's task
-        fut = client.submit(fit_one, str(path), str(out / name), method, settings, pure=False, key=key)
-        futures[fut] = (name, path)
 
     def summary() -> dict:
         doc = {"method": method, "settings": settings, "workers": n_workers(client),
@@ -143,6 +132,18 @@ def fit_many(scenes: list[Path], out: Path, client, *, method: str = "robust", s
         return doc
 
     try:
+        for name, path in zip(scene_names(scenes), scenes):
+            if not force and (out / name / "result.json").is_file():
+                row = _finished_row(out / name / "result.json", path) or earlier.get(name, {})
+                row = row if row.get("scene") == str(path) and "energy" in row else {}
+                rows[name] = {**row, "scene": str(path), "status": "skipped",
+                              "note": "finished before (--force fits again)"}  # fmt: skip
+                if on_done:
+                    on_done(name, rows[name])
+                continue
+            key = f"fit-{name}-{time.time_ns()}"  # unique: the scheduler may hold an earlier run's task
+            fut = client.submit(fit_one, str(path), str(out / name), method, settings, pure=False, key=key)
+            futures[fut] = (name, path)
         for fut in as_completed(futures):
             name, path = futures[fut]
             try:
@@ -152,10 +153,11 @@ def fit_many(scenes: list[Path], out: Path, client, *, method: str = "robust", s
             if on_done:
                 on_done(name, rows[name])
     except KeyboardInterrupt:
-        left = {fut: v for fut, v in futures.items() if v[0] not in rows}
-        client.cancel(list(left))
-        for name, path in left.values():  # one may have finished before the scheduler said so
-            row = _finished_row(out / name / "result.json", path, since=started)
+        client.cancel([fut for fut, (name, _) in futures.items() if name not in rows])
+        for name, path in zip(scene_names(scenes), scenes):  # submitted or not yet
+            if name in rows:
+                continue
+            row = _finished_row(out / name / "result.json", path, since=started)  # done before the scheduler said so
             rows[name] = {**row, "status": "done"} if row else {"scene": str(path), "status": "interrupted",
                                                               "note": "Ctrl-C before it finished"}  # fmt: skip
         raise Interrupted(summary()) from None

@@ -227,6 +227,8 @@ def cmd_fit(args) -> int:
 
 
 def cmd_fit_many(args) -> int:
+    from collections import Counter
+
     from .cluster import Interrupted, engine, fit_many, table
 
     paths = []
@@ -259,10 +261,10 @@ def cmd_fit_many(args) -> int:
             doc = fit_many(paths, Path(args.out), client, method=args.method, settings=settings, force=args.force,
                            on_done=on_done)  # fmt: skip
     except Interrupted as e:
-        rows = e.doc["scenes"].values()
-        left = sum(r["status"] == "interrupted" for r in rows)
-        print(f"interrupted: {len(paths) - left} of {len(paths)} scenes finished (their result sets and rows in "
-              f"{Path(args.out) / 'summary.json'}), {left} cancelled; the same command again skips the finished ones",
+        count = Counter(r["status"] for r in e.doc["scenes"].values())
+        others = "".join(f", {count[k]} {k}" for k in ("skipped", "failed") if count[k])
+        print(f"interrupted: {count['done']} of {len(paths)} scenes fitted{others}, {count['interrupted']} cancelled "
+              f"(rows in {Path(args.out) / 'summary.json'}); the same command again skips the finished ones",
               file=sys.stderr)  # fmt: skip
         return 130
     finally:

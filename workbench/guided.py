@@ -57,27 +57,30 @@ def guided_labels(likelihood: np.ndarray, label_map: np.ndarray, weight: float =
 REACH = 0.05
 
 
-def grammar_features(label_map: np.ndarray, n_labels: int) -> np.ndarray:
-    """(H, W, F) float32: the fitted map's layout around each pixel, in fractions of the photo's
-    height: for each label, the signed distance to its region (negative inside, clipped at
-    ±:data:`REACH`), and the map one-hot in the auto-context's context (at the pixel, box means
-    around it and at offsets in eight directions, its row and column means)."""
+def grammar_features(label_map: np.ndarray, n_labels: int, flat: np.ndarray | None = None) -> np.ndarray:
+    """(n, F) float32 (``flat``: flat pixel indices; all pixels, as (H, W, F), when None): the
+    fitted map's layout around each pixel, in fractions of the photo's height: for each label,
+    the signed distance to its region (negative inside, clipped at ±:data:`REACH`), and the map
+    one-hot in the auto-context's context (at the pixel, box means around it and at offsets in
+    eight directions, its row and column means)."""
     from scipy.ndimage import distance_transform_edt
 
-    from .autocontext import context_features
+    from .autocontext import context_at
 
     lm = np.asarray(label_map)
-    h = lm.shape[0]
+    h, w = lm.shape
+    idx = np.arange(h * w) if flat is None else np.asarray(flat)
     onehot = (lm[None] == np.arange(n_labels)[:, None, None]).astype(np.float32)
-    dist = np.empty(lm.shape + (n_labels,), np.float32)
+    dist = np.full((len(idx), n_labels), REACH, np.float32)
     for k in range(n_labels):
         inside = onehot[k] > 0
-        if not inside.any():
-            dist[..., k] = REACH
-            continue
-        d = np.where(inside, -distance_transform_edt(inside), distance_transform_edt(~inside)) / h
-        dist[..., k] = np.clip(d, -REACH, REACH)
-    return np.concatenate([dist, context_features(onehot)], -1)
+        if inside.all():  # (the transform would measure from a phantom border pixel)
+            dist[:, k] = -REACH
+        elif inside.any():
+            d = np.where(inside, -distance_transform_edt(inside), distance_transform_edt(~inside)).ravel()[idx] / h
+            dist[:, k] = np.clip(d, -REACH, REACH)
+    out = np.concatenate([dist, context_at(onehot, idx)], -1)
+    return out.reshape(h, w, -1) if flat is None else out
 
 
 @dataclass
@@ -95,26 +98,29 @@ class GuidedForest:
     seed: int = 7
     forest: object = field(default=None, repr=False)
 
-    def features(self, pixel_features: np.ndarray, posterior: np.ndarray, label_map: np.ndarray) -> np.ndarray:
-        from .autocontext import context_features
+    def features(self, pixel_features: np.ndarray, posterior: np.ndarray, label_map: np.ndarray,
+                 flat: np.ndarray) -> np.ndarray:  # fmt: skip
+        """(n, F) float32 rows of the pixels ``flat`` (flat indices): ``pixel_features`` (H, W, F₁)
+        there, then the context of the ``posterior`` (L, H, W) and the :func:`grammar_features`
+        of ``label_map``, built for those pixels only."""
+        from .autocontext import context_at
 
-        return np.concatenate([pixel_features, context_features(posterior),
-                               grammar_features(label_map, len(self.labels))], -1)  # fmt: skip
+        return np.concatenate([pixel_features.reshape(-1, pixel_features.shape[-1])[flat],
+                               context_at(posterior, flat), grammar_features(label_map, len(self.labels), flat)],
+                              -1)  # fmt: skip
 
     def fit(self, images: list[np.ndarray], targets: list[np.ndarray], posteriors: list[np.ndarray],
             label_maps: list[np.ndarray], pixel_features) -> GuidedForest:  # fmt: skip
         """Train on each photo's pixels with a target ≥ 0: ``posteriors`` held out (L, H, W),
         ``label_maps`` the grammar fitted to them, ``pixel_features(image)`` the chain's first
-        stage's (computed one photo at a time: only the sampled rows are kept)."""
+        stage's (computed one photo at a time)."""
         from .classify import ForestClassifier
 
         forest = ForestClassifier(self.labels, balanced=False, per_class=self.per_class, seed=self.seed,
                                   n_estimators=self.n_estimators)  # fmt: skip
         picked = forest.sample(targets)
-        X = []
-        for img, p, m, i in zip(images, posteriors, label_maps, picked):
-            x = self.features(pixel_features(img), p, m)
-            X.append(x.reshape(-1, x.shape[-1])[i])
+        X = [self.features(pixel_features(img), p, m, i)
+             for img, p, m, i in zip(images, posteriors, label_maps, picked)]  # fmt: skip
         y = np.concatenate([t.ravel()[i] for t, i in zip(targets, picked)])
         self.forest = forest.fit_samples(np.concatenate(X), y, targets)
         return self
@@ -123,7 +129,8 @@ class GuidedForest:
                 stride: int = 2) -> np.ndarray:  # fmt: skip
         """The guided label map (H, W; indices into ``labels``), every ``stride``-th pixel
         classified and the probabilities interpolated between."""
-        f = self.features(pixel_features, posterior, label_map)
-        p = self.forest.predict_sampled(f[::stride, ::stride], f.shape[:2], stride)
+        h, w = np.shape(label_map)
+        rows, cols = np.arange(0, h, stride), np.arange(0, w, stride)
+        X = self.features(pixel_features, posterior, label_map, (rows[:, None] * w + cols[None, :]).ravel())
+        p = self.forest.predict_sampled(X.reshape(len(rows), len(cols), -1), (h, w), stride)
         return p.argmax(0).astype(np.uint8)
-
