@@ -56,8 +56,7 @@ def train_classifier(data: Path, indices=A.TRAIN, seed: int = 0, log=print, kind
     the prior): ``kind`` "forest" (pixel features only) or "autocontext" (:mod:`workbench.autocontext`)."""
     from .classify import ForestClassifier
 
-    if kind not in ("forest", "autocontext"):
-        raise ValueError(f"unknown classifier {kind!r} for labelled photos; choose forest or autocontext")
+    _check_kind(kind)
     t = time.perf_counter()
     indices, imgs, targets = _training_photos(data, indices)
     if kind == "forest":
@@ -100,6 +99,11 @@ def train_guided(data: Path, client, indices=A.TRAIN, *, settings: dict = FIT, g
                                         [held[k] for k in keep], maps, clf.chain[0].features)  # fmt: skip
     log(f"guided: trained on {guided.forest.trained_on} pixels, {time.perf_counter() - t:.0f} s")
     return clf, guided
+
+
+def _check_kind(kind: str) -> None:
+    if kind not in ("forest", "autocontext"):
+        raise ValueError(f"unknown classifier {kind!r} for labelled photos; choose forest or autocontext")
 
 
 def _chain(seed: int):
@@ -349,8 +353,8 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
         # (--split train scores the training facades in-sample by design, a stored classifier's too)
         clf, about = stored_classifier(classifier, indices if split == "test" else ())
         train, classifier = list(about["facades"]), about.get("classifier", CLASSIFIER)  # cv5 trains this kind
-    elif classifier not in ("forest", "autocontext"):
-        raise ValueError(f"unknown classifier {classifier!r} for labelled photos; choose forest or autocontext")
+    else:
+        _check_kind(classifier)  # now, not after the cluster has started
     settings = fit or (QUICK_FIT if quick else FIT)
 
     def example(r, k):
