@@ -107,7 +107,7 @@ def test_the_papers_way_scores_the_same_energy(name):
 
 def test_bench_suite_fit_view_starts_from_a_wrong_camera_and_reports_the_view_error(tmp_path):
     out = tmp_path / "suite.json"
-    rc = main(["bench", "suite", "three_blocks", "--trials", "2", "--methods", "cmaes", "--workers", "2",
+    rc = main(["bench", "suite", "three_blocks", "--trials", "2", "--methods", "lbfgs", "--workers", "2",
                "--repeat", "1", "--fit-view", "yaw,pitch", "--view-offset", "4", "--json", str(out)])  # fmt: skip
     assert rc == 0
     doc = json.loads(out.read_text())

@@ -2,6 +2,7 @@
 scheduler and a worker started as separate processes with the ``dask`` command line."""
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -121,11 +122,16 @@ def _reachable(address: str) -> bool:
 def test_an_unreachable_scheduler_is_one_line_with_what_to_do(scenes, tmp_path):
     good, _ = scenes
     t = time.monotonic()
+    env = {**os.environ, "WORKBENCH_SCHEDULER_TIMEOUT": "2"}  # (20 s by default)
     rc, _, stderr = run_cli("fit-many", good[0], "--out", tmp_path, "--scheduler", f"tcp://127.0.0.1:{free_port()}",
-                            "--quiet", timeout=120)  # fmt: skip
+                            "--quiet", timeout=120, env=env)  # fmt: skip
     assert rc == 1 and time.monotonic() - t < 90
     (line,) = [x for x in stderr.strip().splitlines() if x]
     assert line.startswith("error: cannot reach the Dask scheduler at tcp://127.0.0.1:") and "dask scheduler" in line
+    assert "Timed out trying to connect" in line and "after 2 s" in line, line  # Dask's own words
+    rc, _, stderr = run_cli("fit-many", good[0], "--out", tmp_path, "--scheduler", f"tcp://127.0.0.1:{free_port()}",
+                            env={**env, "WORKBENCH_SCHEDULER_TIMEOUT": "soon"})  # fmt: skip
+    assert rc == 1 and "WORKBENCH_SCHEDULER_TIMEOUT='soon': give the seconds" in stderr
 
 
 def _profiling() -> bool:

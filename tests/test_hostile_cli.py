@@ -89,6 +89,26 @@ def test_every_kind_of_stored_classifier_still_loads(tmp_path):
         back, _ = read_classifier(save_classifier(clf, tmp_path / f"{kind}.joblib"))
         assert type(back) is type(clf)
         np.testing.assert_array_equal(back.predict_proba(img), clf.predict_proba(img))
+    # an auto-context chain with a learned guided stage after it (what `classify --dataset` stores)
+    from workbench.autocontext import AutoContextForest
+    from workbench.guided import GuidedForest
+    from workbench.parse import read_stored
+
+    imgs, targets = [img, img[::-1].copy()], [target, target[::-1].copy()]
+    chain = AutoContextForest(("background", "a", "b"), folds=2, per_class=50, n_estimators=3, stages=2)
+    held = chain.fit_held_out(imgs, targets)
+    maps = [np.clip(t, 0, 2).astype(np.uint8) for t in targets]
+    stage = GuidedForest(chain.labels, per_class=50, n_estimators=3, grammar="g.psml", grammar_sha256="ab")
+    stage.fit(imgs, targets, held, maps, chain.chain[0].features)
+    back = read_stored(save_classifier(chain, tmp_path / "chain.joblib", {"facades": [1]}, stage))
+    assert back.about == {"facades": [1]} and back.guided.grammar == "g.psml"
+    f1 = chain.chain[0].features(img)
+    p = chain.predict_proba(img, features=f1)
+    np.testing.assert_array_equal(back.guided.predict(f1, p, maps[0]), stage.predict(f1, p, maps[0]))
+    # a guided stage beside a classifier it was not trained after is refused, not used
+    save_classifier(clf, tmp_path / "odd.joblib", guided=stage)
+    with pytest.raises(ValueError, match=r"odd.joblib: its guided stage does not belong to its classifier"):
+        read_stored(tmp_path / "odd.joblib")
 
 
 def test_toml_nested_past_the_recursion_limit_is_one_line(tmp_path, capsys):
@@ -217,15 +237,17 @@ def test_classify_dataset_with_forest_trains_a_forest(tmp_path, capsys):
 
     from workbench.autocontext import AutoContextForest
     from workbench.classify import ForestClassifier
-    from workbench.parse import read_classifier
+    from workbench.parse import read_stored
 
+    # auto-context (the default) without its guided stage: no grammar fits (test_learning trains one)
     for kind, cls in (("forest", ForestClassifier), (None, AutoContextForest)):
         path = tmp_path / f"{kind}.joblib"
         argv = ["classify", "--dataset", FIXTURES, "--facades", "1-2", "--save", path]
-        rc, err = _err([*argv, "--classifier", kind] if kind else argv, capsys)
+        rc, err = _err([*argv, "--classifier", kind] if kind else [*argv, "--no-guided"], capsys)
         assert rc == 0, err
-        clf, about = read_classifier(path)
-        assert type(clf) is cls and about["classifier"] == (kind or "autocontext")
+        stored = read_stored(path)
+        assert type(stored.classifier) is cls and stored.about["classifier"] == (kind or "autocontext")
+        assert stored.guided is None
 
 
 def test_a_reader_that_stops_early_is_no_error():

@@ -435,12 +435,17 @@ def test_auto_context_chain_learns_from_held_out_posteriors(tmp_path):
 
 
 def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
-    # train on fixture facade 1 (a small auto-context forest), store it, and parse facade 2 with it
-    from workbench.parse import load_classifier
+    # train on fixture facades 1 and 2 (an auto-context chain and the learned guided stage after
+    # it, for artdeco_groups.psml), store them, and parse facade 50 with them
+    from workbench.parse import load_classifier, read_stored
 
     clf_path = tmp_path / "c.joblib"
-    assert main(["classify", "--dataset", str(FIXTURES), "--facades", "1-2", "--save", str(clf_path)]) == 0
+    assert main(["classify", "--dataset", str(FIXTURES), "--facades", "1-2", "--quick", "--workers", "2",
+                 "--save", str(clf_path)]) == 0  # fmt: skip
+    assert "with the guided stage for artdeco_groups.psml" in capsys.readouterr().out
     clf = load_classifier(clf_path)
+    stage = read_stored(clf_path).guided
+    assert stage.grammar == "artdeco_groups.psml" and stage.forest.trained_on > 0
     img, lab = A.load_facade(FIXTURES, 2)
     p = clf.predict_proba(img)
     assert p.shape == (len(A.LABELS), *lab.shape) and tuple(clf.labels) == A.LABELS
@@ -470,6 +475,27 @@ def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
     doc = json.loads((out / "result.json").read_text())
     W, H = A.facade_size(truth.shape[1], truth.shape[0])
     assert doc["params"]["facade.width"] == pytest.approx(W) and doc["params"]["facade.height"] == pytest.approx(H)
+    # the stored guided stage learned from fits of another grammar than artdeco.psml: the fusion, said so
+    assert doc["guided"]["method"] == "fusion" and "learned from fits of artdeco_groups.psml" in doc["guided"]["note"]
+    assert "guided.png (fusion)" in capsys.readouterr().out
+    # with its own grammar the learned stage makes guided.png: the chain's pixel features and
+    # posteriors of the photo (made again here) and the written labels, through the stored stage
+    groups = tmp_path / "groups"
+    assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "artdeco_groups.psml"), "--classifier",
+                 str(clf_path), "--quick", "--out", str(groups)]) == 0  # fmt: skip
+    assert "guided.png (learned)" in capsys.readouterr().out
+    assert json.loads((groups / "result.json").read_text())["guided"] == {"method": "learned"}
+    rgb = read_image(photo, mode="RGB")
+    f1 = clf.chain[0].features(rgb)
+    want = stage.predict(f1, clf.predict_proba(rgb, features=f1), read_image(groups / "labels.png"))
+    guided = read_image(groups / "guided.png")
+    np.testing.assert_array_equal(guided, want)
+    fusion = guided_labels(from_probabilities(photo_likelihoods(rgb, A.LABELS, clf), A.LABELS).prob,
+                           read_image(groups / "labels.png"))  # fmt: skip
+    assert (guided != fusion).mean() > 0.01  # not the fusion under another name
+    # a grammar edited since the training (one more comment) is another grammar to the stage
+    source = A.grammar_for(100, 100, ROOT / "grammars" / "artdeco_groups.psml").source
+    assert stage.applies_to(source) and not stage.applies_to(source + "\n// edited\n")
     capsys.readouterr()
     (tmp_path / "bad.joblib").write_bytes(b"not a pickle")
     assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "artdeco.psml"), "--classifier",
@@ -491,6 +517,7 @@ def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
     assert main([*bench, "--classifier", str(clf_path), "--json", str(tmp_path / "b.json")]) == 0
     doc = json.loads((tmp_path / "b.json").read_text())
     assert doc["classifier"]["pixel_accuracy_pooled"] == pytest.approx(direct, abs=1e-9)
+    assert doc["settings"]["guided"] == "learned"  # the file's own stage: the bench fits artdeco_groups.psml
     assert doc["settings"]["classifier"]["file"] == str(clf_path) and doc["settings"]["train"] == [1, 2]
     assert doc["settings"]["classifier"]["facades"] == [1, 2]
     # refused: a file that saw a scored facade, one that does not say, a classifier name it does not know
@@ -530,4 +557,15 @@ def test_classify_save_and_dataset_mistakes_are_one_line_each(three_blocks, tmp_
     assert "no facade_N.png photos with labels" in capsys.readouterr().err
     assert main(["classify", photo, "--dataset", str(FIXTURES), "--save", str(tmp_path / "c.joblib")]) == 1
     assert "give no photo" in capsys.readouterr().err
+    assert main(["classify", photo, "--scribbles", str(tmp_path / "s.png"), "--scene", str(DATASETS / "three_blocks"),
+                 "--no-guided", "--out", str(tmp_path / "o")]) == 1  # fmt: skip
+    assert "--no-guided, --quick and --workers go with --dataset" in capsys.readouterr().err
+    assert main(["classify", "--dataset", str(FIXTURES), "--classifier", "forest", "--grammar", "g.psml", "--save",
+                 str(tmp_path / "c.joblib")]) == 1  # fmt: skip
+    assert "they go with an autocontext classifier" in capsys.readouterr().err
+    assert main(["classify", "--dataset", str(FIXTURES), "--grammar", str(tmp_path / "none.psml"), "--save",
+                 str(tmp_path / "c.joblib")]) == 1  # fmt: skip
+    assert "none.psml" in capsys.readouterr().err  # before the chain's training, not after
+    assert main(["classify", "--dataset", str(FIXTURES), "--workers", "0", "--save", str(tmp_path / "c.joblib")]) == 1
+    assert "--workers 0: give 1 to 256 processes" in capsys.readouterr().err
     assert not (tmp_path / "c.joblib").exists() and not (tmp_path / "c.pkl").exists()

@@ -375,6 +375,55 @@ def test_a_stored_classifier_under_the_root_gives_the_shown_photo_its_likelihood
     wb.open_scene("three_blocks")
 
 
+def test_a_stored_learned_guided_stage_draws_the_guided_view_while_its_likelihoods_hold(wb):
+    # a small auto-context chain and a guided stage trained on the facade scene's photo and its
+    # mirror image (fitted maps: the truth), stored in one file as `classify --dataset` stores them
+    from workbench.autocontext import AutoContextForest
+    from workbench.guided import GuidedForest, guided_labels, text_sha256
+    from workbench.overlay import overlay
+    from workbench.parse import save_classifier
+
+    wb.open_scene("facade")
+    scene = wb.state.scene
+    imgs = [scene.image, scene.image[:, ::-1].copy()]
+    maps = [scene.truth_labels.astype(np.uint8), scene.truth_labels[:, ::-1].astype(np.uint8)]
+    targets = [m.astype(np.int64) for m in maps]
+    chain = AutoContextForest(scene.labels, folds=2, per_class=300, n_estimators=6, stages=2)
+    held = chain.fit_held_out(imgs, targets)
+    stage = GuidedForest(scene.labels, per_class=300, n_estimators=6, grammar="facade.psml",
+                         grammar_sha256=text_sha256(scene.grammar.source))  # fmt: skip
+    stage.fit(imgs, targets, held, maps, chain.chain[0].features)
+    save_classifier(chain, wb.root / "learned.joblib", {"classifier": "autocontext"}, stage)
+    other = GuidedForest(scene.labels, grammar="house.psml", grammar_sha256=text_sha256("grammar House {}"),
+                         forest=stage.forest)  # fmt: skip
+    save_classifier(chain, wb.root / "elsewhere.joblib", {"classifier": "autocontext"}, other)
+
+    said = wb.apply_classifier("learned.joblib")
+    assert "The *guided* view shows its learned guided stage" in said, said
+    wait_for(lambda: wb.label_map is not None)
+    lm = wb.label_map
+    shown = wb.state.shown
+    f1 = chain.chain[0].features(shown.image)
+    learned = stage.predict(f1, chain.predict_proba(shown.image, features=f1), lm)
+    fusion = guided_labels(shown.likelihood.prob, lm)
+    assert (learned != fusion).mean() > 0.001  # the two are told apart below
+    wb.view_mode = "guided"
+    np.testing.assert_array_equal(wb.view_image(), overlay(shown.image, learned, shown.labels))
+    # other likelihoods (painted ones, here set directly): the fusion of those
+    prob = shown.likelihood.prob.copy()
+    prob[:, :40] = prob[:, :40][::-1]
+    assert wb.set_likelihood(prob, wb.state.serial, scribbles=True)
+    now = wb.state.shown
+    np.testing.assert_array_equal(wb.view_image(), overlay(now.image, guided_labels(now.likelihood.prob, lm), now.labels))
+    # a stage trained for another grammar is said so and not used
+    said = wb.apply_classifier("elsewhere.joblib")
+    assert "learned guided stage is for house.psml, not this grammar" in said, said
+    now = wb.state.shown
+    np.testing.assert_array_equal(wb.view_image(), overlay(now.image, guided_labels(now.likelihood.prob, lm), now.labels))
+    wb.view_mode = "labels"
+    wb.open_scene("three_blocks")
+
+
 def _facade_with(prob):
     from dataclasses import replace
 

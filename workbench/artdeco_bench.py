@@ -16,7 +16,8 @@ scores these label maps against the ground truth (unlabelled pixels left out):
   likelihoods on its own (:mod:`workbench.instances`), in its own row;
 - ``guided``: the learned grammar-guided stage (:class:`~workbench.guided.GuidedForest`, trained
   here after the auto-context chain on the training facades' held-out posteriors and their
-  grammar fits; in cv5 per fold), or, with a stored ``FILE.joblib`` or the pixel forest, those
+  grammar fits; in cv5 per fold; a stored ``FILE.joblib``'s own, when it was trained for this
+  grammar), or, with the pixel forest or a file without one for this grammar, those
   likelihoods with the fitted label map as a prior (:func:`~workbench.guided.guided_labels`); in
   its own row;
 - ``oracle``: the grammar fitted to likelihoods made from the truth — what the grammar can express;
@@ -73,7 +74,7 @@ def train_guided(data: Path, client, indices=A.TRAIN, *, settings: dict = FIT, g
     (:class:`~workbench.guided.GuidedForest`): the chain keeps each photo's posteriors from
     forests that did not see it, the grammar is fitted to each on ``client`` (as a test facade's
     is), and the guided forest learns from both. Returns (chain, guided)."""
-    from .guided import GuidedForest
+    from .guided import GuidedForest, text_sha256
 
     t = time.perf_counter()
     indices, imgs, targets = _training_photos(data, indices)
@@ -95,8 +96,10 @@ def train_guided(data: Path, client, indices=A.TRAIN, *, settings: dict = FIT, g
     t = time.perf_counter()
     # (the held-out posteriors are classified at every pixel, a test photo's at every 2nd and
     # interpolated: the guided forest sees a little smoother ones at test time)
-    guided = GuidedForest(A.LABELS).fit([imgs[k] for k in keep], [targets[k] for k in keep],
-                                        [held[k] for k in keep], maps, clf.chain[0].features)  # fmt: skip
+    source = A.grammar_for(100, 100, grammar).source  # the stage applies to this grammar's fits only
+    guided = GuidedForest(A.LABELS, grammar=Path(grammar).name, grammar_sha256=text_sha256(source))
+    guided.fit([imgs[k] for k in keep], [targets[k] for k in keep], [held[k] for k in keep], maps,
+               clf.chain[0].features)  # fmt: skip
     log(f"guided: trained on {guided.forest.trained_on} pixels, {time.perf_counter() - t:.0f} s")
     return clf, guided
 
@@ -136,13 +139,15 @@ def _training_fit(job: tuple, posterior: np.ndarray) -> np.ndarray:
     return fitted.astype(np.uint8)
 
 
-def stored_classifier(path: Path | str, scored=()) -> tuple[object, dict]:
-    """A classifier ``workbench classify --dataset DIR --save FILE`` stored, and what it was
-    trained on; refused when it does not say which facades, knows other labels, or was trained on
-    any facade of ``scored`` (its scores would not be held out)."""
-    from .parse import read_classifier
+def stored_classifier(path: Path | str, scored=()):
+    """What ``workbench classify --dataset DIR --save FILE`` stored (a :class:`~workbench.parse.Stored`:
+    the classifier, what it was trained on, its guided stage); refused when it does not say which
+    facades, knows other labels, or was trained on any facade of ``scored`` (its scores would not
+    be held out)."""
+    from .parse import read_stored
 
-    clf, about = read_classifier(path)
+    stored = read_stored(path)
+    clf, about = stored.classifier, stored.about
     name = Path(path).name
     facades = about.get("facades")
     if not (isinstance(facades, (list, tuple)) and facades and all(isinstance(i, int) for i in facades)):
@@ -158,7 +163,7 @@ def stored_classifier(path: Path | str, scored=()) -> tuple[object, dict]:
         raise ValueError(f"{path}: trained on facades {', '.join(map(str, seen[:8]))}{' …' if len(seen) > 8 else ''}, "
                          "which this run scores: they would not be held out; store one trained on 1–49 "
                          f"(`workbench classify --dataset DIR --facades 1-49 --save {name}`)")  # fmt: skip
-    return clf, about
+    return stored
 
 
 def available(data: Path, indices) -> tuple[int, ...]:
@@ -351,8 +356,13 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     classifier_file = str(classifier) if str(classifier).endswith(".joblib") else None
     if classifier_file:  # trained before, by `classify --save`: checked to have seen none of the scored test facades
         # (--split train scores the training facades in-sample by design, a stored classifier's too)
-        clf, about = stored_classifier(classifier, indices if split == "test" else ())
+        stored = stored_classifier(classifier, indices if split == "test" else ())
+        clf, about, guided = stored.classifier, stored.about, stored.guided
         train, classifier = list(about["facades"]), about.get("classifier", CLASSIFIER)  # cv5 trains this kind
+        if guided is not None and not guided.applies_to(A.grammar_for(100, 100, grammar).source):
+            log(f"{classifier_file}: its guided stage learned from fits of {guided.grammar}, not of {grammar}: "
+                "the guided row is the fusion")  # fmt: skip
+            guided = None
     else:
         _check_kind(classifier)  # now, not after the cluster has started
     settings = fit or (QUICK_FIT if quick else FIT)
@@ -362,7 +372,6 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
             write_image_atomic(Path(out) / f"facade_{r['index']}.png", side_by_side(r))
 
     with engine(scheduler, workers) as client:  # one task per facade, on Dask (cluster.py)
-        guided = None  # a stored classifier has no held-out posteriors to train one: the fusion
         if not classifier_file:
             train = list(available(data, A.TRAIN))
             clf, guided = _train(data, client, train, classifier, settings, grammar, log)

@@ -18,7 +18,23 @@ from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-SCHEDULER_TIMEOUT = 20  # seconds to reach a scheduler given by address
+SCHEDULER_TIMEOUT = 20.0  # seconds to reach a scheduler given by address (WORKBENCH_SCHEDULER_TIMEOUT)
+
+
+def scheduler_timeout() -> float:
+    """:data:`SCHEDULER_TIMEOUT`, or the seconds ``WORKBENCH_SCHEDULER_TIMEOUT`` gives (a cluster
+    whose scheduler starts slowly wants more; a script that must fail fast, less)."""
+    text = os.environ.get("WORKBENCH_SCHEDULER_TIMEOUT", "").strip()
+    if not text:
+        return SCHEDULER_TIMEOUT
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0 < value <= 3600:
+        raise ValueError(f"WORKBENCH_SCHEDULER_TIMEOUT={text!r}: give the seconds to wait for the scheduler, "
+                         "more than 0 and at most 3600")  # fmt: skip
+    return value
 
 
 @contextmanager
@@ -30,10 +46,11 @@ def engine(scheduler: str | None = None, workers: int | None = None) -> Iterator
 
     if scheduler:
         try:
-            client = Client(scheduler, timeout=SCHEDULER_TIMEOUT)
+            client = Client(scheduler, timeout=scheduler_timeout())
         except (OSError, TimeoutError) as e:
             raise OSError(f"cannot reach the Dask scheduler at {scheduler} ({type(e).__name__}: {e}); start one "
-                          "with `dask scheduler` and workers with `dask worker ADDRESS`") from None  # fmt: skip
+                          "with `dask scheduler` and workers with `dask worker ADDRESS` (or wait longer: "
+                          "WORKBENCH_SCHEDULER_TIMEOUT=SECONDS)") from None  # fmt: skip
         try:
             yield client
         finally:

@@ -250,19 +250,21 @@ def _render_files(scene: Scene, obj, theta: np.ndarray, out: Path) -> tuple[list
 
 
 def write_fit(scene: Scene, obj: Objective, result: FitResult, out: str | Path, *,
-              command: str | None = None, extra=None) -> dict:  # fmt: skip
+              command: str | None = None, extra=None, notes: dict | None = None) -> dict:  # fmt: skip
     """Every file ``workbench fit`` writes, as one result set; returns the ``result.json`` document.
 
     ``command`` is how the result was made, for the properties header (default: the CLI's
-    ``workbench fit --method M``); ``extra(folder)`` writes more files into the same set."""
+    ``workbench fit --method M``); ``extra(folder)`` writes more files into the same set;
+    ``notes``: more keys for ``result.json``."""
     with result_set(out) as stage:
-        doc = _fit_files(scene, obj, result, stage, command or f"workbench fit --method {result.method}")
+        doc = _fit_files(scene, obj, result, stage, command or f"workbench fit --method {result.method}", notes)
         if extra is not None:
             extra(stage)
         return doc
 
 
-def _fit_files(scene: Scene, obj: Objective, result: FitResult, out: Path, command: str) -> dict:
+def _fit_files(scene: Scene, obj: Objective, result: FitResult, out: Path, command: str,
+               notes: dict | None = None) -> dict:  # fmt: skip
     from .plots import energy_plot
 
     ps, n = obj.params, obj.n_model
@@ -306,5 +308,6 @@ def _fit_files(scene: Scene, obj: Objective, result: FitResult, out: Path, comma
     if scene.others:
         doc["views"] = {s.name: {"energy": s.report.total, "per_label": s.report.per_label,
                                  **_scores(s.scene, s.label_map)} for s in found}  # fmt: skip
+    doc.update(notes or {})
     write_json_atomic(out / "result.json", doc)
     return doc

@@ -83,6 +83,12 @@ def grammar_features(label_map: np.ndarray, n_labels: int, flat: np.ndarray | No
     return out.reshape(h, w, -1) if flat is None else out
 
 
+def text_sha256(text: str) -> str:
+    import hashlib
+
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
 @dataclass
 class GuidedForest:
     """The learned grammar-guided segmentation: one more forest after an auto-context chain that
@@ -97,6 +103,14 @@ class GuidedForest:
     n_estimators: int = 60
     seed: int = 7
     forest: object = field(default=None, repr=False)
+    # the grammar whose fits it learned from (its file name and text's SHA-256): another
+    # grammar's label maps err in other places, so the stage applies to this one's only
+    grammar: str = ""
+    grammar_sha256: str = ""
+
+    def applies_to(self, grammar_text: str) -> bool:
+        """Whether this stage was trained on fits of the grammar ``grammar_text`` (exactly)."""
+        return bool(self.grammar_sha256) and self.grammar_sha256 == text_sha256(grammar_text)
 
     def features(self, pixel_features: np.ndarray, posterior: np.ndarray, label_map: np.ndarray,
                  flat: np.ndarray) -> np.ndarray:  # fmt: skip

@@ -34,14 +34,19 @@ def cmd_classify(args) -> int:
 
     if args.save and not str(args.save).endswith(CLASSIFIER_SUFFIX):
         raise ValueError(f"--save {args.save}: a classifier file ends in {CLASSIFIER_SUFFIX}")
+    guided = None
     if args.dataset:
-        clf, about = _train_on_dataset(args)
+        clf, guided, about = _train_on_dataset(args)
         labels, prob = clf.labels, None
     else:
+        if args.grammar or args.no_guided or args.quick or args.workers:
+            raise ValueError("--grammar, --no-guided, --quick and --workers go with --dataset (the guided stage "
+                             "learns from labelled photos)")  # fmt: skip
         clf, prob, labels, about = _train_on_scribbles(args)
     if args.save:
-        save_classifier(clf, args.save, about)
-        print(f"classifier ({about['classifier']}, {len(labels)} labels) → {args.save}")
+        save_classifier(clf, args.save, about, guided)
+        with_stage = f", with the guided stage for {guided.grammar}" if guided is not None else ""
+        print(f"classifier ({about['classifier']}, {len(labels)} labels{with_stage}) → {args.save}")
     if prob is not None and args.out:
         with result_set(args.out) as out:
             write_probabilities(prob, labels, out)
@@ -91,9 +96,24 @@ def _train_on_dataset(args):
     if not indices:
         raise ValueError(f"{args.dataset}: no facade_N.png photos with labels for --facades {args.facades}")
     kind = args.classifier or "autocontext"
-    clf = train_classifier(Path(args.dataset), indices, kind=kind)
-    return clf, {"classifier": kind, "dataset": str(args.dataset), "facades": list(indices),
-                 "classes": list(A.CLASSES)}  # fmt: skip
+    about = {"classifier": kind, "dataset": str(args.dataset), "facades": list(indices), "classes": list(A.CLASSES)}
+    if kind != "autocontext" or args.no_guided:
+        if args.grammar or args.quick or args.workers:
+            raise ValueError("--grammar, --quick and --workers are for the guided stage's training fits: they go "
+                             "with an autocontext classifier and without --no-guided")  # fmt: skip
+        return train_classifier(Path(args.dataset), indices, kind=kind), None, about
+    from .artdeco_bench import train_guided
+    from .cluster import engine
+    from .parse import FIT, QUICK_FIT
+
+    if args.workers is not None and not 1 <= args.workers <= 256:
+        raise ValueError(f"--workers {args.workers}: give 1 to 256 processes")
+    grammar = args.grammar or A.GRAMMAR
+    A.grammar_for(100, 100, grammar)  # a bad grammar fails now, not after the chain's training
+    with engine(None, args.workers) as client:  # a grammar fit per training photo, one per worker
+        clf, guided = train_guided(Path(args.dataset), client, indices, grammar=grammar,
+                                   settings=QUICK_FIT if args.quick else FIT)  # fmt: skip
+    return clf, guided, {**about, "guided_grammar": str(grammar)}
 
 
 MAX_FACADE = 9999  # the Art-deco layout numbers its photos; 79 today
@@ -121,25 +141,27 @@ def cmd_parse(args) -> int:
 
     if not Path(args.photo).is_file():
         raise ValueError(f"{args.photo}: " + ("a folder, not a photo" if Path(args.photo).is_dir() else "no such photo"))
-    from .guided import guided_labels
     from .instances import refine_instances
     from .io import write_image_atomic
     from .overlay import label_image
 
-    scene, obj, result = parse(args.photo, args.grammar, classifier=args.classifier, scribbles=args.scribbles,
-                               settings=QUICK_FIT if args.quick else FIT)  # fmt: skip
+    p = parse(args.photo, args.grammar, classifier=args.classifier, scribbles=args.scribbles,
+              settings=QUICK_FIT if args.quick else FIT)  # fmt: skip
+    scene = p.scene
 
     def extra(folder: Path) -> None:  # the segmentations built on the fitted labels
-        fitted, prob = obj.label_map(result.theta), scene.likelihood.prob
-        write_image_atomic(folder / "guided.png", label_image(guided_labels(prob, fitted), scene.labels))
-        moved = refine_instances(fitted, prob, scene.labels)
+        write_image_atomic(folder / "guided.png", label_image(p.guided, scene.labels))
+        moved = refine_instances(p.labels, scene.likelihood.prob, scene.labels)
         write_image_atomic(folder / "instances.png", label_image(moved, scene.labels))
 
-    doc = write_fit(scene, obj, result, args.out, command=f"workbench parse {args.photo} --grammar {args.grammar}",
-                    extra=extra)  # fmt: skip
-    print(f"parse: {result.method} fit in {result.seconds:.1f} s, E {doc['energy']:.1f}; "
-          f"labels.png, guided.png, instances.png, overlay.png, model.glb, params.properties, result.json "
-          f"→ {args.out}")  # fmt: skip
+    doc = write_fit(scene, p.objective, p.result, args.out, extra=extra,
+                    command=f"workbench parse {args.photo} --grammar {args.grammar}",
+                    notes={"guided": {"method": p.guided_method, **({"note": p.note} if p.note else {})}})  # fmt: skip
+    print(f"parse: {p.result.method} fit in {p.result.seconds:.1f} s, E {doc['energy']:.1f}; "
+          f"labels.png, guided.png ({p.guided_method}), instances.png, overlay.png, model.glb, params.properties, "
+          f"result.json → {args.out}")  # fmt: skip
+    if p.note:
+        print(f"parse: {p.note}")
     return 0
 
 
@@ -159,6 +181,14 @@ def register(sub) -> None:
                    "(images/facade_N.png, labels/facade_N.png)")  # fmt: skip
     c.add_argument("--facades", default="1-49", help="with --dataset: which facades (default 1-49, the "
                    "Art-deco training split)")  # fmt: skip
+    c.add_argument("--grammar", metavar="G.psml", help="with --dataset and autocontext: the grammar the learned "
+                   "guided stage is trained for (fitted to each training photo; default grammars/artdeco_groups.psml)")
+    c.add_argument("--no-guided", action="store_true", help="with --dataset: the classifier only, no guided stage "
+                   "(no grammar fits; parse then makes guided.png by the fusion)")  # fmt: skip
+    c.add_argument("--workers", type=int, metavar="N", help="processes for the guided stage's grammar fits "
+                   "(default one per core)")  # fmt: skip
+    c.add_argument("--quick", action="store_true", help="the guided stage's training fits with parse --quick's "
+                   "search (a smoke run)")  # fmt: skip
     c.add_argument("--save", metavar="FILE.joblib", help="store the trained classifier (parse --classifier loads it)")
     c.add_argument("--out", metavar="DIR", help="LABEL.png per label (a scene's likelihood/)")
     c.set_defaults(func=cmd_classify)

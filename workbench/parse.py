@@ -9,12 +9,14 @@ the frontal camera of :mod:`workbench.artdeco`: the grammar's frame (``facade.wi
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from . import artdeco as A
+from .guided import GuidedForest
 
 if TYPE_CHECKING:
     from .fit import FitResult
@@ -39,17 +41,29 @@ QUICK_FIT = {"method": "robust", "scale": 0.25, "start": "profiles",
 
 CLASSIFIER_SUFFIX = ".joblib"
 # 2: the auto-context chain of three stages with edge and colour features and box-mean context;
-# a version-1 auto-context file would feed its forests features of another width
-CLASSIFIER_VERSION = 2
+# a version-1 auto-context file would feed its forests features of another width.
+# 3: may hold the learned grammar-guided stage after the chain (``guided``)
+CLASSIFIER_VERSION = 3
 
 
-def save_classifier(clf, path, about: dict | None = None) -> Path:
+@dataclass(frozen=True)
+class Stored:
+    """What a classifier file holds: the classifier, what it was trained on (``about``) and,
+    for an auto-context chain trained on labelled photos, the learned guided stage after it."""
+
+    classifier: object
+    about: dict
+    guided: GuidedForest | None = None
+
+
+def save_classifier(clf, path, about: dict | None = None, guided: GuidedForest | None = None) -> Path:
     """Store a trained classifier (joblib; atomically) with ``about``: what it was trained on
     (``facades``, the dataset's photos, lets ``bench artdeco --classifier FILE`` check that it
-    scores only facades the classifier never saw). It is a pickle; :func:`read_classifier`
-    resolves only the names such a file holds, so a file cannot name other code to run; a
-    crafted forest can still misbehave when it predicts (a tree's node indices are not checked),
-    so load files you have reason to trust."""
+    scores only facades the classifier never saw), and ``guided``, the learned guided stage
+    trained after it. It is a pickle; :func:`read_classifier` resolves only the names such a
+    file holds, so a file cannot name other code to run; a crafted forest can still misbehave
+    when it predicts (a tree's node indices are not checked), so load files you have reason to
+    trust."""
     import io
 
     import joblib
@@ -60,8 +74,9 @@ def save_classifier(clf, path, about: dict | None = None) -> Path:
     if path.suffix != CLASSIFIER_SUFFIX:
         raise ValueError(f"{path}: a classifier file ends in {CLASSIFIER_SUFFIX}")
     buf = io.BytesIO()
-    joblib.dump({"format": "workbench-classifier", "version": CLASSIFIER_VERSION, "classifier": clf,
-                 "about": dict(about or {})}, buf, compress=("lz4", 3))  # zlib's files still load  # fmt: skip
+    doc = {"format": "workbench-classifier", "version": CLASSIFIER_VERSION, "classifier": clf,
+           "about": dict(about or {}), "guided": guided}  # fmt: skip
+    joblib.dump(doc, buf, compress=("lz4", 3))  # zlib's files still load
     write_bytes_atomic(path, buf.getvalue())
     return path
 
@@ -87,6 +102,7 @@ _CLASSIFIER_GLOBALS = frozenset({
     ("sklearn.mixture._gaussian_mixture", "GaussianMixture"),
     ("workbench.autocontext", "AutoContextForest"), ("workbench.autocontext", "_PositionForest"),
     ("workbench.classify", "ForestClassifier"), ("workbench.classify", "ColourGMM"),
+    ("workbench.guided", "GuidedForest"),
 })  # fmt: skip
 
 
@@ -122,6 +138,12 @@ def _load_restricted(path: Path):
 def read_classifier(path) -> tuple[object, dict]:
     """(classifier, about) from a file :func:`save_classifier` wrote; ``about`` is {} for a file
     that recorded nothing (scribble-trained, or written before 2026-12-20)."""
+    stored = read_stored(path)
+    return stored.classifier, stored.about
+
+
+def read_stored(path) -> Stored:
+    """Everything a file :func:`save_classifier` wrote (checked as :func:`read_classifier` says)."""
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"{path}: no classifier file there (expected a {CLASSIFIER_SUFFIX} file written by "
@@ -149,8 +171,12 @@ def read_classifier(path) -> tuple[object, dict]:
         raise ValueError(f"{path}: an auto-context classifier from an older workbench, whose features have "
                          "changed since; train it again with `workbench classify --dataset DIR --save "
                          f"{path.name}`")  # fmt: skip
-    about = doc.get("about")
-    return doc["classifier"], dict(about) if isinstance(about, dict) else {}
+    about, guided = doc.get("about"), doc.get("guided")
+    if guided is not None and not (isinstance(guided, GuidedForest) and isinstance(doc["classifier"], AutoContextForest)
+                                   and tuple(guided.labels) == tuple(doc["classifier"].labels)):  # fmt: skip
+        raise ValueError(f"{path}: its guided stage does not belong to its classifier; train it again with "
+                         f"`workbench classify --dataset DIR --save {path.name}`")  # fmt: skip
+    return Stored(doc["classifier"], dict(about) if isinstance(about, dict) else {}, guided)
 
 
 def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...],
@@ -165,16 +191,18 @@ def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...
     return A.pixel_likelihoods(p, classifier.prior, background=True).astype(np.float32)
 
 
-def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=None, scribbles=None) -> np.ndarray:
+def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=None, scribbles=None,
+                      posterior: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """p(x | L) (len(labels), H, W) from a stored classifier, the photo's scribbles, or both
-    (their likelihoods multiplied: independent evidence)."""
+    (their likelihoods multiplied: independent evidence). ``posterior``: the classifier's
+    posteriors of ``image``, when already computed."""
     from .classify import classify_scribbles
 
     if classifier is None and scribbles is None:
         raise ValueError("give --classifier FILE (trained by `workbench classify --save`) or --scribbles S.png")
     q = np.ones((len(labels), *image.shape[:2]), np.float64)
     if classifier is not None:
-        q *= classifier_likelihoods(classifier, image, labels)
+        q *= classifier_likelihoods(classifier, image, labels, posterior)
     if scribbles is not None:
         prob, clf = classify_scribbles(image, scribbles, labels)
         q *= classifier_likelihoods(clf, image, labels, prob)
@@ -182,26 +210,59 @@ def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=Non
     return (q / np.maximum(q.sum(0, keepdims=True), 1e-300)).astype(np.float32)
 
 
+@dataclass(frozen=True)
+class Parsed:
+    """:func:`parse`'s result: the scene and objective fitted, the fit, its label map
+    (``labels``, the paper's output), and the grammar-guided labels (``guided``), both indices
+    into the scene's labels, ``guided`` made by ``guided_method`` "learned" (a stored
+    :class:`~workbench.guided.GuidedForest` for this grammar) or "fusion"
+    (:func:`~workbench.guided.guided_labels`); ``note`` says why a stored stage was not used."""
+
+    scene: Scene
+    objective: Objective
+    result: FitResult
+    labels: np.ndarray
+    guided: np.ndarray
+    guided_method: str
+    note: str = ""
+
+
 def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple[str, ...] = A.LABELS,
-          settings: dict | None = None):  # fmt: skip
-    """Fit ``grammar_path`` to ``photo`` (a path or an (H, W, 3) array); returns (scene, objective,
-    FitResult). ``classifier``: a classifier or the path of one; ``scribbles``: an RGBA array or path."""
+          settings: dict | None = None, guided: GuidedForest | None = None) -> Parsed:  # fmt: skip
+    """Fit ``grammar_path`` to ``photo`` (a path or an (H, W, 3) array). ``classifier``: a
+    classifier, or the path of a file of :func:`save_classifier`'s (whose guided stage, if it
+    has one, comes with it); ``guided``: a learned guided stage for an in-memory classifier;
+    ``scribbles``: an RGBA array or path."""
+    from .guided import guided_labels
     from .io import read_image
     from .likelihood import from_probabilities
     from .scene import Scene
 
     image = read_image(photo, mode="RGB") if isinstance(photo, (str, Path)) else np.asarray(photo)
     if isinstance(classifier, (str, Path)):
-        classifier = load_classifier(classifier)
+        stored = read_stored(classifier)
+        classifier, guided = stored.classifier, stored.guided
     if isinstance(scribbles, (str, Path)):
         scribbles = read_image(scribbles, mode="RGBA")
     h, w = image.shape[:2]
     grammar = A.grammar_for(w, h, grammar_path, labels)
-    prob = photo_likelihoods(image, labels, classifier, scribbles)
+    note = ""
+    if guided is not None and not guided.applies_to(grammar.source):
+        note = (f"the classifier's guided stage learned from fits of {guided.grammar or 'another grammar'}, not "
+                f"of {Path(str(grammar_path)).name} as it is now: the fusion made guided.png instead")  # fmt: skip
+        guided = None
+    f1 = posterior = None
+    if guided is not None:  # the chain's first-stage features, which the guided stage reads too
+        f1 = classifier.chain[0].features(image)
+        posterior = classifier.predict_proba(image, features=f1)
+    prob = photo_likelihoods(image, labels, classifier, scribbles, posterior)
     scene = Scene(Path(photo if isinstance(photo, (str, Path)) else "photo"), grammar, A.frontal_camera(w, h),
                   image, from_probabilities(prob, labels), 0.0)  # fmt: skip
     full, result = fit_facade(scene, settings or FIT)
-    return scene, full, result
+    fitted = full.label_map(result.theta)
+    if guided is not None:
+        return Parsed(scene, full, result, fitted, guided.predict(f1, posterior, fitted), "learned")
+    return Parsed(scene, full, result, fitted, guided_labels(scene.likelihood.prob, fitted), "fusion", note)
 
 
 def fit_facade(scene: Scene, settings: dict = FIT, frontal: bool = True) -> tuple[Objective, FitResult]:

@@ -28,7 +28,17 @@ from ..objective import Objective
 from ..psml import DerivationCancelled, Limits, PSMLError
 from ..scene import Scene, load_scene, scene_file
 from .brush import Brush
-from .drawing import ModelNodes, ViewFrusta, draw_frustum, draw_grid, look_through, photo_depth, place_cameras, view_image
+from .drawing import (
+    LearnedGuide,
+    ModelNodes,
+    ViewFrusta,
+    draw_frustum,
+    draw_grid,
+    look_through,
+    photo_depth,
+    place_cameras,
+    view_image,
+)
 from .files import Files
 from .fitting import FitRequest, Fitter
 from .guard import Access, check_bindable, guarded_server
@@ -139,6 +149,7 @@ class Workbench:
         self.last_energy: float | None = None
         self.model: Model | None = None
         self.label_map: np.ndarray | None = None
+        self.guide: LearnedGuide | None = None  # a stored classifier's learned guided stage (replaced whole)
         self.photo_depth = 1.0
         self.panels: Panels | None = None
         self.scenes = scenes_available(self.root)
@@ -221,7 +232,7 @@ class Workbench:
                                      old.serial + 1 if old else 0)  # fmt: skip
                 self.fitter.history, self.fitter.last, self.fitter.seconds = (), None, 0.0
                 self.fitter.session_changed()  # a Run clicked while the scene loaded
-                self.model = self.label_map = self.last_energy = None
+                self.model = self.label_map = self.last_energy = self.guide = None
                 self.camera0 = scene.camera  # Reset returns to them after a fitted view
                 self.cameras0 = tuple(v.camera for v in scene.views)
                 self.theta = self.theta0.copy()
@@ -367,32 +378,46 @@ class Workbench:
     def apply_classifier(self, name: str) -> str:
         """Likelihoods of the shown photo from the stored classifier ``name`` (one of
         :func:`classifiers_available`'s, looked up again now); returns what the page shows."""
-        from ..parse import classifier_likelihoods, load_classifier
+        from ..parse import classifier_likelihoods, read_stored
 
         found = classifiers_available(self.root)
         if name not in found:
             raise InputError(f"no stored classifier `{shown(name)}` under the root (put a `.joblib` file "
                              "from `workbench classify --save` there)")  # fmt: skip
         st = self.state
+        image = st.shown.image
         try:
-            clf = load_classifier(found[name])
-            prob = classifier_likelihoods(clf, st.shown.image, st.scene.labels)
+            stored = read_stored(found[name])
+            clf, stage = stored.classifier, stored.guided
+            f1 = clf.chain[0].features(image) if stage is not None else None  # the guided stage reads them too
+            posterior = clf.predict_proba(image, features=f1) if stage is not None else None
+            prob = classifier_likelihoods(clf, image, st.scene.labels, posterior)
         except ValueError as e:
             raise InputError(f"`{shown(name)}`: {e}") from None
-        if not self.set_likelihood(prob, st.serial):
+        guide = (stage, f1, posterior) if stage is not None else None
+        if not self.set_likelihood(prob, st.serial, guide=guide):
             return "The scene changed meanwhile: nothing applied."
-        return f"Likelihoods from the stored classifier `{shown(name)}` ({type(clf).__name__})."
+        said = f"Likelihoods from the stored classifier `{shown(name)}` ({type(clf).__name__})."
+        if stage is None:
+            return said
+        if stage.applies_to(st.scene.grammar.source):
+            return said + " The *guided* view shows its learned guided stage."
+        return said + (f" Its learned guided stage is for {shown(stage.grammar)}, not this grammar: the *guided* "
+                       "view stays the fusion.")  # fmt: skip
 
-    def set_likelihood(self, prob: np.ndarray, serial: int, scribbles: bool = False) -> bool:
+    def set_likelihood(self, prob: np.ndarray, serial: int, scribbles: bool = False, guide: tuple | None = None) -> bool:
         """Score against new probabilities (L, H, W) from now on; False if the scene changed.
-        ``scribbles``: they come from the strokes painted in the page (which stay)."""
+        ``scribbles``: they come from the strokes painted in the page (which stay); ``guide``:
+        (learned guided stage, the chain's features, its posteriors) of a stored classifier."""
         with self.lock:
             if self.state.serial != serial:
                 return False
             st = self.state
             s = st.shown
-            self._commit(st.with_shown(s.with_likelihood(from_probabilities(prob, s.labels, blur_sigma=s.blur_sigma))),
-                         serial)  # fmt: skip
+            lik = from_probabilities(prob, s.labels, blur_sigma=s.blur_sigma)
+            self._commit(st.with_shown(s.with_likelihood(lik)), serial)
+            # holds while these likelihoods do (LearnedGuide.holds_for); other ones let it go
+            self.guide = LearnedGuide(lik, *guide) if guide is not None else None
             if not scribbles:
                 self.brush.reset(serial, s.image.shape[:2])
         self.rerender()
@@ -452,7 +477,7 @@ class Workbench:
         classifier's argmax or uncertainty, the guided or instances labels; with the painted
         strokes on top."""
         st = st or self.state
-        img = view_image(st.shown, st.shown_objective.energy_fn, self.label_map, self.view_mode)
+        img = view_image(st.shown, st.shown_objective.energy_fn, self.label_map, self.view_mode, self.guide)
         return self.brush.decorate(img, st.scene.labels)
 
     def _draw_images(self, st: Session, img: np.ndarray) -> None:

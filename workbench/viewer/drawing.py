@@ -4,6 +4,8 @@ name, so each is idempotent."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import viser
 import viser.transforms as vtf
@@ -11,6 +13,8 @@ import viser.transforms as vtf
 from ..camera import Camera
 from ..energy import EnergyFunction
 from ..geometry import model_triangles, terminal_triangles
+from ..guided import GuidedForest
+from ..likelihood import Likelihood
 from ..model import Model
 from ..overlay import colorize, heat, mask_overlay, overlay
 from ..palette import label_colors
@@ -117,17 +121,38 @@ def instance_labels(labels) -> bool:
     return any(c in labels for c in CLASSES)
 
 
-def view_image(scene: Scene, energy: EnergyFunction, label_map: np.ndarray | None, mode: str) -> np.ndarray:
+@dataclass(frozen=True)
+class LearnedGuide:
+    """A stored classifier's learned guided stage with what it reads of one photo (the chain's
+    first-stage features and last-stage posteriors), computed once when the classifier was
+    applied: the guided view is drawn again at every θ. It holds for ``likelihood``, the
+    likelihoods that classifier gave, only: painted strokes or another classifier make new ones."""
+
+    likelihood: Likelihood
+    stage: GuidedForest
+    features: np.ndarray
+    posterior: np.ndarray
+
+    def holds_for(self, scene: Scene) -> bool:
+        """The photo's likelihoods are still the classifier's and the grammar the stage's own."""
+        return scene.likelihood is self.likelihood and self.stage.applies_to(scene.grammar.source)
+
+
+def view_image(scene: Scene, energy: EnergyFunction, label_map: np.ndarray | None, mode: str,
+               guide: LearnedGuide | None = None) -> np.ndarray:  # fmt: skip
     """The overlay for ``mode``: "labels", "label map", "cost", "classifier argmax" (of the
     likelihoods), "uncertainty" (their entropy), "guided" (the grammar-guided labels,
-    :mod:`workbench.guided`), "instances" (each window, balcony, door and shop moved to the
-    likelihoods, :mod:`workbench.instances`) or "mask: LABEL"."""
+    :mod:`workbench.guided`: ``guide``'s learned stage where it holds, else the fusion),
+    "instances" (each window, balcony, door and shop moved to the likelihoods,
+    :mod:`workbench.instances`) or "mask: LABEL"."""
     lm = label_map
     if lm is None or lm.shape != scene.image.shape[:2]:
         return scene.image
     if mode == "guided":
         from ..guided import guided_labels
 
+        if guide is not None and guide.holds_for(scene):
+            return overlay(scene.image, guide.stage.predict(guide.features, guide.posterior, lm), scene.labels)
         return overlay(scene.image, guided_labels(scene.likelihood.prob, lm), scene.labels)
     if mode == "instances" and instance_labels(scene.labels):
         from ..instances import refine_instances
