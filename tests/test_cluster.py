@@ -128,7 +128,7 @@ def test_an_unreachable_scheduler_is_one_line_with_what_to_do(scenes, tmp_path):
     assert rc == 1 and time.monotonic() - t < 90
     (line,) = [x for x in stderr.strip().splitlines() if x]
     assert line.startswith("error: cannot reach the Dask scheduler at tcp://127.0.0.1:") and "dask scheduler" in line
-    assert "Timed out trying to connect" in line and "after 2 s" in line, line  # Dask's own words
+    assert "within 2 s" in line, line
     rc, _, stderr = run_cli("fit-many", good[0], "--out", tmp_path, "--scheduler", f"tcp://127.0.0.1:{free_port()}",
                             env={**env, "WORKBENCH_SCHEDULER_TIMEOUT": "soon"})  # fmt: skip
     assert rc == 1 and "WORKBENCH_SCHEDULER_TIMEOUT='soon': give the seconds" in stderr

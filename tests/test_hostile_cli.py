@@ -109,6 +109,11 @@ def test_every_kind_of_stored_classifier_still_loads(tmp_path):
     save_classifier(clf, tmp_path / "odd.joblib", guided=stage)
     with pytest.raises(ValueError, match=r"odd.joblib: its guided stage does not belong to its classifier"):
         read_stored(tmp_path / "odd.joblib")
+    for odd in (GuidedForest(chain.labels), GuidedForest(3, forest=stage.forest)):  # untrained; labels no tuple
+        save_classifier(chain, tmp_path / "odd.joblib", guided=odd)
+        with pytest.raises(ValueError, match=r"odd.joblib: its guided stage does not belong to its classifier"):
+            read_stored(tmp_path / "odd.joblib")
+    assert joblib.load(save_classifier(clf, tmp_path / "plain.joblib"))["version"] == 2  # no stage: as before
 
 
 def test_toml_nested_past_the_recursion_limit_is_one_line(tmp_path, capsys):

@@ -496,6 +496,19 @@ def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
     # a grammar edited since the training (one more comment) is another grammar to the stage
     source = A.grammar_for(100, 100, ROOT / "grammars" / "artdeco_groups.psml").source
     assert stage.applies_to(source) and not stage.applies_to(source + "\n// edited\n")
+    # with scribbles (which the stage never saw) the fusion, said so: on a third of the photo
+    from workbench.classify import scribble_palette
+    from workbench.parse import QUICK_FIT, parse
+
+    small = rgb[::3, ::3].copy()
+    strokes = np.zeros((*small.shape[:2], 4), np.uint8)
+    pal = scribble_palette(A.LABELS)
+    strokes[2:6, 2:20] = [*pal[A.LABELS.index("wall")], 255]
+    strokes[40:44, 10:30] = [*pal[A.LABELS.index("window")], 255]
+    p = parse(small, ROOT / "grammars" / "artdeco_groups.psml", classifier=clf, guided=stage, scribbles=strokes,
+              settings=QUICK_FIT)  # fmt: skip
+    assert p.guided_method == "fusion" and "knows nothing of scribbles" in p.note
+    np.testing.assert_array_equal(p.guided, guided_labels(p.scene.likelihood.prob, p.labels))
     capsys.readouterr()
     (tmp_path / "bad.joblib").write_bytes(b"not a pickle")
     assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "artdeco.psml"), "--classifier",
@@ -518,6 +531,7 @@ def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
     doc = json.loads((tmp_path / "b.json").read_text())
     assert doc["classifier"]["pixel_accuracy_pooled"] == pytest.approx(direct, abs=1e-9)
     assert doc["settings"]["guided"] == "learned"  # the file's own stage: the bench fits artdeco_groups.psml
+    assert doc["settings"]["classifier"]["guided_fit"]["scale"] == 0.25  # its fits were classify --quick's
     assert doc["settings"]["classifier"]["file"] == str(clf_path) and doc["settings"]["train"] == [1, 2]
     assert doc["settings"]["classifier"]["facades"] == [1, 2]
     # refused: a file that saw a scored facade, one that does not say, a classifier name it does not know

@@ -421,6 +421,8 @@ def test_a_stored_learned_guided_stage_draws_the_guided_view_while_its_likelihoo
     now = wb.state.shown
     np.testing.assert_array_equal(wb.view_image(), overlay(now.image, guided_labels(now.likelihood.prob, lm), now.labels))
     wb.view_mode = "labels"
+    for name in ("learned.joblib", "elsewhere.joblib"):  # (the root is the module's: other tests list it)
+        (wb.root / name).unlink()
     wb.open_scene("three_blocks")
 
 

@@ -73,9 +73,11 @@ def train_guided(data: Path, client, indices=A.TRAIN, *, settings: dict = FIT, g
     """The auto-context chain on facades ``indices`` and the learned guided stage after it
     (:class:`~workbench.guided.GuidedForest`): the chain keeps each photo's posteriors from
     forests that did not see it, the grammar is fitted to each on ``client`` (as a test facade's
-    is), and the guided forest learns from both. Returns (chain, guided)."""
+    is), and the guided forest learns from both. Returns (chain, guided); guided is None where
+    no fit came back or the grammar's file changed while the workers read it."""
     from .guided import GuidedForest, text_sha256
 
+    source = A.grammar_for(100, 100, grammar).source  # the stage applies to this grammar's fits only
     t = time.perf_counter()
     indices, imgs, targets = _training_photos(data, indices)
     clf = _chain(seed)
@@ -93,11 +95,17 @@ def train_guided(data: Path, client, indices=A.TRAIN, *, settings: dict = FIT, g
             log(f"guided: facade_{indices[k]} left out of the guided stage's training: {type(e).__name__}: {e}")
     log(f"guided: the grammar fitted to {len(maps)} training facades' held-out likelihoods, "
         f"{time.perf_counter() - t:.0f} s")  # fmt: skip
+    if not maps:
+        log("guided: no training fit came back: no guided stage (the chain is kept)")
+        return clf, None
+    if A.grammar_for(100, 100, grammar).source != source:  # the workers read the file as it was then
+        log(f"guided: {grammar} changed while the training fits read it: no guided stage (the chain is kept)")
+        return clf, None
     t = time.perf_counter()
     # (the held-out posteriors are classified at every pixel, a test photo's at every 2nd and
     # interpolated: the guided forest sees a little smoother ones at test time)
-    source = A.grammar_for(100, 100, grammar).source  # the stage applies to this grammar's fits only
-    guided = GuidedForest(A.LABELS, grammar=Path(grammar).name, grammar_sha256=text_sha256(source))
+    guided = GuidedForest(A.LABELS, grammar=Path(grammar).name, grammar_sha256=text_sha256(source),
+                          fit_settings=settings)  # fmt: skip
     guided.fit([imgs[k] for k in keep], [targets[k] for k in keep], [held[k] for k in keep], maps,
                clf.chain[0].features)  # fmt: skip
     log(f"guided: trained on {guided.forest.trained_on} pixels, {time.perf_counter() - t:.0f} s")
@@ -353,6 +361,7 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     if not indices:
         raise ValueError(f"{data}: no {split} facades there")
     A.grammar_for(100, 100, grammar)  # a bad grammar fails now, not after the classifier's training
+    settings = fit or (QUICK_FIT if quick else FIT)
     classifier_file = str(classifier) if str(classifier).endswith(".joblib") else None
     if classifier_file:  # trained before, by `classify --save`: checked to have seen none of the scored test facades
         # (--split train scores the training facades in-sample by design, a stored classifier's too)
@@ -363,9 +372,11 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
             log(f"{classifier_file}: its guided stage learned from fits of {guided.grammar}, not of {grammar}: "
                 "the guided row is the fusion")  # fmt: skip
             guided = None
+        if guided is not None and guided.fit_settings != settings:
+            log(f"{classifier_file}: its guided stage learned from fits of other search settings than this run's "
+                "(settings.classifier.guided_fit says which)")  # fmt: skip
     else:
         _check_kind(classifier)  # now, not after the cluster has started
-    settings = fit or (QUICK_FIT if quick else FIT)
 
     def example(r, k):
         if out is not None and k < examples:
@@ -391,7 +402,8 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     if block is not None:
         doc["cv5"] = block
     forest = {"kind": classifier, "temperature": clf.temperature, "pixels": clf.trained_on,
-              "file": classifier_file, "facades": list(train)}
+              "file": classifier_file, "facades": list(train),
+              "guided_fit": guided.fit_settings if guided is not None else None}  # fmt: skip
     doc["settings"] = {"fit": settings, "grammar": str(grammar), "quick": quick, "yaw_deg": yaw, "pitch_deg": pitch,
                        "skipped": list(skip), "guided": "fusion" if guided is None else "learned",
                        "train": [min(train), max(train)], "classifier": forest,

@@ -45,12 +45,13 @@ def engine(scheduler: str | None = None, workers: int | None = None) -> Iterator
     from distributed import Client, LocalCluster
 
     if scheduler:
+        wait = scheduler_timeout()
         try:
-            client = Client(scheduler, timeout=scheduler_timeout())
+            client = Client(scheduler, timeout=wait)
         except (OSError, TimeoutError) as e:
-            raise OSError(f"cannot reach the Dask scheduler at {scheduler} ({type(e).__name__}: {e}); start one "
-                          "with `dask scheduler` and workers with `dask worker ADDRESS` (or wait longer: "
-                          "WORKBENCH_SCHEDULER_TIMEOUT=SECONDS)") from None  # fmt: skip
+            raise OSError(f"cannot reach the Dask scheduler at {scheduler} within {wait:g} s ({type(e).__name__}: "
+                          f"{e}); start one with `dask scheduler` and workers with `dask worker ADDRESS` (or wait "
+                          "longer: WORKBENCH_SCHEDULER_TIMEOUT=SECONDS)") from None  # fmt: skip
         try:
             yield client
         finally:

@@ -13,10 +13,11 @@ few pixels, and the blur lets evidence win near them) and mixed with ``floor`` (
 out). Nothing depends on pixel sizes. The constants below were chosen on facades 40–49 with a
 classifier trained on 1–39 (see the README); never on the held-out 50–79.
 
-:class:`GuidedForest` is the learned alternative, which ``bench artdeco`` uses where it trains the
-auto-context chain itself: one more forest that sees the chain's pixel features, its posteriors
-in context and the fitted map (:func:`grammar_features`), trained on photos neither input has
-seen. It needs a grammar fit per training photo; the fusion needs none.
+:class:`GuidedForest` is the learned alternative, which ``bench artdeco`` trains after the
+auto-context chain, and ``classify --dataset`` stores beside it for ``parse``, the bench and the
+page: one more forest that sees the chain's pixel features, its posteriors in context and the
+fitted map (:func:`grammar_features`), trained on photos neither input has seen. It needs a
+grammar fit per training photo and holds only for that grammar; the fusion needs neither.
 """
 
 from __future__ import annotations
@@ -107,6 +108,7 @@ class GuidedForest:
     # grammar's label maps err in other places, so the stage applies to this one's only
     grammar: str = ""
     grammar_sha256: str = ""
+    fit_settings: dict = field(default_factory=dict)  # the searcher of those fits (parse's FIT, QUICK_FIT)
 
     def applies_to(self, grammar_text: str) -> bool:
         """Whether this stage was trained on fits of the grammar ``grammar_text`` (exactly)."""
@@ -114,14 +116,19 @@ class GuidedForest:
 
     def features(self, pixel_features: np.ndarray, posterior: np.ndarray, label_map: np.ndarray,
                  flat: np.ndarray) -> np.ndarray:  # fmt: skip
-        """(n, F) float32 rows of the pixels ``flat`` (flat indices): ``pixel_features`` (H, W, F₁)
-        there, then the context of the ``posterior`` (L, H, W) and the :func:`grammar_features`
-        of ``label_map``, built for those pixels only."""
+        """(n, F) float32 rows of the pixels ``flat`` (flat indices): :meth:`photo_features`
+        there, then the :func:`grammar_features` of ``label_map``, built for those pixels only."""
+        return np.concatenate([self.photo_features(pixel_features, posterior, flat),
+                               grammar_features(label_map, len(self.labels), flat)], -1)  # fmt: skip
+
+    @staticmethod
+    def photo_features(pixel_features: np.ndarray, posterior: np.ndarray, flat: np.ndarray) -> np.ndarray:
+        """The rows' part that does not depend on the fit: ``pixel_features`` (H, W, F₁) at the
+        pixels ``flat``, then the context of the ``posterior`` (L, H, W) there."""
         from .autocontext import context_at
 
         return np.concatenate([pixel_features.reshape(-1, pixel_features.shape[-1])[flat],
-                               context_at(posterior, flat), grammar_features(label_map, len(self.labels), flat)],
-                              -1)  # fmt: skip
+                               context_at(posterior, flat)], -1)  # fmt: skip
 
     def fit(self, images: list[np.ndarray], targets: list[np.ndarray], posteriors: list[np.ndarray],
             label_maps: list[np.ndarray], pixel_features) -> GuidedForest:  # fmt: skip
@@ -139,12 +146,23 @@ class GuidedForest:
         self.forest = forest.fit_samples(np.concatenate(X), y, targets)
         return self
 
-    def predict(self, pixel_features: np.ndarray, posterior: np.ndarray, label_map: np.ndarray,
-                stride: int = 2) -> np.ndarray:  # fmt: skip
+    def predict(self, pixel_features: np.ndarray | None, posterior: np.ndarray | None, label_map: np.ndarray,
+                stride: int = 2, photo: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
         """The guided label map (H, W; indices into ``labels``), every ``stride``-th pixel
-        classified and the probabilities interpolated between."""
+        classified and the probabilities interpolated between. ``photo``: the
+        :meth:`photo_features` of those pixels (:func:`stride_grid`), when already made (then
+        ``pixel_features`` and ``posterior`` are not needed)."""
         h, w = np.shape(label_map)
-        rows, cols = np.arange(0, h, stride), np.arange(0, w, stride)
-        X = self.features(pixel_features, posterior, label_map, (rows[:, None] * w + cols[None, :]).ravel())
-        p = self.forest.predict_sampled(X.reshape(len(rows), len(cols), -1), (h, w), stride)
+        flat, grid = stride_grid((h, w), stride)
+        if photo is None:
+            photo = self.photo_features(pixel_features, posterior, flat)
+        X = np.concatenate([photo, grammar_features(label_map, len(self.labels), flat)], -1)
+        p = self.forest.predict_sampled(X.reshape(*grid, -1), (h, w), stride)
         return p.argmax(0).astype(np.uint8)
+
+
+def stride_grid(shape: tuple[int, int], stride: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """The flat indices of every ``stride``-th pixel of each ``stride``-th row, and that grid's shape."""
+    h, w = shape
+    rows, cols = np.arange(0, h, stride), np.arange(0, w, stride)
+    return (rows[:, None] * w + cols[None, :]).ravel(), (len(rows), len(cols))

@@ -39,7 +39,7 @@ def cmd_classify(args) -> int:
         clf, guided, about = _train_on_dataset(args)
         labels, prob = clf.labels, None
     else:
-        if args.grammar or args.no_guided or args.quick or args.workers:
+        if args.grammar or args.no_guided or args.quick or args.workers is not None:
             raise ValueError("--grammar, --no-guided, --quick and --workers go with --dataset (the guided stage "
                              "learns from labelled photos)")  # fmt: skip
         clf, prob, labels, about = _train_on_scribbles(args)
@@ -98,7 +98,7 @@ def _train_on_dataset(args):
     kind = args.classifier or "autocontext"
     about = {"classifier": kind, "dataset": str(args.dataset), "facades": list(indices), "classes": list(A.CLASSES)}
     if kind != "autocontext" or args.no_guided:
-        if args.grammar or args.quick or args.workers:
+        if args.grammar or args.quick or args.workers is not None:
             raise ValueError("--grammar, --quick and --workers are for the guided stage's training fits: they go "
                              "with an autocontext classifier and without --no-guided")  # fmt: skip
         return train_classifier(Path(args.dataset), indices, kind=kind), None, about

@@ -74,8 +74,10 @@ def save_classifier(clf, path, about: dict | None = None, guided: GuidedForest |
     if path.suffix != CLASSIFIER_SUFFIX:
         raise ValueError(f"{path}: a classifier file ends in {CLASSIFIER_SUFFIX}")
     buf = io.BytesIO()
-    doc = {"format": "workbench-classifier", "version": CLASSIFIER_VERSION, "classifier": clf,
-           "about": dict(about or {}), "guided": guided}  # fmt: skip
+    doc = {"format": "workbench-classifier", "version": CLASSIFIER_VERSION if guided is not None else 2,
+           "classifier": clf, "about": dict(about or {})}  # (a file without a stage stays readable by version 2)
+    if guided is not None:
+        doc["guided"] = guided
     joblib.dump(doc, buf, compress=("lz4", 3))  # zlib's files still load
     write_bytes_atomic(path, buf.getvalue())
     return path
@@ -172,11 +174,28 @@ def read_stored(path) -> Stored:
                          "changed since; train it again with `workbench classify --dataset DIR --save "
                          f"{path.name}`")  # fmt: skip
     about, guided = doc.get("about"), doc.get("guided")
-    if guided is not None and not (isinstance(guided, GuidedForest) and isinstance(doc["classifier"], AutoContextForest)
-                                   and tuple(guided.labels) == tuple(doc["classifier"].labels)):  # fmt: skip
+    if guided is not None and not _stage_of(guided, doc["classifier"]):
         raise ValueError(f"{path}: its guided stage does not belong to its classifier; train it again with "
                          f"`workbench classify --dataset DIR --save {path.name}`")  # fmt: skip
     return Stored(doc["classifier"], dict(about) if isinstance(about, dict) else {}, guided)
+
+
+def _stage_of(guided, clf) -> bool:
+    """Whether ``guided`` is a trained guided stage of the auto-context chain ``clf``."""
+    from .autocontext import AutoContextForest
+    from .classify import ForestClassifier
+
+    return (isinstance(guided, GuidedForest) and isinstance(clf, AutoContextForest)
+            and isinstance(guided.labels, tuple) and guided.labels == tuple(clf.labels)
+            and isinstance(guided.forest, ForestClassifier) and guided.forest.trained_on > 0
+            and isinstance(guided.grammar, str) and isinstance(guided.grammar_sha256, str))  # fmt: skip
+
+
+def check_labels(classifier, labels: tuple[str, ...]) -> None:
+    """A classifier's labels must be the scene's, in order."""
+    if tuple(classifier.labels) != tuple(labels):
+        raise ValueError(f"the classifier knows {', '.join(classifier.labels)}; the scene's labels are "
+                         f"{', '.join(labels)}")  # fmt: skip
 
 
 def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...],
@@ -184,9 +203,7 @@ def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...
     """p(x | L) ∝ p(L | x) / p(L) (len(labels), H, W) float32 from a trained classifier whose
     labels must be ``labels``: the posteriors (``posterior`` when already computed) divided by
     the label frequencies it learned, which the grammar's layout would otherwise count twice."""
-    if tuple(classifier.labels) != tuple(labels):
-        raise ValueError(f"the classifier knows {', '.join(classifier.labels)}; the scene's labels are "
-                         f"{', '.join(labels)}")  # fmt: skip
+    check_labels(classifier, labels)
     p = classifier.predict_proba(image) if posterior is None else posterior
     return A.pixel_likelihoods(p, classifier.prior, background=True).astype(np.float32)
 
@@ -231,8 +248,9 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
           settings: dict | None = None, guided: GuidedForest | None = None) -> Parsed:  # fmt: skip
     """Fit ``grammar_path`` to ``photo`` (a path or an (H, W, 3) array). ``classifier``: a
     classifier, or the path of a file of :func:`save_classifier`'s (whose guided stage, if it
-    has one, comes with it); ``guided``: a learned guided stage for an in-memory classifier;
-    ``scribbles``: an RGBA array or path."""
+    has one, comes with it and replaces ``guided``); ``guided``: a learned guided stage for an
+    in-memory auto-context classifier; ``scribbles``: an RGBA array or path. With scribbles, or
+    a stage trained for another grammar's text, ``guided`` is the fusion and ``note`` says why."""
     from .guided import guided_labels
     from .io import read_image
     from .likelihood import from_probabilities
@@ -246,10 +264,17 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
         scribbles = read_image(scribbles, mode="RGBA")
     h, w = image.shape[:2]
     grammar = A.grammar_for(w, h, grammar_path, labels)
+    if classifier is not None:  # before seconds of features
+        check_labels(classifier, labels)
+    if guided is not None and not _stage_of(guided, classifier):
+        raise ValueError("guided= is a trained GuidedForest of the auto-context classifier given with it")
     note = ""
     if guided is not None and not guided.applies_to(grammar.source):
         note = (f"the classifier's guided stage learned from fits of {guided.grammar or 'another grammar'}, not "
                 f"of {Path(str(grammar_path)).name} as it is now: the fusion made guided.png instead")  # fmt: skip
+        guided = None
+    if guided is not None and scribbles is not None:  # the stage never saw scribbles (the page does the same)
+        note = "the classifier's guided stage knows nothing of scribbles: the fusion made guided.png instead"
         guided = None
     f1 = posterior = None
     if guided is not None:  # the chain's first-stage features, which the guided stage reads too

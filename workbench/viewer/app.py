@@ -378,7 +378,7 @@ class Workbench:
     def apply_classifier(self, name: str) -> str:
         """Likelihoods of the shown photo from the stored classifier ``name`` (one of
         :func:`classifiers_available`'s, looked up again now); returns what the page shows."""
-        from ..parse import classifier_likelihoods, read_stored
+        from ..parse import check_labels, classifier_likelihoods, read_stored
 
         found = classifiers_available(self.root)
         if name not in found:
@@ -386,16 +386,19 @@ class Workbench:
                              "from `workbench classify --save` there)")  # fmt: skip
         st = self.state
         image = st.shown.image
+        guide = None
         try:
             stored = read_stored(found[name])
             clf, stage = stored.classifier, stored.guided
+            check_labels(clf, st.scene.labels)  # before seconds of features
             f1 = clf.chain[0].features(image) if stage is not None else None  # the guided stage reads them too
             posterior = clf.predict_proba(image, features=f1) if stage is not None else None
             prob = classifier_likelihoods(clf, image, st.scene.labels, posterior)
+            if stage is not None:
+                guide = (stage, LearnedGuide.photo_of(stage, f1, posterior))
         except ValueError as e:
             raise InputError(f"`{shown(name)}`: {e}") from None
-        guide = (stage, f1, posterior) if stage is not None else None
-        if not self.set_likelihood(prob, st.serial, guide=guide):
+        if not self.set_likelihood(prob, st.serial, guide=guide, image=image):
             return "The scene changed meanwhile: nothing applied."
         said = f"Likelihoods from the stored classifier `{shown(name)}` ({type(clf).__name__})."
         if stage is None:
@@ -405,12 +408,14 @@ class Workbench:
         return said + (f" Its learned guided stage is for {shown(stage.grammar)}, not this grammar: the *guided* "
                        "view stays the fusion.")  # fmt: skip
 
-    def set_likelihood(self, prob: np.ndarray, serial: int, scribbles: bool = False, guide: tuple | None = None) -> bool:
-        """Score against new probabilities (L, H, W) from now on; False if the scene changed.
+    def set_likelihood(self, prob: np.ndarray, serial: int, scribbles: bool = False, guide: tuple | None = None,
+                       image: np.ndarray | None = None) -> bool:  # fmt: skip
+        """Score against new probabilities (L, H, W) from now on; False if the scene changed
+        (or, with ``image``, the photo shown is no longer that one: another view, an upload).
         ``scribbles``: they come from the strokes painted in the page (which stay); ``guide``:
-        (learned guided stage, the chain's features, its posteriors) of a stored classifier."""
+        (learned guided stage, its :meth:`LearnedGuide.photo_of`) of a stored classifier."""
         with self.lock:
-            if self.state.serial != serial:
+            if self.state.serial != serial or (image is not None and self.state.shown.image is not image):
                 return False
             st = self.state
             s = st.shown
@@ -465,7 +470,7 @@ class Workbench:
             self.renders_done += 1
         pooled = np.concatenate([f.label_map.ravel() for f in found]) if st.scene.others else lm
         per_view = {f.name: f.report.total for f in found} if st.scene.others else None
-        img = self.view_image(st)  # before the atomic block: a guided or instances view takes tens of ms
+        img = self.view_image(st)  # before the atomic block: a guided or instances view takes tens of ms, a learned one ~1 s
         with self.server.atomic():
             self.nodes.draw(model, st.scene.labels, obj.label_ids, self.panels.show_void, self.panels.model_opacity)
             self._draw_images(st, img)

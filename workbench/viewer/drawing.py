@@ -4,7 +4,8 @@ name, so each is idempotent."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import threading
+from dataclasses import dataclass, field
 
 import numpy as np
 import viser
@@ -13,7 +14,7 @@ import viser.transforms as vtf
 from ..camera import Camera
 from ..energy import EnergyFunction
 from ..geometry import model_triangles, terminal_triangles
-from ..guided import GuidedForest
+from ..guided import GuidedForest, stride_grid
 from ..likelihood import Likelihood
 from ..model import Model
 from ..overlay import colorize, heat, mask_overlay, overlay
@@ -121,21 +122,46 @@ def instance_labels(labels) -> bool:
     return any(c in labels for c in CLASSES)
 
 
+GUIDE_STRIDE = 2  # the stage's own default: every 2nd pixel classified
+
+
 @dataclass(frozen=True)
 class LearnedGuide:
-    """A stored classifier's learned guided stage with what it reads of one photo (the chain's
-    first-stage features and last-stage posteriors), computed once when the classifier was
-    applied: the guided view is drawn again at every θ. It holds for ``likelihood``, the
-    likelihoods that classifier gave, only: painted strokes or another classifier make new ones."""
+    """A stored classifier's learned guided stage with the part of its features that one photo
+    fixes (the chain's pixel features and posteriors in context, at the stage's pixels; read-only),
+    made once when the classifier was applied: the guided view is drawn again at every θ. It
+    holds for ``likelihood``, the likelihoods that classifier gave, only: painted strokes or
+    another classifier make new ones. The last map drawn is kept, under a lock (view threads)."""
 
     likelihood: Likelihood
     stage: GuidedForest
-    features: np.ndarray
-    posterior: np.ndarray
+    photo: np.ndarray
+    _last: list = field(default_factory=lambda: [None, None], repr=False)  # [label map bytes, labels]
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    @staticmethod
+    def photo_of(stage: GuidedForest, pixel_features: np.ndarray, posterior: np.ndarray) -> np.ndarray:
+        """``photo`` for a photo's chain features and posteriors (read-only)."""
+        photo = stage.photo_features(pixel_features, posterior, stride_grid(posterior.shape[1:], GUIDE_STRIDE)[0])
+        photo.flags.writeable = False
+        return photo
 
     def holds_for(self, scene: Scene) -> bool:
         """The photo's likelihoods are still the classifier's and the grammar the stage's own."""
         return scene.likelihood is self.likelihood and self.stage.applies_to(scene.grammar.source)
+
+    def labels(self, label_map: np.ndarray) -> np.ndarray:
+        """The learned guided labels of a fitted ``label_map`` (the photo's size)."""
+        key = np.ascontiguousarray(label_map).tobytes()
+        with self._lock:
+            if self._last[0] == key:
+                return self._last[1]
+        out = self.stage.predict(None, None, label_map, GUIDE_STRIDE, photo=self.photo)
+        out.flags.writeable = False
+        with self._lock:
+            self._last[:] = [key, out]
+        return out
+
 
 
 def view_image(scene: Scene, energy: EnergyFunction, label_map: np.ndarray | None, mode: str,
@@ -152,7 +178,7 @@ def view_image(scene: Scene, energy: EnergyFunction, label_map: np.ndarray | Non
         from ..guided import guided_labels
 
         if guide is not None and guide.holds_for(scene):
-            return overlay(scene.image, guide.stage.predict(guide.features, guide.posterior, lm), scene.labels)
+            return overlay(scene.image, guide.labels(lm), scene.labels)
         return overlay(scene.image, guided_labels(scene.likelihood.prob, lm), scene.labels)
     if mode == "instances" and instance_labels(scene.labels):
         from ..instances import refine_instances
