@@ -190,7 +190,14 @@ class AutoContextForest:
         p1 = p = chain[0].predict_proba(image, features=f1, stride=inner)
         for j, clf in enumerate(chain[1:], 1):
             s = stride if j == len(chain) - 1 else inner
-            rows, cols = np.arange(0, h, s), np.arange(0, w, s)  # the context of these pixels only
-            context = context_at(p, (rows[:, None] * w + cols[None, :]).ravel()).reshape(len(rows), len(cols), -1)
+            flat, grid = stride_grid((h, w), s)  # the context of these pixels only
+            context = context_at(p, flat).reshape(*grid, -1)
             p = clf.predict_sampled(np.concatenate([f1[::s, ::s], context], -1), (h, w), s)
         return p, p1
+
+
+def stride_grid(shape: tuple[int, int], stride: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """The flat indices of every ``stride``-th pixel of each ``stride``-th row, and that grid's shape."""
+    h, w = shape
+    rows, cols = np.arange(0, h, stride), np.arange(0, w, stride)
+    return (rows[:, None] * w + cols[None, :]).ravel(), (len(rows), len(cols))

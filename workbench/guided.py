@@ -150,8 +150,10 @@ class GuidedForest:
                 stride: int = 2, photo: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
         """The guided label map (H, W; indices into ``labels``), every ``stride``-th pixel
         classified and the probabilities interpolated between. ``photo``: the
-        :meth:`photo_features` of those pixels (:func:`stride_grid`), when already made (then
+        :meth:`photo_features` of those pixels (:func:`~workbench.autocontext.stride_grid`), when already made (then
         ``pixel_features`` and ``posterior`` are not needed)."""
+        from .autocontext import stride_grid
+
         h, w = np.shape(label_map)
         flat, grid = stride_grid((h, w), stride)
         if photo is None:
@@ -159,10 +161,3 @@ class GuidedForest:
         X = np.concatenate([photo, grammar_features(label_map, len(self.labels), flat)], -1)
         p = self.forest.predict_sampled(X.reshape(*grid, -1), (h, w), stride)
         return p.argmax(0).astype(np.uint8)
-
-
-def stride_grid(shape: tuple[int, int], stride: int) -> tuple[np.ndarray, tuple[int, int]]:
-    """The flat indices of every ``stride``-th pixel of each ``stride``-th row, and that grid's shape."""
-    h, w = shape
-    rows, cols = np.arange(0, h, stride), np.arange(0, w, stride)
-    return (rows[:, None] * w + cols[None, :]).ravel(), (len(rows), len(cols))

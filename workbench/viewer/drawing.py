@@ -11,10 +11,11 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
+from ..autocontext import stride_grid
 from ..camera import Camera
 from ..energy import EnergyFunction
 from ..geometry import model_triangles, terminal_triangles
-from ..guided import GuidedForest, stride_grid
+from ..guided import GuidedForest
 from ..likelihood import Likelihood
 from ..model import Model
 from ..overlay import colorize, heat, mask_overlay, overlay
