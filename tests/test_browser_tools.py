@@ -3,6 +3,7 @@ switching, looking through the camera, painting scribbles, fix toggles, the θ h
 energy plot, uploads and downloads."""
 
 import re
+import threading
 import time
 
 import numpy as np
@@ -65,12 +66,21 @@ def click_steps(page, wb, n: int) -> None:
 
 
 def look_through(page, wb):
-    """Press the button; wait until the browser reports the scene camera's eye and direction."""
+    """Press the button; wait until the browser itself reports the scene camera's eye, direction
+    and up. The server's copy of the camera changes the moment it is set, and the page reports
+    in-between states (the new fov with the old pose) while it animates, so only a report from
+    the page that has all of it counts."""
+    client, cam = client_of(wb), wb.scene.camera
+    landed = threading.Event()
+
+    def check(c):
+        if (np.allclose(c.position, cam.eye, atol=1e-3) and looks_along(c, cam) > 1 - 1e-6
+                and np.allclose(c.up_direction, cam.pose[:3, 1], atol=1e-6)):  # fmt: skip
+            landed.set()
+
+    client.camera.on_update(check)  # viser has no way to detach it; it ends with the page
     page.get_by_role("button", name="Look through camera").click()
-    cam = wb.scene.camera
-    wait_for(lambda: np.allclose(client_of(wb).camera.position, cam.eye, atol=1e-3)
-             and looks_along(client_of(wb).camera, cam) > 1 - 1e-6
-             and np.allclose(client_of(wb).camera.up_direction, cam.pose[:3, 1], atol=1e-6), timeout=20)  # fmt: skip
+    assert landed.wait(20), "the browser never reported the scene camera"
     settled(wb)
 
 
