@@ -240,6 +240,7 @@ def test_the_plot_shows_iteration_numbers_on_its_x_axis(page, wb):
 
 def test_arrow_keys_move_a_slider_by_a_hundredth_and_not_the_camera(page, wb):
     page.get_by_role("tab", name="Parameters").click()
+    settled(wb)  # the page's first camera reports may still be coming in
     cam_before = np.asarray(client_of(wb).camera.position).copy()
     p = wb.objective.params.params[0]
     before = wb.theta[0]
