@@ -3,6 +3,7 @@ scribbles (from several threads), the stroke classifier, fix toggles, uploads of
 
 import json
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -409,6 +410,25 @@ def test_a_stored_learned_guided_stage_draws_the_guided_view_while_its_likelihoo
     assert (learned != fusion).mean() > 0.001  # the two are told apart below
     wb.view_mode = "guided"
     np.testing.assert_array_equal(wb.view_image(), overlay(shown.image, learned, shown.labels))
+    # the energy never waits for that view (a forest pass a θ): with the view's worker held in
+    # the stage (its cache's lock taken here), a new θ is still derived, scored and shown
+    wb.rerender()
+    wait_for(lambda: wb._renderer.idle.is_set() and wb.images_idle.is_set())
+    drawn, before = wb.current_view, wb.last_energy
+    np.testing.assert_array_equal(drawn, overlay(shown.image, learned, shown.labels))
+    p = wb.objective.params
+    theta = wb.theta.copy()
+    theta[0] += 0.1 * (p.upper[0] - p.lower[0]) * (1 if theta[0] < (p.lower[0] + p.upper[0]) / 2 else -1)
+    with wb.guide._lock:
+        wb.request(theta)
+        wait_for(lambda: wb.last_energy != before and f"**Energy** {wb.last_energy:.1f}" in wb.panels._energy.content)
+        assert not np.array_equal(wb.label_map, lm)
+        time.sleep(0.3)
+        assert wb.current_view is drawn  # the overlay waits, the readout did not
+    lm = wb.label_map
+    wait_for(lambda: wb.images_idle.is_set() and wb.current_view is not drawn)
+    np.testing.assert_array_equal(wb.current_view, overlay(shown.image, stage.predict(f1, chain.predict_proba(
+        shown.image, features=f1), lm), shown.labels))  # fmt: skip
     # other likelihoods (painted ones, here set directly): the fusion of those
     prob = shown.likelihood.prob.copy()
     prob[:, :40] = prob[:, :40][::-1]

@@ -164,6 +164,10 @@ class Workbench:
         self.fitter = Fitter(self)
         self.files = Files(self)
         self._renderer = Newest(self._render_safely, "workbench-render")
+        # the overlay is drawn after the energy, by a worker of its own: a learned guided view
+        # takes about a second, which a slider drag must not wait for
+        self._imager = Newest(self._draw_safely, "workbench-image")
+        self.images_idle = self._imager.idle  # set while no overlay is waiting or being drawn
         self._applier = Newest(self._apply, "workbench-apply")
         self.apply_idle = self._applier.idle  # set while no Apply is waiting or running
         self.state: Session | None = None
@@ -470,19 +474,39 @@ class Workbench:
             self.renders_done += 1
         pooled = np.concatenate([f.label_map.ravel() for f in found]) if st.scene.others else lm
         per_view = {f.name: f.report.total for f in found} if st.scene.others else None
-        img = self.view_image(st)  # before the atomic block: a guided or instances view takes tens of ms, a learned one ~1 s
         with self.server.atomic():
             self.nodes.draw(model, st.scene.labels, obj.label_ids, self.panels.show_void, self.panels.model_opacity)
-            self._draw_images(st, img)
             self.panels.show_energy(rep, ms, st.objective.params.as_dict(theta), pooled, per_view)
+        self._imager.post(st)
+
+    def _draw_safely(self, st: Session) -> None:
+        try:
+            self.draw_view(st)
+        except Exception as e:  # keep the worker alive; show what went wrong
+            self.panels.show_error(f"drawing the view failed: {e}")
+
+    def draw_view(self, st: Session) -> None:
+        """Draw the overlay of the newest render of session ``st``; nothing when a newer render or
+        session has come meanwhile (it posts its own)."""
+        with self.lock:
+            if self.state is not st:
+                return
+            lm = self.label_map
+        img = self.view_image(st, lm)
+        with self.lock:
+            if self.state is not st or self.label_map is not lm:
+                return
+        with self.server.atomic():
+            self._draw_images(st, img)
 
     # -- drawing --------------------------------------------------------------------------------
-    def view_image(self, st: Session | None = None) -> np.ndarray:
+    def view_image(self, st: Session | None = None, label_map: np.ndarray | None = None) -> np.ndarray:
         """The image the overlay shows now: labels, one label's mask, the per-pixel cost, the
         classifier's argmax or uncertainty, the guided or instances labels; with the painted
         strokes on top."""
         st = st or self.state
-        img = view_image(st.shown, st.shown_objective.energy_fn, self.label_map, self.view_mode, self.guide)
+        lm = self.label_map if label_map is None else label_map
+        img = view_image(st.shown, st.shown_objective.energy_fn, lm, self.view_mode, self.guide)
         return self.brush.decorate(img, st.scene.labels)
 
     def _draw_images(self, st: Session, img: np.ndarray) -> None:
@@ -528,6 +552,7 @@ class Workbench:
         self.cancel_apply()
         self.brush.close()
         self._renderer.close()
+        self._imager.close()
         self._applier.close()
         self.fitter.join()
         self.server.stop()
