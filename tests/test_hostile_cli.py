@@ -165,6 +165,11 @@ def test_synth_writes_camera_strings_as_toml_and_refuses_a_name_that_is_not_one(
     base[-1] = tmp_path / "v.toml"
     rc, err = _err([*base, "--out", tmp_path / "s2"], capsys)
     assert rc == 1 and "v.toml: the view's name must be a string, not 5" in err, err
+    (tmp_path / "noh.toml").write_text('[camera]\nwidth = 96\neye = [20.0, 8.0, 22.0]\ntarget = [5.0, 2.0, 4.0]\n')
+    base[-1] = tmp_path / "noh.toml"
+    rc, err = _err([*base, "--out", tmp_path / "s3"], capsys)  # the camera file is named, not the scene to be made
+    assert rc == 1 and err.strip() == f"error: {tmp_path / 'noh.toml'}: [camera] needs 'height'", err
+    assert not (tmp_path / "s3").exists()
 
 
 @pytest.mark.parametrize("argv, code, message", [
@@ -176,6 +181,11 @@ def test_synth_writes_camera_strings_as_toml_and_refuses_a_name_that_is_not_one(
     (["classify", "--dataset", "O", "--facades", "1-3000000000", "--save", "O/x.joblib"], 1,
      "--facades '1-3000000000': 1-3000000000 is not a range of facade numbers 1–9999, low to high"),
     (["classify", "--dataset", "O", "--facades", "9-3", "--save", "O/x.joblib"], 1, "9-3 is not a range"),
+    (["fit", "HOUSE", "--out", "O"], 1, "house.psml: this is a psml file, not a scene"),  # a grammar for a scene
+    # a misspelt option is the sub-command's mistake, said with its usage and the option meant
+    (["fit", "SCENE", "--metod", "gd", "--out", "O"], 2, "usage: workbench fit "),
+    (["fit", "SCENE", "--metod", "gd", "--out", "O"], 2, "workbench fit: error: unrecognized arguments: --metod gd "
+                                                        "(did you mean --method?)"),
 ])  # fmt: skip
 def test_command_line_numbers_past_what_the_machine_can_do_are_refused(tmp_path, capsys, argv, code, message):
     subs = {"SCENE": DATASETS / "three_blocks", "O": tmp_path / "o", "HOUSE": GRAMMARS / "house.psml",
@@ -224,6 +234,9 @@ def test_parse_says_what_is_wrong_with_the_files_it_is_given(tmp_path, capsys):
     photo = DATASETS / "facade" / "input.png"
     (tmp_path / "fake.joblib").write_text("# not a pickle\n")
     (tmp_path / "notes.txt").write_text("hello\n")
+    from PIL import Image
+
+    Image.new("RGBA", (40, 30)).save(tmp_path / "small.png")
     base = ["parse", photo, "--grammar", GRAMMARS / "artdeco.psml", "--quick", "--out", tmp_path / "o"]
     for argv, message in (
         ([*base[:1], tmp_path, *base[2:]], f"{tmp_path}: a folder, not a photo"),
@@ -231,6 +244,8 @@ def test_parse_says_what_is_wrong_with_the_files_it_is_given(tmp_path, capsys):
         ([*base, "--classifier", tmp_path / "fake.joblib"],
          f"{tmp_path / 'fake.joblib'}: not a classifier file written by `workbench classify --save` (it does not "
          "read as one"),
+        ([*base, "--scribbles", tmp_path / "small.png"],  # both files named, with their sizes (640×480: the photo's)
+         f"{tmp_path / 'small.png'}: the scribbles are 40×30, the photo {photo} is 640×480: paint them on that photo"),
     ):  # fmt: skip
         rc, err = _err(argv, capsys)
         assert rc == 1 and message in err, err

@@ -582,4 +582,15 @@ def test_classify_save_and_dataset_mistakes_are_one_line_each(three_blocks, tmp_
     assert "none.psml" in capsys.readouterr().err  # before the chain's training, not after
     assert main(["classify", "--dataset", str(FIXTURES), "--workers", "0", "--save", str(tmp_path / "c.joblib")]) == 1
     assert "--workers 0: give 1 to 256 processes" in capsys.readouterr().err
+    # facades asked for by number must all be there (a typo would train on fewer photos unsaid)
+    assert main(["classify", "--dataset", str(FIXTURES), "--facades", "1-3", "--save", str(tmp_path / "c.joblib")]) == 1
+    assert f"--facades 1-3: no photo with labels for facade 3 in {FIXTURES}" in capsys.readouterr().err
+    # held-out facades may train a file, and it is said (here before a mistake stops it)
+    assert main(["classify", "--dataset", str(FIXTURES), "--facades", "2,50", "--workers", "0", "--save",
+                 str(tmp_path / "c.joblib")]) == 1  # fmt: skip
+    err = capsys.readouterr().err
+    assert "note: --facades takes in held-out test facades (50–50)" in err and "--workers 0" in err, err
+    assert main(["classify", photo, "--scribbles", str(tmp_path / "s.png"), "--scene", str(DATASETS / "three_blocks"),
+                 "--facades", "1-2", "--out", str(tmp_path / "o")]) == 1  # fmt: skip
+    assert "--facades, --grammar, --no-guided, --quick and --workers go with --dataset" in capsys.readouterr().err
     assert not (tmp_path / "c.joblib").exists() and not (tmp_path / "c.pkl").exists()

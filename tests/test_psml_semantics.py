@@ -262,3 +262,19 @@ def test_every_shipped_grammar_parameter_is_read_at_its_defaults(path):
     # its properties' band.upper = 1 is not: no fit could move the attic's windows
     g = load_grammar(path)
     assert not [str(w) for w in g.check().warnings if "is not read" in w.message]
+
+
+def test_a_symbol_without_a_rule_is_a_warning_at_the_successor_that_names_it():
+    from workbench.psml import Grammar
+
+    text = """grammar T { method main() { rules {
+        Axiom::I("box", {1, 1, 1}){body};
+        body::split("x", {flt(1), flt(1)}){left, rigth};
+        left::{j3d.terminal};
+        right::{j3d.terminal};
+    } } }"""
+    g = Grammar(text, "t.psml")
+    (w,) = [w for w in g.check().warnings if "no applicable rule" in w.message]
+    # line 3, the column of `rigth` in it (1-based), counted here by hand from the text above
+    assert (w.line, w.column) == (3, 50), (w.line, w.column)
+    assert str(w) == "t.psml:3:50: warning: symbol 'rigth' has no applicable rule: it becomes a terminal"

@@ -161,7 +161,8 @@ def register(sub) -> None:
     c.add_argument("--yaw", type=FINITE, default=30.0, help="perspective variant: camera yaw (degrees)")
     c.add_argument("--pitch", type=FINITE, default=10.0, help="perspective variant: camera pitch (degrees)")
     c.add_argument("--quick", action="store_true",
-                   help="about a fifth of the fitting work (a smoke run; not for reported numbers)")
+                   help="parse --quick's search: a third of the evaluations at a quarter of the pixels "
+                        "(a smoke run; not for reported numbers)")
     c.add_argument("--classifier", type=_artdeco_classifier, default="autocontext", metavar="autocontext|forest|FILE",
                    help="the likelihoods: the auto-context forest (default) or the pixel forest alone, trained "
                         "on 1–49, or a FILE.joblib stored by `workbench classify --dataset DIR --save FILE`")  # fmt: skip

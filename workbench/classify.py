@@ -256,12 +256,22 @@ def make_classifier(kind: str, labels: tuple[str, ...], **settings) -> PixelClas
     return CLASSIFIERS[kind](tuple(labels), **settings)
 
 
-def classify_scribbles(image: np.ndarray, scribbles: np.ndarray, labels: tuple[str, ...],
-                       kind: str = "forest", **settings) -> tuple[np.ndarray, PixelClassifier]:  # fmt: skip
-    """Train on one image's scribbles and return its probabilities (L, H, W) and the classifier."""
+def check_scribbles(scribbles: np.ndarray, image: np.ndarray, names: tuple[str, str] | None = None) -> None:
+    """Refuse scribbles of another size than the image (``names``: their files, for the message)."""
     if scribbles.shape[:2] != image.shape[:2]:
-        raise ValueError(f"scribbles are {scribbles.shape[1]}×{scribbles.shape[0]}, the image is "
-                         f"{image.shape[1]}×{image.shape[0]}: draw them on the same image")  # fmt: skip
+        sw, sh, w, h = scribbles.shape[1], scribbles.shape[0], image.shape[1], image.shape[0]
+        if names:
+            raise ValueError(f"{names[0]}: the scribbles are {sw}×{sh}, the photo {names[1]} is {w}×{h}: paint "
+                             "them on that photo, at its size")  # fmt: skip
+        raise ValueError(f"scribbles are {sw}×{sh}, the image is {w}×{h}: draw them on the same image")
+
+
+def classify_scribbles(image: np.ndarray, scribbles: np.ndarray, labels: tuple[str, ...],
+                       kind: str = "forest", names: tuple[str, str] | None = None,
+                       **settings) -> tuple[np.ndarray, PixelClassifier]:  # fmt: skip
+    """Train on one image's scribbles and return its probabilities (L, H, W) and the classifier.
+    ``names``: the scribbles' and the image's files, for the message when their sizes differ."""
+    check_scribbles(scribbles, image, names)
     t = scribble_targets(scribbles, labels)
     clf = make_classifier(kind, labels, **settings).fit([image], [t])
     return clf.predict_proba(image), clf

@@ -42,9 +42,25 @@ def _stdout_gone() -> bool:
 WRITES_A_FOLDER = frozenset({"cmd_render", "cmd_fit", "cmd_fit_many", "cmd_synth", "cmd_classify", "cmd_parse"})
 
 
+def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
+    """``parse_args``, except that an option a sub-command does not know is reported with that
+    sub-command's usage and the nearest option it has (argparse reports it at the top level)."""
+    import difflib
+
+    args, extra = parser.parse_known_args(argv)
+    if extra:
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices.get(args.command)
+        if sub is None:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
+        known = [o for a in sub._actions for o in a.option_strings]
+        near = difflib.get_close_matches(extra[0].split("=")[0], known, n=1)
+        sub.error(f"unrecognized arguments: {' '.join(extra)}" + (f" (did you mean {near[0]}?)" if near else ""))
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = _parse(parser, argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 0

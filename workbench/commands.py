@@ -112,7 +112,8 @@ def cmd_derive(args) -> int:
         write_json_atomic(args.json, doc)
     if args.out:
         export(model, args.out)
-    if not args.json:
+        print(f"model → {args.out} ({len(model.visible)} visible terminals)")
+    elif not args.json:  # (the JSON to stdout only when it is the command's one output)
         print(json.dumps(doc, indent=2, allow_nan=False))
     return 0
 
@@ -278,6 +279,7 @@ def cmd_fit_many(args) -> int:
 
 
 def cmd_synth(args) -> int:
+    from .camera import camera_from_dict
     from .io import read_toml
     from .psml import read_properties
     from .synth import Noise, synthesize
@@ -292,7 +294,9 @@ def cmd_synth(args) -> int:
         if not isinstance(name, str):
             raise PSMLError(f"the view's name must be a string, not {name!r}", file=path,
                             hint='write name = "front", say')  # fmt: skip
-        views.append((name, {k: v for k, v in table.items() if k != "name"}))
+        view = {k: v for k, v in table.items() if k != "name"}
+        camera_from_dict(view, file=str(path))  # checked here, so a mistake names this file, not the scene made
+        views.append((name, view))
     table = views[0][1] if len(views) == 1 else views
     truth_p = read_properties(args.truth)
     from .psml import load_grammar
@@ -325,7 +329,8 @@ def register(sub) -> None:
     c.add_argument("--properties")
     c.add_argument("--set", action="append", metavar="K=V", help="set a parameter (full name)")
     c.add_argument("--json", metavar="F", help="write the JSON here instead of stdout")
-    c.add_argument("--out", metavar="MODEL.glb", help="export the model (.glb, .obj, .ply, .stl)")
+    c.add_argument("--out", metavar="MODEL.glb", help="export the model (.glb, .obj, .ply, .stl); the JSON then "
+                   "goes to --json only")
     c.set_defaults(func=cmd_derive)
 
     c = sub.add_parser("render", help="label masks, overlay and energy of a scene at θ")

@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from .psml import PSMLError
@@ -39,9 +40,9 @@ def cmd_classify(args) -> int:
         clf, guided, about = _train_on_dataset(args)
         labels, prob = clf.labels, None
     else:
-        if args.grammar or args.no_guided or args.quick or args.workers is not None:
-            raise ValueError("--grammar, --no-guided, --quick and --workers go with --dataset (the guided stage "
-                             "learns from labelled photos)")  # fmt: skip
+        if args.facades or args.grammar or args.no_guided or args.quick or args.workers is not None:
+            raise ValueError("--facades, --grammar, --no-guided, --quick and --workers go with --dataset (the "
+                             "guided stage learns from labelled photos)")  # fmt: skip
         clf, prob, labels, about = _train_on_scribbles(args)
     if args.save:
         save_classifier(clf, args.save, about, guided)
@@ -77,7 +78,7 @@ def _train_on_scribbles(args):
     image = read_image(args.image, mode="RGB")
     scribbles = read_image(args.scribbles, mode="RGBA")
     kind = args.classifier or "forest"
-    prob, clf = classify_scribbles(image, scribbles, labels, kind)
+    prob, clf = classify_scribbles(image, scribbles, labels, kind, names=(str(args.scribbles), str(args.image)))
     about = {"classifier": kind, "scribbled_pixels": clf.trained_on, "image": str(args.image),
              "scribbles": str(args.scribbles)}  # fmt: skip
     return clf, prob, labels, about
@@ -92,9 +93,19 @@ def _train_on_dataset(args):
         raise ValueError("--dataset trains on labelled photos: give no photo or --scribbles with it")
     if not args.save:
         raise ValueError("--dataset needs --save FILE.joblib (where the trained classifier goes)")
-    indices = available(Path(args.dataset), _facade_range(args.facades))
+    asked = _facade_range(args.facades or "1-49")
+    indices = available(Path(args.dataset), asked)
     if not indices:
-        raise ValueError(f"{args.dataset}: no facade_N.png photos with labels for --facades {args.facades}")
+        raise ValueError(f"{args.dataset}: no facade_N.png photos with labels for --facades {args.facades or '1-49'}")
+    missing = [i for i in asked if i not in indices]
+    if args.facades and missing:  # numbers given by hand: a typo must not train on fewer photos unsaid
+        shown_ = ", ".join(map(str, missing[:5])) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        raise ValueError(f"--facades {args.facades}: no photo with labels for facade {shown_} in {args.dataset} "
+                         "(each needs images/facade_N.png and labels/facade_N.png)")  # fmt: skip
+    held = [i for i in indices if i in A.TEST]
+    if held:
+        print(f"note: --facades takes in held-out test facades ({held[0]}–{held[-1]}); `bench artdeco` will not "
+              "score those with this file", file=sys.stderr)  # fmt: skip
     kind = args.classifier or "autocontext"
     about = {"classifier": kind, "dataset": str(args.dataset), "facades": list(indices), "classes": list(A.CLASSES)}
     if kind != "autocontext" or args.no_guided:
@@ -179,8 +190,8 @@ def register(sub) -> None:
                    help="forest (the default on scribbles), gmm, or autocontext (the default with --dataset)")
     c.add_argument("--dataset", metavar="DIR", help="train on labelled photos in the Art-deco layout "
                    "(images/facade_N.png, labels/facade_N.png)")  # fmt: skip
-    c.add_argument("--facades", default="1-49", help="with --dataset: which facades (default 1-49, the "
-                   "Art-deco training split)")  # fmt: skip
+    c.add_argument("--facades", help="with --dataset: which facades (default 1-49, the Art-deco training split, "
+                   "those of it that are there; numbers given here must all be there)")  # fmt: skip
     c.add_argument("--grammar", metavar="G.psml", help="with --dataset and autocontext: the grammar the learned "
                    "guided stage is trained for (fitted to each training photo; default grammars/artdeco_groups.psml)")
     c.add_argument("--no-guided", action="store_true", help="with --dataset: the classifier only, no guided stage "
@@ -199,6 +210,7 @@ def register(sub) -> None:
                    "and facade.height (e.g. grammars/artdeco_groups.psml)")  # fmt: skip
     c.add_argument("--classifier", metavar="FILE.joblib", help="a classifier from `workbench classify --save`")
     c.add_argument("--scribbles", metavar="S.png", help="strokes on the photo in each label's legend colour")
-    c.add_argument("--quick", action="store_true", help="about a fifth of the search (a smoke run; coarser fits)")
+    c.add_argument("--quick", action="store_true", help="a shorter search: a third of the evaluations at a quarter "
+                   "of the pixels (a first look, a smoke run)")  # fmt: skip
     c.add_argument("--out", required=True, metavar="DIR")
     c.set_defaults(func=cmd_parse)

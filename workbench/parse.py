@@ -34,10 +34,12 @@ if TYPE_CHECKING:
 FIT = {"method": "robust", "scale": 0.5, "start": "profiles",
        "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 0, "mid_evals": 300,
                     "fine_rounds": 0, "pattern_pick": "combine", "pattern_min": 4e-3}}  # fmt: skip
-# ``--quick``: about a fifth of the evaluations, for smoke runs and tests, never for reported numbers
+# ``--quick``: a third of the evaluations at a quarter of the pixels (facade 60: 778 against 2,089;
+# the fit 2.1 against 4.4 s), for smoke runs and tests, never for reported numbers
 QUICK_FIT = {"method": "robust", "scale": 0.25, "start": "profiles",
-             "settings": {"sweeps": 1, "restarts": 0, "coarse_scale": 0.5, "coarse_evals": 200, "mid_evals": 100,
-                          "fine_rounds": 0, "pattern_min": 4e-3}}  # fmt: skip
+             "settings": {"sweeps": 1, "sweep_points": 9, "restarts": 0, "coarse_scale": 0.5, "coarse_evals": 0,
+                          "mid_evals": 60, "fine_rounds": 0, "pattern_pick": "combine", "pattern_step": 0.02,
+                          "pattern_min": 0.02}}  # fmt: skip
 
 CLASSIFIER_SUFFIX = ".joblib"
 # 2: the auto-context chain of three stages with edge and colour features and box-mean context;
@@ -209,10 +211,11 @@ def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...
 
 
 def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=None, scribbles=None,
-                      posterior: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+                      posterior: np.ndarray | None = None, names: tuple[str, str] | None = None) -> np.ndarray:  # fmt: skip
     """p(x | L) (len(labels), H, W) from a stored classifier, the photo's scribbles, or both
     (their likelihoods multiplied: independent evidence). ``posterior``: the classifier's
-    posteriors of ``image``, when already computed."""
+    posteriors of ``image``, when already computed; ``names``: the scribbles' and the photo's
+    files (for a message)."""
     from .classify import classify_scribbles
 
     if classifier is None and scribbles is None:
@@ -221,7 +224,7 @@ def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=Non
     if classifier is not None:
         q *= classifier_likelihoods(classifier, image, labels, posterior)
     if scribbles is not None:
-        prob, clf = classify_scribbles(image, scribbles, labels)
+        prob, clf = classify_scribbles(image, scribbles, labels, names=names)
         q *= classifier_likelihoods(clf, image, labels, prob)
     q[0] = 0.0  # the facade fills the photo: background is never likely
     return (q / np.maximum(q.sum(0, keepdims=True), 1e-300)).astype(np.float32)
@@ -260,8 +263,13 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
     if isinstance(classifier, (str, Path)):
         stored = read_stored(classifier)
         classifier, guided = stored.classifier, stored.guided
+    names = None
     if isinstance(scribbles, (str, Path)):
+        from .classify import check_scribbles
+
+        names = (str(scribbles), str(photo) if isinstance(photo, (str, Path)) else "given")
         scribbles = read_image(scribbles, mode="RGBA")
+        check_scribbles(scribbles, image, names)  # now, not after seconds of the classifier's features
     h, w = image.shape[:2]
     grammar = A.grammar_for(w, h, grammar_path, labels)
     if classifier is not None:  # before seconds of features
@@ -280,7 +288,7 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
     if guided is not None:  # the chain's first-stage features, which the guided stage reads too
         f1 = classifier.chain[0].features(image)
         posterior = classifier.predict_proba(image, features=f1)
-    prob = photo_likelihoods(image, labels, classifier, scribbles, posterior)
+    prob = photo_likelihoods(image, labels, classifier, scribbles, posterior, names)
     scene = Scene(Path(photo if isinstance(photo, (str, Path)) else "photo"), grammar, A.frontal_camera(w, h),
                   image, from_probabilities(prob, labels), 0.0)  # fmt: skip
     full, result = fit_facade(scene, settings or FIT)

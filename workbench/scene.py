@@ -149,6 +149,10 @@ def scene_file(path: str | os.PathLike) -> Path:
     if not path.exists():
         raise PSMLError("scene file not found", file=str(path),
                         hint="pass a scene.toml or a folder holding one")  # fmt: skip
+    if path.is_file() and path.suffix.lower() in (".psml", ".properties", ".png", ".jpg", ".jpeg"):  # a part of one
+        raise PSMLError(f"this is a {path.suffix.lower()[1:]} file, not a scene", file=str(path),
+                        hint="pass a scene.toml or a folder holding one; `workbench synth` makes one from a "
+                             "grammar (see the README's quick start), `workbench parse` fits a photo")  # fmt: skip
     return path
 
 

@@ -108,6 +108,7 @@ class Interpreter:
         self.roots = tuple(Path(r).resolve() for r in (self.base_dir, *roots))
         self._files: dict[str, Properties] = {}
         self._files_lock = threading.Lock()
+        self._uses: dict[str, tuple] = {}  # symbol → where it is first named (a warning's place)
         methods: dict[str, ast.Method] = {}
         fields: list[ast.Field] = []
         for g in program.grammars:
@@ -136,6 +137,13 @@ class Interpreter:
         """
         return _Run(self, values, overlay, cancel).derive()
 
+    def first_use(self, symbol: str) -> tuple[int | None, int | None]:
+        """(line, column) of the first successor naming ``symbol``; found once (a plain dict:
+        every thread that fills it writes the same value)."""
+        if symbol not in self._uses:
+            self._uses[symbol] = _first_use(self.program, symbol)
+        return self._uses[symbol]
+
     def load(self, name: str, pos: ast.Pos) -> Properties:
         """An attribute file by the name a grammar gives it, confined to :attr:`roots`.
 
@@ -159,6 +167,23 @@ class Interpreter:
             with self._files_lock:
                 cached = self._files.setdefault(key, cached)
         return cached
+
+
+def _first_use(program: ast.Program, symbol: str) -> tuple[int | None, int | None]:
+    """(line, column) of the first successor that names ``symbol`` (where a warning about it
+    points), or (None, None)."""
+    import dataclasses
+
+    todo = [program]
+    while todo:
+        node = todo.pop(0)
+        if isinstance(node, tuple):
+            todo[:0] = list(node)
+        elif isinstance(node, ast.Successor) and node.kind == "symbol" and node.name == symbol:
+            return node.pos
+        elif dataclasses.is_dataclass(node):
+            todo[:0] = [getattr(node, f.name) for f in dataclasses.fields(node) if f.name != "source"]
+    return None, None
 
 
 def _statements(body: tuple) -> list:
@@ -300,7 +325,7 @@ class _Run(Expressions):
                 unruled.add(shape.symbol)
                 self._warn.append(PSMLWarning(
                     f"symbol {shape.symbol!r} has no applicable rule: it becomes a terminal",
-                    self.program.file, None, None))  # fmt: skip
+                    self.program.file, *self.interp.first_use(shape.symbol)))  # fmt: skip
             terminals.append(self._terminal(shape, shape.symbol, frame.method.pos))
             return
         self._pos = rule.pos
