@@ -186,6 +186,9 @@ def test_synth_writes_camera_strings_as_toml_and_refuses_a_name_that_is_not_one(
     (["fit", "SCENE", "--metod", "gd", "--out", "O"], 2, "usage: workbench fit "),
     (["fit", "SCENE", "--metod", "gd", "--out", "O"], 2, "workbench fit: error: unrecognized arguments: --metod gd "
                                                         "(did you mean --method?)"),
+    (["bench", "artdeco", "--quikc"], 2, "workbench bench artdeco: error: unrecognized arguments: --quikc (did you "
+                                         "mean --quick?)"),  # a sub-command's own sub-command
+    (["--bogus", "fit", "SCENE", "--out", "O"], 2, "workbench: error: unrecognized arguments: --bogus\n"),  # before it
 ])  # fmt: skip
 def test_command_line_numbers_past_what_the_machine_can_do_are_refused(tmp_path, capsys, argv, code, message):
     subs = {"SCENE": DATASETS / "three_blocks", "O": tmp_path / "o", "HOUSE": GRAMMARS / "house.psml",

@@ -589,7 +589,8 @@ def test_classify_save_and_dataset_mistakes_are_one_line_each(three_blocks, tmp_
     assert main(["classify", "--dataset", str(FIXTURES), "--facades", "2,50", "--workers", "0", "--save",
                  str(tmp_path / "c.joblib")]) == 1  # fmt: skip
     err = capsys.readouterr().err
-    assert "note: --facades takes in held-out test facades (50–50)" in err and "--workers 0" in err, err
+    assert "note: --facades takes in held-out test facades (50); `bench artdeco` refuses this file" in err, err
+    assert "--workers 0" in err
     assert main(["classify", photo, "--scribbles", str(tmp_path / "s.png"), "--scene", str(DATASETS / "three_blocks"),
                  "--facades", "1-2", "--out", str(tmp_path / "o")]) == 1  # fmt: skip
     assert "--facades, --grammar, --no-guided, --quick and --workers go with --dataset" in capsys.readouterr().err

@@ -449,14 +449,15 @@ def test_synth_writes_a_loadable_scene(tmp_path):
         assert painted[scene.truth_labels == k].mean() > 4 * painted[scene.truth_labels != k].mean()
 
 
-def test_derive_writes_the_model_file_and_says_so_or_prints_the_json(tmp_path, capsys):
+def test_derive_writes_the_model_file_and_says_so_beside_the_json(tmp_path, capsys):
     import trimesh
 
     house = str(GRAMMARS / "house.psml")
     assert main(["derive", house, "--set", "house.width=9", "--out", str(tmp_path / "h.glb")]) == 0
-    out = capsys.readouterr().out
+    out, err = capsys.readouterr()
     model = Grammar.from_file(house).derive({"house.width": 9.0})
-    assert out == f"model → {tmp_path / 'h.glb'} ({len(model.visible)} visible terminals)\n"
+    assert err == f"model → {tmp_path / 'h.glb'} ({len(model.visible)} visible terminals)\n"
+    assert len(json.loads(out)["terminals"]) == len(model.visible)  # stdout: the JSON, as ever
     loaded = trimesh.load(tmp_path / "h.glb", force="scene")
     lo, hi = loaded.bounds
     np.testing.assert_allclose(hi[0] - lo[0], 9.0, atol=1e-6)  # the width set, in the file

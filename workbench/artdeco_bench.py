@@ -161,7 +161,7 @@ def stored_classifier(path: Path | str, scored=()):
     if not (isinstance(facades, (list, tuple)) and facades and all(isinstance(i, int) for i in facades)):
         raise ValueError(f"{path}: the file does not say which facades trained it (scribble-trained, or "
                          f"written before 2026-12-20); store one with `workbench classify --dataset DIR "
-                         f"--facades 1-49 --save {name}`")  # fmt: skip
+                         f"--save {name}` (it trains on 1–49)")  # fmt: skip
     if about.get("classifier", CLASSIFIER) not in ("autocontext", "forest"):
         raise ValueError(f"{path}: a {about['classifier']} classifier; the benchmark's are autocontext and forest")
     if tuple(getattr(clf, "labels", ())) != A.LABELS:
@@ -170,7 +170,7 @@ def stored_classifier(path: Path | str, scored=()):
     if seen:
         raise ValueError(f"{path}: trained on facades {', '.join(map(str, seen[:8]))}{' …' if len(seen) > 8 else ''}, "
                          "which this run scores: they would not be held out; store one trained on 1–49 "
-                         f"(`workbench classify --dataset DIR --facades 1-49 --save {name}`)")  # fmt: skip
+                         f"(`workbench classify --dataset DIR --save {name}`: its default)")  # fmt: skip
     return stored
 
 

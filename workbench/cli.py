@@ -45,17 +45,31 @@ WRITES_A_FOLDER = frozenset({"cmd_render", "cmd_fit", "cmd_fit_many", "cmd_synth
 def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
     """``parse_args``, except that an option a sub-command does not know is reported with that
     sub-command's usage and the nearest option it has (argparse reports it at the top level)."""
+    args, extra = parser.parse_known_args(argv)
+    if not extra:
+        return args
+    argv = list(sys.argv[1:] if argv is None else argv)
+    where = argv.index(extra[0]) if extra[0] in argv else len(argv)
+    # the deepest (sub-)command named before the first unknown token: its mistake
+    owner, at = parser, -1
+    while True:
+        action = next((a for a in owner._actions if isinstance(a, argparse._SubParsersAction)), None)
+        name = getattr(args, action.dest, None) if action is not None else None
+        if name not in (action.choices if action is not None else ()) or name not in argv[at + 1:where]:
+            break
+        owner, at = action.choices[name], argv.index(name, at + 1)
+    owner.error(f"unrecognized arguments: {' '.join(extra)}" + _nearest(extra[0], owner))
+
+
+def _nearest(token: str, parser: argparse.ArgumentParser) -> str:
+    """" (did you mean --X?)" for a misspelt option of ``parser``, or ""."""
     import difflib
 
-    args, extra = parser.parse_known_args(argv)
-    if extra:
-        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices.get(args.command)
-        if sub is None:
-            parser.error(f"unrecognized arguments: {' '.join(extra)}")
-        known = [o for a in sub._actions for o in a.option_strings]
-        near = difflib.get_close_matches(extra[0].split("=")[0], known, n=1)
-        sub.error(f"unrecognized arguments: {' '.join(extra)}" + (f" (did you mean {near[0]}?)" if near else ""))
-    return args
+    if not token.startswith("-"):
+        return ""
+    known = {o.lstrip("-"): o for a in parser._actions for o in a.option_strings if o.startswith("--")}
+    near = difflib.get_close_matches(token.split("=")[0].lstrip("-"), list(known), n=1, cutoff=0.75)
+    return f" (did you mean {known[near[0]]}?)" if near else ""
 
 
 def main(argv: list[str] | None = None) -> int:

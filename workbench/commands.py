@@ -112,8 +112,8 @@ def cmd_derive(args) -> int:
         write_json_atomic(args.json, doc)
     if args.out:
         export(model, args.out)
-        print(f"model → {args.out} ({len(model.visible)} visible terminals)")
-    elif not args.json:  # (the JSON to stdout only when it is the command's one output)
+        print(f"model → {args.out} ({len(model.visible)} visible terminals)", file=sys.stderr)  # stdout: the JSON
+    if not args.json:
         print(json.dumps(doc, indent=2, allow_nan=False))
     return 0
 
@@ -329,8 +329,7 @@ def register(sub) -> None:
     c.add_argument("--properties")
     c.add_argument("--set", action="append", metavar="K=V", help="set a parameter (full name)")
     c.add_argument("--json", metavar="F", help="write the JSON here instead of stdout")
-    c.add_argument("--out", metavar="MODEL.glb", help="export the model (.glb, .obj, .ply, .stl); the JSON then "
-                   "goes to --json only")
+    c.add_argument("--out", metavar="MODEL.glb", help="export the model (.glb, .obj, .ply, .stl) too")
     c.set_defaults(func=cmd_derive)
 
     c = sub.add_parser("render", help="label masks, overlay and energy of a scene at θ")

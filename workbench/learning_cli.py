@@ -104,8 +104,9 @@ def _train_on_dataset(args):
                          "(each needs images/facade_N.png and labels/facade_N.png)")  # fmt: skip
     held = [i for i in indices if i in A.TEST]
     if held:
-        print(f"note: --facades takes in held-out test facades ({held[0]}–{held[-1]}); `bench artdeco` will not "
-              "score those with this file", file=sys.stderr)  # fmt: skip
+        listed = ", ".join(map(str, held[:8])) + (" …" if len(held) > 8 else "")
+        print(f"note: --facades takes in held-out test facades ({listed}); `bench artdeco` refuses this file for "
+              "any run that scores one of them (the default test split is 50–79)", file=sys.stderr)  # fmt: skip
     kind = args.classifier or "autocontext"
     about = {"classifier": kind, "dataset": str(args.dataset), "facades": list(indices), "classes": list(A.CLASSES)}
     if kind != "autocontext" or args.no_guided:

@@ -170,20 +170,22 @@ class Interpreter:
 
 
 def _first_use(program: ast.Program, symbol: str) -> tuple[int | None, int | None]:
-    """(line, column) of the first successor that names ``symbol`` (where a warning about it
-    points), or (None, None)."""
+    """(line, column) of the first successor in the text that names ``symbol`` (where a warning
+    about it points), or (None, None)."""
     import dataclasses
 
-    todo = [program]
+    found, todo = [], [program]
     while todo:
-        node = todo.pop(0)
+        node = todo.pop()
         if isinstance(node, tuple):
-            todo[:0] = list(node)
-        elif isinstance(node, ast.Successor) and node.kind == "symbol" and node.name == symbol:
-            return node.pos
+            todo += node
+        elif isinstance(node, ast.Successor):
+            if node.kind == "symbol" and node.name == symbol:
+                found.append(node.pos)
+            todo += node.args
         elif dataclasses.is_dataclass(node):
-            todo[:0] = [getattr(node, f.name) for f in dataclasses.fields(node) if f.name != "source"]
-    return None, None
+            todo += [getattr(node, f.name) for f in dataclasses.fields(node) if f.name != "source"]
+    return min(found) if found else (None, None)
 
 
 def _statements(body: tuple) -> list:

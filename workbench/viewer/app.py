@@ -150,6 +150,7 @@ class Workbench:
         self.model: Model | None = None
         self.label_map: np.ndarray | None = None
         self.guide: LearnedGuide | None = None  # a stored classifier's learned guided stage (replaced whole)
+        self.current_view: np.ndarray | None = None  # the overlay drawn last (by the image worker)
         self.photo_depth = 1.0
         self.panels: Panels | None = None
         self.scenes = scenes_available(self.root)
