@@ -187,3 +187,14 @@ def test_a_missing_semicolon_is_named_at_the_end_of_its_line():
     line = text.splitlines()[e.line - 1]
     assert e.message == f"missing ';' at the end of line {e.line}" and line.rstrip().endswith("{mainmass}")
     assert e.column == len(line.rstrip()) + 1 and e.hint == f"line {e.line + 1} starts a new statement"
+
+
+def test_a_brace_never_closed_is_pointed_at_when_the_text_ends():
+    text = 'grammar T {\n    method main() {\n        rules {  // { in a comment\n            a::{j3d.terminal};\n'
+    text += '            b::label("}"){j3d.terminal};\n        }\n'  # a } in a string closes nothing
+    e = error_of(text)
+    assert e.message.startswith("unexpected end of input")
+    # two braces open at the end: `grammar T {` (line 1, column 11) and `main() {` (line 2, column 19);
+    # the innermost one is named
+    assert e.hint == "the '{' at line 2, column 19 is never closed", e.hint
+    assert text.splitlines()[1][18] == "{"

@@ -225,7 +225,21 @@ def _syntax_error(err: UnexpectedInput, text: str, file: str) -> PSMLError:
         return PSMLError(msg, file=file, line=tok.line, column=tok.column, source=text)
     lines = text.splitlines() or [""]
     msg = "unexpected end of input" + (f"; expected {exp}" if exp else "")
-    return PSMLError(msg, file=file, line=len(lines), column=len(lines[-1]) + 1, source=text)
+    open_at = _unclosed_brace(text)
+    hint = f"the '{{' at line {open_at[0]}, column {open_at[1]} is never closed" if open_at else None
+    return PSMLError(msg, file=file, line=len(lines), column=len(lines[-1]) + 1, source=text, hint=hint)
+
+
+def _unclosed_brace(text: str) -> tuple[int, int] | None:
+    """(line, column) of the last ``{`` no ``}`` closes (strings and comments skipped), or None."""
+    stack: list[tuple[int, int]] = []
+    for m in re.finditer(r'//[^\n]*|/\*.*?(?:\*/|$)|"[^"\n]*"?|[{}]', text, re.S):
+        if m.group() == "{":
+            before = text.rfind("\n", 0, m.start())
+            stack.append((text.count("\n", 0, m.start()) + 1, m.start() - before))
+        elif m.group() == "}" and stack:
+            stack.pop()
+    return stack[-1] if stack else None
 
 
 def _previous_line_end(text: str, line: int, column: int) -> tuple[int, int] | None:
