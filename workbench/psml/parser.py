@@ -233,10 +233,14 @@ def _syntax_error(err: UnexpectedInput, text: str, file: str) -> PSMLError:
 def _unclosed_brace(text: str) -> tuple[int, int] | None:
     """(line, column) of the last ``{`` no ``}`` closes (strings and comments skipped), or None."""
     stack: list[tuple[int, int]] = []
+    line, line_start, last = 1, 0, 0  # counted on from the last match: linear in the text
     for m in re.finditer(r'//[^\n]*|/\*.*?(?:\*/|$)|"[^"\n]*"?|[{}]', text, re.S):
+        s = m.start()
+        if k := text.count("\n", last, s):
+            line, line_start = line + k, text.rfind("\n", last, s) + 1
+        last = s
         if m.group() == "{":
-            before = text.rfind("\n", 0, m.start())
-            stack.append((text.count("\n", 0, m.start()) + 1, m.start() - before))
+            stack.append((line, s - line_start + 1))
         elif m.group() == "}" and stack:
             stack.pop()
     return stack[-1] if stack else None
