@@ -211,11 +211,10 @@ def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...
 
 
 def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=None, scribbles=None,
-                      posterior: np.ndarray | None = None, names: tuple[str, str] | None = None) -> np.ndarray:  # fmt: skip
+                      posterior: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """p(x | L) (len(labels), H, W) from a stored classifier, the photo's scribbles, or both
     (their likelihoods multiplied: independent evidence). ``posterior``: the classifier's
-    posteriors of ``image``, when already computed; ``names``: the scribbles' and the photo's
-    files (for a message)."""
+    posteriors of ``image``, when already computed."""
     from .classify import classify_scribbles
 
     if classifier is None and scribbles is None:
@@ -224,7 +223,7 @@ def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=Non
     if classifier is not None:
         q *= classifier_likelihoods(classifier, image, labels, posterior)
     if scribbles is not None:
-        prob, clf = classify_scribbles(image, scribbles, labels, names=names)
+        prob, clf = classify_scribbles(image, scribbles, labels)
         q *= classifier_likelihoods(clf, image, labels, prob)
     q[0] = 0.0  # the facade fills the photo: background is never likely
     return (q / np.maximum(q.sum(0, keepdims=True), 1e-300)).astype(np.float32)
@@ -263,7 +262,6 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
     if isinstance(classifier, (str, Path)):
         stored = read_stored(classifier)
         classifier, guided = stored.classifier, stored.guided
-    names = None
     if isinstance(scribbles, (str, Path)):
         from .classify import check_scribbles
 
@@ -288,7 +286,7 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
     if guided is not None:  # the chain's first-stage features, which the guided stage reads too
         f1 = classifier.chain[0].features(image)
         posterior = classifier.predict_proba(image, features=f1)
-    prob = photo_likelihoods(image, labels, classifier, scribbles, posterior, names)
+    prob = photo_likelihoods(image, labels, classifier, scribbles, posterior)
     scene = Scene(Path(photo if isinstance(photo, (str, Path)) else "photo"), grammar, A.frontal_camera(w, h),
                   image, from_probabilities(prob, labels), 0.0)  # fmt: skip
     full, result = fit_facade(scene, settings or FIT)
