@@ -185,9 +185,40 @@ def test_a_model_batch_draws_what_its_models_draw(name, grammar):
     regrouped = ModelBatch([*((np.array([k]), ModelGroup.of(m)) for k, m in reversed(list(enumerate(alone[:5])))),
                             (np.arange(5, len(alone)), grammar.derive_models(values[5:]).groups[0][1])])  # fmt: skip
     for b in (batch, regrouped):
+        _arrays_are_the_models(b, alone)
         tris, lab, index, counts = indexed_triangles_many(b, ids)
         assert counts == [w[3][0] for w in want]
         starts = np.cumsum([0, *counts])
         for k, (t, i, j, _) in enumerate(want):
             sl = slice(starts[k], starts[k + 1])
             assert tris[sl].tobytes() == t.tobytes() and (lab[sl] == i).all() and (index[sl] == j).all()
+
+
+def _arrays_are_the_models(batch, alone):
+    """ModelBatch.arrays(i) is model i's terminals stacked, bit for bit, without building it; equal
+    keys mean the same terminals (label, primitive, void) in the same order."""
+    kinds = {}
+    for i, m in enumerate(alone):
+        key, arrays = batch.arrays(i)
+        for f in FIELDS:
+            want = np.array([getattr(t, f) for t in m.terminals]).reshape(-1, *((3, 3) if f == "axes" else (3,)))
+            assert arrays[f].shape == want.shape and arrays[f].tobytes() == want.tobytes(), f
+        kinds.setdefault(key, set()).add(tuple((t.label, t.primitive, t.void) for t in m.terminals))
+    assert all(len(k) == 1 for k in kinds.values())
+
+
+def test_model_arrays_of_lanes_missing_a_terminal(tmp_path):
+    """A piece that vanishes in some lanes of one group: those lanes' arrays leave it out."""
+    from workbench.psml import Grammar
+
+    (tmp_path / "t.properties").write_text("t.w = 4\n")
+    g = Grammar('grammar T { method main() { rules {\n Axiom::useattributes("t.properties", "t") s(@w, 1, 1){a};\n'
+                'a::split("x", {@w - 4, 1, flt(1)}){b, c, d};\n} } }', str(tmp_path / "t.psml"))  # fmt: skip
+    values = [{"t.w": 4.0}, {"t.w": 5.0}, {"t.w": 4.0}, {"t.w": 4.5}]
+    batch = g.derive_models(values)
+    alone = [g.derive(v) for v in values]
+    assert [len(m.terminals) for m in alone] == [2, 3, 2, 3]
+    assert len(batch.groups) == 1 and batch.groups[0][1].present is not None  # one group, a mask
+    _arrays_are_the_models(batch, alone)
+    keys = [batch.arrays(i)[0] for i in range(4)]
+    assert keys[0] == keys[2] and keys[1] == keys[3] and keys[0] != keys[1]

@@ -27,6 +27,7 @@ no derivative); a terminal appearing or vanishing; clip planes of curved primiti
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -72,6 +73,26 @@ class Boundary:
     @property
     def owner_point(self) -> np.ndarray:
         return np.where((self.owner == 0)[:, None], self.point[0], self.point[1])
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """Every terminal's frame, ``origin`` and ``size`` (T, 3) and ``axes`` (T, 3, 3, orthonormal
+    rows), and its solid's extent in scope units, ``lo`` and ``hi`` (T, 3): primitive and clip
+    planes together."""
+
+    origin: np.ndarray
+    size: np.ndarray
+    axes: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+
+    @classmethod
+    def of(cls, arrays: Mapping[str, np.ndarray]) -> Geometry:
+        """From :func:`~workbench.model.terminal_arrays` (or a batch's, ``ModelBatch.arrays``)."""
+        a = arrays
+        lo, hi = np.maximum(a["prim_lo"], a["clip_lo"]), np.minimum(a["prim_hi"], a["clip_hi"])
+        return cls(a["origin"], a["size"], a["axes"], lo, hi)
 
 
 def unproject(camera: Camera, pixels: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -142,28 +163,29 @@ def find_boundary(label_map: np.ndarray, terminals: np.ndarray, depth: np.ndarra
                   cost: np.ndarray, camera: Camera) -> Boundary:  # fmt: skip
     """Every labelled edge of one render (``terminals`` −1 where background; ``cost`` (L, H, W))."""
     lab = label_map.astype(np.intp)
-    raw = depth  # slopes are read before background becomes infinitely far
-    depth = np.where(terminals >= 0, depth, np.float32(np.inf))
+    W = lab.shape[1]
     parts = []
     for axis in (0, 1):
+        # flatnonzero and divmod: the same pixels in the same order as a 2-D nonzero, ~8× faster
         if axis == 0:
-            i, j = np.nonzero(lab[:, :-1] != lab[:, 1:])
+            i, j = np.divmod(np.flatnonzero(label_map[:, :-1] != label_map[:, 1:]), W - 1)
             qi, qj = i, j + 1
         else:
-            i, j = np.nonzero(lab[:-1, :] != lab[1:, :])
+            i, j = np.divmod(np.flatnonzero(label_map[:-1, :] != label_map[1:, :]), W)
             qi, qj = i + 1, j
         a, b = lab[i, j], lab[qi, qj]
         # D at the edge: the mean of the two pixels' costs, for each side's label
         weight = 0.5 * (cost[a, i, j] + cost[a, qi, qj]) - 0.5 * (cost[b, i, j] + cost[b, qi, qj])
         px = np.stack([j + 0.5, i + 0.5], axis=1).astype(np.float64)
         px[:, axis] += 0.5
+        si, sj = np.concatenate([i, qi]), np.concatenate([j, qj])  # both sides, read at once
+        t_s, g_s = terminals[si, sj], _slope(terminals, depth, si, sj)
+        d_s = np.where(t_s >= 0, depth[si, sj].astype(np.float64), np.inf)  # background: far
         side = []
-        for si, sj, toward in ((i, j, 0.5), (qi, qj, -0.5)):
-            g = _slope(terminals, raw, si, sj)
-            d = depth[si, sj].astype(np.float64)
+        for k, toward in ((0, 0.5), (1, -0.5)):
+            sl = slice(k * len(i), (k + 1) * len(i))
             # a planar face's window depth is affine in the image: extrapolate half a pixel
-            d_e = d + toward * np.nan_to_num(g[:, axis])
-            side.append((terminals[si, sj], d_e, g))
+            side.append((t_s[sl], d_s[sl] + toward * np.nan_to_num(g_s[sl, axis]), g_s[sl]))
         (t0, d0, g0), (t1, d1, g1) = side
         owner = (d1 < d0).astype(np.intp)
         scale = np.nan_to_num(np.abs(g0).sum(1) + np.abs(g1).sum(1), nan=0.0)
@@ -205,37 +227,40 @@ def screen_velocity(camera: Camera, points: np.ndarray, rates: np.ndarray) -> np
     return np.stack([du, dv], axis=-1)
 
 
-def terminal_rates(model: Model, moved: list[Model], steps: np.ndarray
+def terminal_rates(geometry: Geometry, moved: Sequence[Mapping[str, np.ndarray] | None], steps: np.ndarray
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
-    """d(origin), d(size), d(axes) of every terminal for each moved model (θ + steps[j]·e_j):
-    arrays (M, T, 3), (M, T, 3), (M, T, 3, 3), and ``ok`` (M,), False where the step changed the
-    derivation's terminals (their number, kind or label): there is no derivative there."""
-    T, M = len(model.terminals), len(moved)
-    O0, S0, A0 = _geometry(model)
+    """d(origin), d(size), d(axes) of every terminal per parameter j, from the terminal arrays of
+    the model at θ + steps[j]·e_j (``moved[j]``; None where that step changed the derivation's
+    terminals, their number, kind or label: there is no derivative there): arrays (M, T, 3),
+    (M, T, 3), (M, T, 3, 3), and ``ok`` (M,), False where ``moved[j]`` is None."""
+    T, M = len(geometry.origin), len(moved)
     dO, dS, dA = np.zeros((M, T, 3)), np.zeros((M, T, 3)), np.zeros((M, T, 3, 3))
-    ok = np.zeros(M, bool)
-    for j, (m, h) in enumerate(zip(moved, steps)):
-        if m is None or not same_terminals(model, m):
-            continue
-        O, S, A = _geometry(m)
-        dO[j], dS[j], dA[j] = (O - O0) / h, (S - S0) / h, (A - A0) / h
-        ok[j] = True
+    ok = np.array([a is not None for a in moved], bool)
+    for j in np.flatnonzero(ok):
+        a, h = moved[j], steps[j]
+        dO[j], dS[j], dA[j] = ((a[f] - getattr(geometry, f)) / h for f in ("origin", "size", "axes"))
     return dO, dS, dA, ok
 
 
-def point_rates(model: Model, terminal: np.ndarray, point: np.ndarray, dO: np.ndarray,
+def point_rates(geometry: Geometry, terminal: np.ndarray, point: np.ndarray, dO: np.ndarray,
                 dS: np.ndarray, dA: np.ndarray) -> np.ndarray:  # fmt: skip
-    """World velocities (n, M, 3) of points (n, 3) that move with their ``terminal`` (n,)."""
-    O, S, A = _geometry(model)
-    t = terminal
-    # scope coordinates of each point (the axes are orthonormal rows)
-    s = S[t]
-    u = np.matmul((point - O[t])[:, None, :], A[t].transpose(0, 2, 1))[:, 0] / np.where(s > 0, s, 1.0)
-    dO_t, dS_t, dA_t = (x[:, t].swapaxes(0, 1) for x in (dO, dS, dA))  # (n, M, …)
-    return dO_t + np.matmul(u[:, None, :] * dS_t, A[t]) + np.matmul((u * s)[:, None, None, :], dA_t)[:, :, 0]
+    """World velocities (n, M, 3) of points (n, 3) that move with their ``terminal`` (n,).
+
+    A point at scope coordinates u is ``origin + (u ⊙ size) @ axes``, so its velocity is
+    [1, u, u ⊙ size] times the stacked rates [dO; dS ⊙ axes; dA] of its terminal: one (7, 3M)
+    matrix per terminal, built before the points gather them (≈ 3× faster than gathering dO,
+    dS, dA per point)."""
+    t, A = terminal, geometry.axes[terminal]
+    s = geometry.size[t]
+    u = np.matmul((point - geometry.origin[t])[:, None, :], A.transpose(0, 2, 1))[:, 0] / np.where(s > 0, s, 1.0)
+    M, T = dO.shape[:2]
+    K = np.concatenate([dO[:, :, None, :], dS[..., None] * geometry.axes[None], dA], axis=2)  # (M, T, 7, 3)
+    K = K.transpose(1, 2, 0, 3).reshape(T, 7, M * 3)
+    w = np.concatenate([np.ones((len(t), 1)), u, u * s], axis=1)
+    return np.matmul(w[:, None, :], K[t])[:, 0].reshape(len(t), M, 3)
 
 
-def boundary_velocity(camera: Camera, model: Model, boundary: Boundary, dO: np.ndarray,
+def boundary_velocity(camera: Camera, geometry: Geometry, boundary: Boundary, dO: np.ndarray,
                       dS: np.ndarray, dA: np.ndarray) -> np.ndarray:  # fmt: skip
     """Image velocities (n, M, 2) of the edges under each model parameter.
 
@@ -246,15 +271,15 @@ def boundary_velocity(camera: Camera, model: Model, boundary: Boundary, dO: np.n
     """
     def rates(k, rows):
         t, x = boundary.terminal[k][rows], boundary.point[k][rows]
-        V = point_rates(model, t, x, dO, dS, dA)
+        V = point_rates(geometry, t, x, dO, dS, dA)
         return x, V, screen_velocity(camera, x, V)
 
     owner = boundary.owner_terminal
     out = screen_velocity(camera, boundary.owner_point,
-                          point_rates(model, owner, boundary.owner_point, dO, dS, dA))  # fmt: skip
+                          point_rates(geometry, owner, boundary.owner_point, dO, dS, dA))  # fmt: skip
     rows = np.flatnonzero(boundary.touching)
     if len(rows):  # glued edges, where both surfaces end, move with their owner
-        ends = [_leaves(model, boundary.terminal[k][rows], boundary.point[k][rows], boundary.beyond[k][rows])
+        ends = [_leaves(geometry, boundary.terminal[k][rows], boundary.point[k][rows], boundary.beyond[k][rows])
                 for k in (0, 1)]  # fmt: skip
         rows = rows[~(ends[0] & ends[1])]
     if len(rows):
@@ -269,16 +294,14 @@ def boundary_velocity(camera: Camera, model: Model, boundary: Boundary, dO: np.n
     return out
 
 
-def _leaves(model: Model, terminal: np.ndarray, point: np.ndarray, beyond: np.ndarray) -> np.ndarray:
+def _leaves(geometry: Geometry, terminal: np.ndarray, point: np.ndarray, beyond: np.ndarray) -> np.ndarray:
     """Whether each surface ends at the edge: its extension past the edge leaves the terminal."""
-    O, S, A = _geometry(model)
-    ts = model.terminals
-    lo = np.stack([np.maximum(t.prim_lo, t.clip_lo) for t in ts])[terminal]
-    hi = np.stack([np.minimum(t.prim_hi, t.clip_hi) for t in ts])[terminal]
-    s = np.where(S[terminal] > 0, S[terminal], 1.0)
+    O, S, A = geometry.origin[terminal], geometry.size[terminal], geometry.axes[terminal]
+    lo, hi = geometry.lo[terminal], geometry.hi[terminal]
+    s = np.where(S > 0, S, 1.0)
 
     def scope(x):
-        return np.matmul((x - O[terminal])[:, None, :], A[terminal].transpose(0, 2, 1))[:, 0] / s
+        return np.matmul((x - O)[:, None, :], A.transpose(0, 2, 1))[:, 0] / s
 
     u, v = scope(point), scope(beyond)
     # an eighth of the step (a pixel), in each axis's units: depth noise across a face stays
@@ -295,14 +318,6 @@ def boundary_sum(boundary: Boundary, velocity: np.ndarray) -> np.ndarray:
     """Σ over edges of (D_A − D_B)·(v · n), per parameter: ``velocity`` (n, M, 2) → (M,)."""
     vn = np.take_along_axis(velocity, boundary.axis[:, None, None], axis=2)[..., 0]
     return boundary.weight @ vn
-
-
-def _geometry(model: Model) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    ts = model.terminals
-    if not ts:
-        return np.zeros((0, 3)), np.zeros((0, 3)), np.zeros((0, 3, 3))
-    return (np.stack([t.origin for t in ts]), np.stack([t.size for t in ts]),
-            np.stack([t.axes for t in ts]))  # fmt: skip
 
 
 def same_terminals(a: Model, b: Model) -> bool:

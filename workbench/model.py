@@ -137,6 +137,13 @@ _UNIT_CORNERS = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0,
 FIELDS = ("origin", "axes", "size", "prim_lo", "prim_hi", "clip_lo", "clip_hi")  # a terminal's arrays
 
 
+def terminal_arrays(terminals: Sequence[Terminal]) -> dict[str, np.ndarray]:
+    """The terminals' :data:`FIELDS` stacked: (T, 3) each, (T, 3, 3) for ``axes``."""
+    shapes = {f: (3, 3) if f == "axes" else (3,) for f in FIELDS}
+    return {f: np.stack([getattr(t, f) for t in terminals]) if terminals else np.zeros((0, *shapes[f]))
+            for f in FIELDS}  # fmt: skip
+
+
 class ModelGroup:
     """K models of one terminal structure (labels, primitives, order) as stacked arrays: what a
     batched derivation makes, kept as arrays so a batch reaches the renderer without K × T
@@ -158,9 +165,7 @@ class ModelGroup:
         """One model as a group of one."""
         ts = model.terminals
         statics = tuple((t.label, t.symbol, t.primitive, t.color, t.void, t.pos) for t in ts)
-        shapes = {f: (3, 3) if f == "axes" else (3,) for f in FIELDS}
-        arrays = {f: (np.stack([getattr(t, f) for t in ts]) if ts else np.zeros((0, *shapes[f])))[None]
-                  for f in FIELDS}  # fmt: skip
+        arrays = {f: a[None] for f, a in terminal_arrays(ts).items()}
         return cls(statics, arrays, (dict(model.parameters),))
 
     def __len__(self) -> int:
@@ -197,6 +202,17 @@ class ModelBatch(Sequence[Model]):
             return [self[j] for j in range(*i.indices(len(self)))]
         j, lane = self._where[i]
         return self.groups[j][1].model(int(lane))
+
+    def arrays(self, i: int) -> tuple[tuple, dict[str, np.ndarray]]:
+        """Model i's :func:`terminal_arrays` without building the model, and a key: two models
+        with equal keys have the same terminals in the same order (labels, primitives, voids);
+        unequal keys may still (two groups can end alike)."""
+        j, lane = (int(x) for x in self._where[i])
+        g = self.groups[j][1]
+        if g.present is None:
+            return (j, None), {f: g.arrays[f][lane] for f in FIELDS}
+        keep = g.present[lane]
+        return (j, keep.tobytes()), {f: g.arrays[f][lane, keep] for f in FIELDS}
 
     def distinct(self, extra: Sequence[bytes] | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(first, twin): the positions of the first model of each distinct geometry (one group's

@@ -15,7 +15,7 @@ from . import gradient
 from .camera import Camera
 from .energy import EnergyFunction, EnergyReport
 from .likelihood import Likelihood
-from .model import Model, ModelBatch
+from .model import Model, ModelBatch, terminal_arrays
 from .psml import Grammar, ParameterSet, PSMLError
 from .render import LabelRenderer, default_renderer
 from .view import OrbitView
@@ -115,17 +115,23 @@ class Problem:
         m = self.n_model
         inward = self._steps(theta)[:m]
         steps = inward.copy()
-        try:  # θ and its M steps as one batch
-            model, *moved = self.models([theta, *(_moved(theta, j, steps[j]) for j in range(m))])
+        try:  # θ and its M steps as one batch, read as arrays (no models built but θ's)
+            batch = self.models([theta, *(_moved(theta, j, steps[j]) for j in range(m))])
+            model = batch[0]
+            key, arrays = batch.arrays(0)
+            moved = [batch.arrays(j + 1) for j in range(m)]
+            moved = [a if k == key else _same(model, batch[j + 1]) for j, (k, a) in enumerate(moved)]
         except PSMLError:  # θ itself is refused (raise), or a step is: find which, one by one
             model = self.model(theta)
-            moved = [self._model_or_none(_moved(theta, j, steps[j])) for j in range(m)]
+            arrays = terminal_arrays(model.terminals)
+            moved = [_same(model, self._model_or_none(_moved(theta, j, steps[j]))) for j in range(m)]
         for j in range(m):
-            if moved[j] is None or not gradient.same_terminals(model, moved[j]):
+            if moved[j] is None:
                 steps[j] = -steps[j]
-                moved[j] = self._model_or_none(_moved(theta, j, steps[j]))
-        dO, dS, dA, ok = gradient.terminal_rates(model, moved, steps)
-        return Motion(model, inward, dO, dS, dA, ok)
+                moved[j] = _same(model, self._model_or_none(_moved(theta, j, steps[j])))
+        geometry = gradient.Geometry.of(arrays)
+        dO, dS, dA, ok = gradient.terminal_rates(geometry, moved, steps)
+        return Motion(model, geometry, inward, dO, dS, dA, ok)
 
     def _finish(self, theta: np.ndarray, e: float, grad: np.ndarray, motion: Motion) -> tuple[float, np.ndarray]:
         for j in np.flatnonzero(~motion.ok):  # the paper's one-sided difference, inwards at a bound
@@ -134,11 +140,17 @@ class Problem:
         return e, grad
 
 
+def _same(model: Model, moved: Model | None) -> dict[str, np.ndarray] | None:
+    """``moved``'s terminal arrays if it has ``model``'s terminals (a step with a derivative)."""
+    return None if moved is None or not gradient.same_terminals(model, moved) else terminal_arrays(moved.terminals)
+
+
 @dataclass(frozen=True, eq=False)
 class Motion:
     """d(terminal origins, sizes, axes)/dθg at one θ (:func:`gradient.terminal_rates`)."""
 
     model: Model
+    geometry: gradient.Geometry  # the model's terminals as arrays
     inward: np.ndarray  # the derivation step per θg parameter
     dO: np.ndarray
     dS: np.ndarray
@@ -265,7 +277,7 @@ class Objective(Problem):
         grad = np.zeros(len(theta))
         if not len(bd):
             return total, grad
-        grad[:m] = gradient.boundary_sum(bd, gradient.boundary_velocity(camera, model, bd, motion.dO,
+        grad[:m] = gradient.boundary_sum(bd, gradient.boundary_velocity(camera, motion.geometry, bd, motion.dO,
                                                                         motion.dS, motion.dA))  # fmt: skip
         steps = self._steps(theta)
         for j in range(m, len(theta)):  # θv: the image of a fixed point moves
