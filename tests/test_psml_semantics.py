@@ -77,6 +77,26 @@ def test_comp_faces_and_fewer_names():
     assert [x.label for x in m.terminals] == ["f", "b"]
 
 
+def test_comp_makes_no_slab_thinner_than_a_split_piece(tmp_path):
+    """A face slab 1e-308 thick on a 10-unit box: its scale (size / thickness) was ∞ and its
+    primitive bounds NaN, with numpy's overflow warnings; now no slab, as a split makes no piece
+    that thin (1e-12), in one derivation and in a batch. 1e-11 still gives all six, finite."""
+    import warnings
+
+    from psml_util import program
+    from workbench.psml import Grammar
+
+    for th, want in (("1 / 1e308", []), ("1e-13", []), ("1e-11", ["f", "b", "l", "r", "top", "bot"])):
+        g = Grammar(program(f'Axiom::i("box", {{10, 10, 10}}) comp("faces", {th}){{f, b, l, r, top, bot}};'), "t.psml")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", RuntimeWarning)
+            for m in (g.derive(), *g.derive_many([{}, {}])):
+                assert [x.label for x in m.terminals] == want, th
+                for x in m.terminals:
+                    assert all(np.isfinite(getattr(x, f)).all() for f in ("size", "prim_lo", "prim_hi", "clip_lo", "clip_hi"))
+                    assert sorted(x.size)[0] == pytest.approx(1e-11)  # the slab's thickness
+
+
 def test_rotation_right_hand_rule_and_translation_along_rotated_axes():
     # r("y", 90): x axis turns to -z (counter-clockwise seen from +y)
     m = derive('Axiom::i("box", {2, 1, 2}) r("y", 90) t(1, 0, 0){a};')

@@ -31,7 +31,7 @@ from ..model import FIELDS, ModelBatch, ModelGroup, Terminal
 from . import ast
 from .errors import PSMLError
 from .expr import _MATH, _MATH_ARITY, Size, _Frame, _kind
-from .interp import Derivation, Interpreter, _Run
+from .interp import THIN, Derivation, Interpreter, _Run
 
 
 class _Alone(Exception):
@@ -167,7 +167,7 @@ class _BatchRun(_Run):
 
     def _piece_end(self, start, size, L):
         end = np.minimum(start + size, L)
-        gone = (size <= 0) | (start >= L - 1e-12) | (end - start <= 1e-12)
+        gone = (size <= 0) | (start >= L - THIN) | (end - start <= THIN)
         if not _lanes(gone):
             return end, bool(gone)
         p = self._present

@@ -31,6 +31,7 @@ from .properties import Properties, read_properties
 from .vec import _axis_rotation, _matmul, _max0, _vecmat
 
 BIG = 1e9  # "unclipped" in normalised scope coordinates
+THIN = 1e-12  # a split piece or a comp() face slab this thin or thinner (scope units) is not made
 MAX_COORD = 1e12  # the largest size or offset a grammar may give (in its own units)
 _AXES = {"x": 0, "y": 1, "z": 2}
 _COMP_FACES = ("front", "back", "left", "right", "top", "bottom")
@@ -359,7 +360,7 @@ class _Run(Expressions):
         """Where a split piece ends, and whether it vanishes (no room, or no size); a batch may
         answer with the lanes it vanishes in."""
         end = min(start + size, L)
-        return end, size <= 0 or start >= L - 1e-12 or end - start <= 1e-12
+        return end, size <= 0 or start >= L - THIN or end - start <= THIN
 
     def _count(self, x) -> int:
         return int(math.floor(x))
@@ -768,7 +769,9 @@ class _Run(Expressions):
                 lo[..., axis] = S[..., axis] - th[..., axis]
             else:
                 hi[..., axis] = th[..., axis]
-            faces.append(self._pieces(s, lo[None], hi[None])[0] if self._flag(th[..., axis] > 0) else None)
+            # no slab where the thickness is below THIN, as a split makes no piece there (a
+            # thinner slab's scale, size / thickness, can overflow to ∞ and its bounds to NaN)
+            faces.append(self._pieces(s, lo[None], hi[None])[0] if self._flag(th[..., axis] > THIN) else None)
         return faces
 
     # -- expressions ----------------------------------------------------------------------------
