@@ -492,3 +492,52 @@ def test_a_slider_value_that_changes_nothing_keeps_the_step_going(wb, page):
     page.update(wb.panels._sliders[0], moved)
     wait_for(lambda: wb.theta[0] == moved)
     assert wb.fitter._stepper is None  # a real move starts the next Step afresh
+
+
+def _page_text(page, seconds: float = 3.0) -> str:
+    """Everything the server sends a page for ``seconds``, decoded (viser's zstd-compressed
+    msgpack windows) and joined; fails if the server drops the connection meanwhile."""
+    import msgspec
+    import zstandard
+
+    texts, end = [], time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            data = page.ws.recv(timeout=0.3)
+        except TimeoutError:
+            continue
+        n, c = int.from_bytes(data[:8], "little"), int.from_bytes(data[8:16], "little")
+        inner = zstandard.ZstdDecompressor().decompress(data[16:16 + c], max_output_size=n)
+        texts.append(repr(msgspec.msgpack.decode(inner)))
+    return "".join(texts)
+
+
+def test_a_file_name_that_is_not_utf8_under_the_root_leaves_the_page_working(tmp_path):
+    """A scene folder and a stored classifier whose names are not UTF-8 (os.fsdecode's
+    surrogates): msgpack refused the scene list, viser dropped the page (code 1011) on every
+    reconnect and the page never showed its controls. Now they are listed as \\udce9, the page
+    stays connected, and the listed name opens that scene."""
+    import os
+    import shutil
+
+    from conftest import scene_copy
+
+    root = tmp_path / "root"
+    root.mkdir()
+    bad = os.fsdecode(b"caf\xe9")
+    shutil.copytree(scene_copy(tmp_path), root / bad)
+    (root / os.fsdecode(b"m\xe9.joblib")).write_bytes(b"not opened by listing it")
+    wb = Workbench(DATASETS / "three_blocks", port=free_port(), root=root)
+    try:
+        page = PageClient(wb.server.get_port())
+        text = _page_text(page)  # raises ConnectionClosed if the server drops the page
+        assert "caf\\\\udce9" in text and "m\\\\udce9.joblib" in text  # repr doubles the backslash
+        assert "caf\\udce9" in wb.panels._scene.options and "m\\udce9.joblib" in wb.stored_classifiers()
+        page.update(wb.panels._scene, "caf\\udce9")
+        wait_for(lambda: wb.panels._scene.value == "caf\\udce9")
+        page.update(wb.panels.buttons["Open scene"], True)
+        wait_for(lambda: str(wb.scene.path) == str(root / bad / "scene.toml"))
+        assert "udce9" in _page_text(page, 1.5)  # the opened scene's path, shown escaped
+        page.close()
+    finally:
+        wb.close()

@@ -21,6 +21,7 @@ import viser
 
 from ..camera import Camera
 from ..fit import objective_for, shots
+from ..io import printable
 from ..joint import JointObjective, combined
 from ..likelihood import from_probabilities
 from ..model import Model
@@ -42,7 +43,7 @@ from .drawing import (
 from .files import Files
 from .fitting import FitRequest, Fitter
 from .guard import Access, check_bindable, guarded_server
-from .inputs import InputError, inside, limit_uploads, shown
+from .inputs import InputError, encodable_messages, inside, limit_uploads, shown
 from .panels import Panels
 from .worker import Newest
 
@@ -107,7 +108,7 @@ def scenes_available(root: Path | None = None) -> dict[str, Path]:
     if root is not None:
         for p, r in _found_under(root, ("*/scene.toml", "*/*/scene.toml"), MAX_SCENES_LISTED):
             if len(found) < MAX_SCENES_LISTED and r not in found.values():
-                found.setdefault(str(p.parent.relative_to(root.resolve())), r)
+                found.setdefault(printable(str(p.parent.relative_to(root.resolve()))), r)
     return found
 
 
@@ -116,7 +117,8 @@ def classifiers_available(root: Path) -> dict[str, Path]:
     under ``root``) → file. Only files already under the root, never an upload: a classifier
     file is a pickle, and unpickling runs code."""
     pats = ("*.joblib", "*/*.joblib", "*/*/*.joblib")
-    return {str(p.relative_to(root.resolve())): r for p, r in _found_under(root, pats, MAX_SCENES_LISTED)}
+    # a name the page can show and send back (a file name's undecodable bytes as \udce9)
+    return {printable(str(p.relative_to(root.resolve()))): r for p, r in _found_under(root, pats, MAX_SCENES_LISTED)}
 
 
 class Workbench:
@@ -139,6 +141,7 @@ class Workbench:
                           "or choose --port")  # fmt: skip
         self.server.scene.set_up_direction("+y")
         limit_uploads(self.server)
+        encodable_messages(self.server)
         self.root = Path(root or Path.cwd()).resolve()
         self.out_dir = self.root / "workbench-out"
         self.lock = threading.RLock()
@@ -156,9 +159,9 @@ class Workbench:
         self.scenes = scenes_available(self.root)
         start = Path(scene_path).resolve()
         start = start / "scene.toml" if start.is_dir() else start
-        name = next((k for k, v in self.scenes.items() if v == start), start.parent.name)
+        name = next((k for k, v in self.scenes.items() if v == start), printable(start.parent.name))
         if self.scenes.get(name) != start:  # a scene from elsewhere, perhaps named like a shipped one
-            name = name if name not in self.scenes else f"{name} ({start.parent})"
+            name = name if name not in self.scenes else printable(f"{name} ({start.parent})")
             self.scenes = {name: start, **self.scenes}
         self.nodes = ModelNodes(self.server)
         self.frusta = ViewFrusta(self.server)
@@ -221,7 +224,7 @@ class Workbench:
         path = folder / "scene.toml" if folder.is_dir() else folder
         if path.name != "scene.toml" or not path.is_file():
             raise InputError(f"`{shown(text)}` holds no scene.toml (a scene folder has one)")
-        name = next((k for k, v in self.scenes.items() if v == path), str(path.parent.relative_to(self.root)))
+        name = next((k for k, v in self.scenes.items() if v == path), printable(str(path.parent.relative_to(self.root))))
         self._open(name, path)
         return name
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..io import open_image
+from ..io import open_image, printable
 from ..psml import PSMLError
 
 MAX_UPLOAD_BYTES = 64 << 20
@@ -98,6 +98,48 @@ def limit_uploads(server, max_bytes: int = MAX_UPLOAD_BYTES) -> None:
 
     server._websock_server.register_handler(_messages.FileTransferStartUpload, start)
     server._websock_server.register_handler(_messages.FileTransferPart, part)
+
+
+def encodable_messages(server) -> None:
+    """Make every string the server sends the page valid UTF-8: a file name's undecodable bytes
+    (os.fsdecode's surrogates, in a scene folder's name, a classifier file's or an error naming
+    either) are shown as ``\\udce9``. Else msgpack refuses the message and viser drops the
+    page's connection, again on each reconnect: the page never shows its controls. Wraps the
+    one function viser sends through (its internals, checked by the tests for the pinned version)."""
+    ws = server._websock_server
+    send = ws.queue_message
+
+    def queue_message(message) -> None:
+        _clean_fields(message)
+        send(message)
+
+    ws.queue_message = queue_message
+
+
+def _clean_fields(obj) -> None:
+    for name, value in getattr(obj, "__dict__", {}).items():
+        clean = _encodable(value)
+        if clean is not value:
+            object.__setattr__(obj, name, clean)
+
+
+def _encodable(value):
+    """``value`` with every string in it UTF-8 encodable (dataclasses cleaned in place)."""
+    if isinstance(value, str):
+        try:
+            value.encode("utf-8")
+            return value
+        except UnicodeEncodeError:
+            return printable(value)
+    if isinstance(value, (tuple, list, dict)):
+        items = list(value.items()) if isinstance(value, dict) else list(value)
+        out = [_encodable(v) for v in items]
+        if all(a is b for a, b in zip(out, items)):
+            return value
+        return dict(out) if isinstance(value, dict) else type(value)(out)
+    if hasattr(value, "__dataclass_fields__") and not isinstance(value, type):
+        _clean_fields(value)
+    return value
 
 
 _SAFE = re.compile(r"[^A-Za-z0-9._ ()+/:-]")
