@@ -77,6 +77,10 @@ def test_names_are_made_unique():
 
     paths = [Path("a/s/scene.toml"), Path("b/s/scene.toml"), Path("c/t.toml"), Path("d/s/scene.toml")]
     assert scene_names(paths) == ["s", "s-2", "t", "s-3"]
+    # a folder already named like a renamed one, and names that are not folders of their own
+    tricky = [Path(p) for p in ("a/x/scene.toml", "b/x/scene.toml", "c/x-2/scene.toml", "d/summary.json/scene.toml",
+                                "/scene.toml", "e/../scene.toml", "f/x-2/scene.toml")]  # fmt: skip
+    assert scene_names(tricky) == ["x", "x-2", "x-2-2", "scene", "scene-2", "scene-3", "x-2-3"]
 
 
 def test_a_scheduler_and_a_worker_started_with_the_dask_command_line(scenes, tmp_path):

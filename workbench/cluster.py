@@ -111,12 +111,19 @@ def summary_row(doc: dict) -> dict:
 
 
 def scene_names(paths: list[Path]) -> list[str]:
-    """A folder name per scene (``scene.toml``'s folder), made unique with ``-2``, ``-3``…"""
-    names, seen = [], {}
+    """A folder name per scene (``scene.toml``'s folder), made unique with ``-2``, ``-3``… against
+    every name already given (two ``x`` and an ``x-2`` once shared ``out/x-2/``, one result lost),
+    and never ``summary.json``, ``.`` or ``..`` (those become ``scene``)."""
+    names, used = [], set()
     for p in paths:
         base = p.parent.name if p.name == "scene.toml" else p.stem
-        seen[base] = seen.get(base, 0) + 1
-        names.append(base if seen[base] == 1 else f"{base}-{seen[base]}")
+        base = "scene" if base in ("", ".", "..", "summary.json") else base
+        name, k = base, 1
+        while name in used:
+            k += 1
+            name = f"{base}-{k}"
+        used.add(name)
+        names.append(name)
     return names
 
 
