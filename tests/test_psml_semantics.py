@@ -84,6 +84,7 @@ def test_comp_makes_no_slab_thinner_than_a_split_piece(tmp_path):
     import warnings
 
     from psml_util import program
+
     from workbench.psml import Grammar
 
     for th, want in (("1 / 1e308", []), ("1e-13", []), ("1e-11", ["f", "b", "l", "r", "top", "bot"])):
@@ -93,7 +94,8 @@ def test_comp_makes_no_slab_thinner_than_a_split_piece(tmp_path):
             for m in (g.derive(), *g.derive_many([{}, {}])):
                 assert [x.label for x in m.terminals] == want, th
                 for x in m.terminals:
-                    assert all(np.isfinite(getattr(x, f)).all() for f in ("size", "prim_lo", "prim_hi", "clip_lo", "clip_hi"))
+                    fields = ("size", "prim_lo", "prim_hi", "clip_lo", "clip_hi")
+                    assert all(np.isfinite(getattr(x, f)).all() for f in fields)
                     assert sorted(x.size)[0] == pytest.approx(1e-11)  # the slab's thickness
 
 

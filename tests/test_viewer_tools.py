@@ -4,6 +4,7 @@ scribbles (from several threads), the stroke classifier, fix toggles, uploads of
 import json
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -498,3 +499,60 @@ def test_the_guided_and_instances_views_show_those_segmentations_of_the_fitted_l
     np.testing.assert_array_equal(got, overlay(scene.image, want, scene.labels))
     assert (prob.argmax(0)[300:340, 100:140] == 2).all()  # what the evidence alone would say
     assert instance_labels(scene.labels) and not instance_labels(("background", "block", "roof"))
+
+
+def test_strokes_trained_on_one_photo_never_become_another_photos_likelihoods(wb, monkeypatch):
+    """A view switch while the strokes' classifier trains: its result is of the old photo and is
+    dropped (it used to replace the new photo's likelihoods). Likewise for an upload of scribbles
+    trained while the photo changed."""
+    from workbench.viewer.brush import Stroke
+
+    wb.open_scene("mug_views")
+    names = wb.scene.view_names
+    before = [v.likelihood for v in wb.scene.views]
+    entered, go = threading.Event(), threading.Event()
+    features = wb.brush.features
+
+    def held(image, kind):  # the worker has read the front photo and its strokes: hold it here
+        entered.set()
+        assert go.wait(60)
+        return features(image, kind)
+
+    monkeypatch.setattr(wb.brush, "features", held)
+    wb.brush.paint(Stroke(1, (100.0, 100.0), radius=20))
+    wb.brush.paint(Stroke(0, (500.0, 400.0), radius=20))
+    assert entered.wait(60)
+    wb.show_view(names[1])
+    go.set()
+    wait_for(lambda: wb.brush.idle.is_set(), timeout=60)
+    time.sleep(0.5)  # a late commit would land now
+    assert all(v.likelihood is b for v, b in zip(wb.scene.views, before))  # nothing replaced
+    monkeypatch.setattr(wb.brush, "features", features)
+    # and the same strokes on the photo now shown do train
+    wb.brush.paint(Stroke(1, (100.0, 100.0), radius=20))
+    wb.brush.paint(Stroke(0, (500.0, 400.0), radius=20))
+    wait_for(lambda: wb.scene.views[1].likelihood is not before[1], timeout=60)
+    assert wb.scene.views[0].likelihood is before[0]
+    # an uploaded scribble file trained on the back photo while the front one is brought back
+    import workbench.classify as classify
+    from workbench.classify import scribble_palette
+    from workbench.io import image_bytes
+
+    now = [v.likelihood for v in wb.scene.views]
+    cam = wb.state.shown.camera
+    scr = np.zeros((cam.height, cam.width, 4), np.uint8)
+    pal = scribble_palette(wb.scene.labels)
+    scr[80:120, 80:120, :3], scr[380:420, 480:520, :3] = pal[1], pal[0]
+    scr[80:120, 80:120, 3] = scr[380:420, 480:520, 3] = 255
+    train = classify.classify_scribbles
+
+    def switching(*a, **kw):
+        out = train(*a, **kw)
+        wb.show_view(names[0])
+        return out
+
+    monkeypatch.setattr(classify, "classify_scribbles", switching)
+    wb.panels._upload_scribbles(SimpleNamespace(name="s.png", content=image_bytes(scr)))
+    assert all(v.likelihood is b for v, b in zip(wb.scene.views, now))
+    assert "not used: another photo or scene is shown" in wb.panels._scene_msg.content
+    wb.open_scene("three_blocks")

@@ -163,7 +163,8 @@ class Brush:
         image = st.shown.image
         feats = self.features(image, kind)
         prob, _ = classify_strokes(image, t, st.scene.labels, kind, features=feats)
-        if self.app.set_likelihood(prob, serial, scribbles=True):
+        # image=: dropped if another photo is shown by now (a view switch, an upload)
+        if self.app.set_likelihood(prob, serial, scribbles=True, image=image):
             self.last_ms = (time.perf_counter() - t0) * 1e3
             names = ", ".join(st.scene.labels[k] for k in present)
             self.app.panels.paint_status(f"Likelihoods from a **{kind}** on {int((t >= 0).sum())} painted pixels "

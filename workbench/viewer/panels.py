@@ -512,13 +512,17 @@ class Panels:
         img = read_upload(f.name, f.content, (cam.height, cam.width), "RGBA")
         kind = self.classifier_kind()
         self._scene_msg.content = f"Training a {kind} classifier on `{shown(f.name)}`…"
+        image = st.shown.image
         try:
-            prob, clf = classify_scribbles(st.shown.image, img, st.scene.labels, kind)
+            prob, clf = classify_scribbles(image, img, st.scene.labels, kind)
         except ValueError as e:
             raise InputError(f"`{shown(f.name)}`: {e}. Paint strokes in the legend's colours.") from None
-        if self.app.set_likelihood(prob, st.serial):
+        if self.app.set_likelihood(prob, st.serial, image=image):
             self._scene_msg.content = (f"Likelihoods from **{kind}** on `{shown(f.name)}` ({clf.trained_on} "
                                        f"scribbled pixels, T = {clf.temperature:.2f}).")  # fmt: skip
+        else:
+            self._scene_msg.content = (f"Scribbles `{shown(f.name)}` not used: another photo or scene is shown "
+                                       "since they were uploaded; upload them again for it.")  # fmt: skip
 
     def _apply_stored(self) -> None:
         picked, names = self._stored.value, self.app.stored_classifiers()
