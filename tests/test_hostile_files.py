@@ -62,6 +62,10 @@ def test_classify_labels_option_refuses_paths(tmp_path, capsys):
     ("/etc/passwd", "properties path '/etc/passwd' is absolute"),
     ("sub/../../outside.properties", "leaves the grammar's folder"),
     ("link.properties", "properties path 'link.properties' leaves the grammar's folder"),
+    # any other text file beside the grammar (the page's editor could name one: red team, 2026-12-21)
+    ("notes.txt", "useattributes() reads .properties files, not 'notes.txt'"),
+    ("sub/.credentials", "useattributes() reads .properties files, not 'sub/.credentials'"),
+    ("sub/.properties", "useattributes() reads .properties files, not 'sub/.properties'"),
 ])  # fmt: skip
 def test_useattributes_stays_inside_the_grammars_folder_and_never_quotes_a_file(tmp_path, path, message):
     gdir = tmp_path / "g"
@@ -69,6 +73,9 @@ def test_useattributes_stays_inside_the_grammars_folder_and_never_quotes_a_file(
     secret = tmp_path / "outside.properties"
     secret.write_text("root:x:0:0:secret = hunter2\n")
     (gdir / "link.properties").symlink_to(secret)
+    (gdir / "sub").mkdir()
+    for inside in (gdir / "notes.txt", gdir / "sub" / ".credentials", gdir / "sub" / ".properties"):
+        inside.write_text("w = 4\nsecret = hunter2\n")  # readable as properties: only the name refuses it
     (gdir / "t.psml").write_text(program(f'Axiom::useattributes("{path}", "") s(@w, 1, 1){{a}};'))
     with pytest.raises(PSMLError) as info:
         load_grammar(gdir / "t.psml").derive()

@@ -158,6 +158,11 @@ class Interpreter:
         if not any(path.is_relative_to(r) for r in self.roots):
             raise _error(self.program, f"properties path {name!r} leaves the grammar's folder", pos,
                          hint="keep attribute files in the grammar's folder (or the scene's)")  # fmt: skip
+        # only .properties files: typed grammar text (the page's editor) must not read any text
+        # file in the grammar's folder and quote it in an error or show its numbers on sliders
+        if not name.lower().endswith(".properties") or Path(name).name.startswith("."):
+            raise _error(self.program, f"useattributes() reads .properties files, not {name!r}", pos,
+                         hint="name a .properties file (key = value lines) in the grammar's folder")  # fmt: skip
         key = str(path)
         with self._files_lock:
             cached = self._files.get(key)
