@@ -325,8 +325,11 @@ def test_a_stepped_view_and_reset_move_the_camera_and_back(wb, tmp_path):
 
     back = camera_from_dict(tomllib.loads((out / "camera.toml").read_text())["camera"])
     np.testing.assert_allclose(back.pose, wb.scene.camera.pose, atol=1e-9)
+    assert "camera.toml" in json.loads((out / ".workbench-set.json").read_text())["files"]  # in the set
     wb.reset()
     assert wb.scene.camera is cam0
+    # exported again at the scene's own camera: no camera.toml left from the fitted view
+    assert wb.export("view") == out and not (out / "camera.toml").exists()
     wb.open_scene("three_blocks")
 
 

@@ -103,25 +103,38 @@ class Files:
                          seconds=fitter.seconds)  # fmt: skip
 
     def export(self, folder: str | None = None) -> Path:
-        """Every file ``workbench fit`` writes, for the θ on screen."""
+        """Every file ``workbench fit`` writes, for the θ on screen, and each fitted view's
+        ``camera.toml``: one result set, so an Export after Reset leaves no stale camera."""
         out = self.folder(folder) if folder is not None else self.app.out_dir
         st, _ = self._snapshot()
         res = self.result()
         how = {"manual": "sliders set by hand", "steps": "Step clicks"}.get(res.method, f"Run with --method {res.method}")
-        write_fit(st.scene, st.objective, res, out, command=f"the browser workbench ({how})")
+        write_fit(st.scene, st.objective, res, out, command=f"the browser workbench ({how})",
+                  extra=self._cameras(st))  # fmt: skip
+        return out
+
+    def _cameras(self, st):
+        """``write_fit``'s ``extra``: a fitted view's camera, to paste into scene.toml (per view of
+        a multi-view scene: ``NAME/camera.toml``)."""
         from ..synth import camera_toml
 
+        files = []
         for v, cam0 in zip(st.scene.views, self.app.cameras0):
             cam = v.camera
             if cam is cam0:
-                continue  # a fitted view: the camera to paste into scene.toml (per view: NAME/camera.toml)
+                continue
             table = {"width": cam.width, "height": cam.height, "eye": cam.eye.tolist(),
                      "target": (cam.eye - cam.pose[:3, 2] * self.app.photo_depth).tolist(),
                      "up": cam.pose[:3, 1].tolist(), "fx": cam.fx, "fy": cam.fy, "cx": cam.cx, "cy": cam.cy,
                      "znear": cam.znear, "zfar": cam.zfar}  # fmt: skip
-            where = child(out, v.name, "camera.toml") if st.scene.others else out / "camera.toml"
-            write_text_atomic(where, f"# the view fitted in the browser workbench\n{camera_toml(table)}")
-        return out
+            parts = (v.name, "camera.toml") if st.scene.others else ("camera.toml",)
+            files.append((parts, f"# the view fitted in the browser workbench\n{camera_toml(table)}"))
+
+        def extra(stage: Path) -> None:
+            for parts, text in files:
+                write_text_atomic(child(stage, *parts), text)
+
+        return extra
 
     def results_zip(self) -> bytes:
         """:meth:`export`'s files as one zip, for a download."""
@@ -129,7 +142,8 @@ class Files:
         res = self.result()
         buf = io.BytesIO()
         with tempfile.TemporaryDirectory(prefix="workbench-export-") as tmp:
-            write_fit(st.scene, st.objective, res, Path(tmp) / "result", command="the browser workbench (download)")
+            write_fit(st.scene, st.objective, res, Path(tmp) / "result", command="the browser workbench (download)",
+                      extra=self._cameras(st))  # fmt: skip
             with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
                 for f in sorted((Path(tmp) / "result").rglob("*")):
                     if f.is_file():
