@@ -352,7 +352,8 @@ def register(sub) -> None:
     c.add_argument("--seed", type=SEED, default=0)
     c.add_argument("--gamma", type=POSITIVE, help="gd step factor γ")
     c.add_argument("--eps", type=NONNEGATIVE, help="gd stop when |ΔE| per pixel < ε")
-    c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd / lbfgs iteration limit")
+    c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT,
+                   help="gd / lbfgs iteration limit (with --fit-view: per phase, of 4)")
     c.add_argument("--sweeps", type=COUNT, help="robust / cmaes: coordinate sweeps over every parameter's "
                    "whole range before CMA-ES (jumps repeat counts into their basin; default 0)")  # fmt: skip
     c.add_argument("--gradient", choices=GRADIENTS,
