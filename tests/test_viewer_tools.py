@@ -558,4 +558,19 @@ def test_strokes_trained_on_one_photo_never_become_another_photos_likelihoods(wb
     wb.panels._upload_scribbles(SimpleNamespace(name="s.png", content=image_bytes(scr)))
     assert all(v.likelihood is b for v, b in zip(wb.scene.views, now))
     assert "not used: another photo or scene is shown" in wb.panels._scene_msg.content
+    # and one label's likelihood, read while the view switches back
+    import workbench.io as io
+
+    gray = io.gray01
+
+    def read_and_switch(*a, **kw):
+        out = gray(*a, **kw)
+        wb.show_view(names[1])
+        return out
+
+    monkeypatch.setattr(io, "gray01", read_and_switch)
+    layer = image_bytes(np.full(scr.shape[:2], 200, np.uint8))
+    wb.panels._upload_likelihood(SimpleNamespace(name="body.png", content=layer))
+    assert all(v.likelihood is b for v, b in zip(wb.scene.views, now))
+    assert "Likelihood `body.png` not used" in wb.panels._scene_msg.content
     wb.open_scene("three_blocks")

@@ -366,11 +366,12 @@ class Workbench:
         self.rerender()
         return True
 
-    def set_likelihood_layer(self, label: str, layer: np.ndarray, serial: int) -> bool:
+    def set_likelihood_layer(self, label: str, layer: np.ndarray, serial: int, image: np.ndarray | None = None) -> bool:
         """Replace one label's likelihood (probabilities in [0, 1], unblurred) in the current
-        scene; False if another scene was opened since ``serial``."""
+        scene; False if another scene was opened since ``serial`` (or, with ``image``, another
+        photo is shown)."""
         with self.lock:
-            if self.state.serial != serial:
+            if self.state.serial != serial or (image is not None and self.state.shown.image is not image):
                 return False
             st = self.state
             s = st.shown

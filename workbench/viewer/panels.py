@@ -501,8 +501,11 @@ class Panels:
                              f"{', '.join(st.scene.labels)}); name the file LABEL.png")  # fmt: skip
         cam = st.shown.camera
         layer = gray01(upload_image(f.name, f.content, (cam.height, cam.width)), shown(f.name))
-        if self.app.set_likelihood_layer(label, layer, st.serial):
+        if self.app.set_likelihood_layer(label, layer, st.serial, image=st.shown.image):
             self._scene_msg.content = f"Likelihood for **{label}** loaded from `{shown(f.name)}`."
+        else:
+            self._scene_msg.content = (f"Likelihood `{shown(f.name)}` not used: another photo or scene is shown "
+                                       "since it was uploaded; upload it again for it.")  # fmt: skip
 
     def _upload_scribbles(self, f) -> None:
         from ..classify import classify_scribbles
