@@ -351,8 +351,10 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
     ``grammar``: the facade grammar fitted (artdeco_groups.psml by default; checked before training);
     ``classifier``: "autocontext" or "forest", trained on 1–49 here, or the path of a FILE.joblib
     ``workbench classify --dataset DIR --save`` stored (:func:`stored_classifier` checks it)."""
-    from .io import write_image_atomic
+    from .io import check_out, write_image_atomic
 
+    if out is not None:
+        check_out(out)  # now: the first image is written after the training
     bad = sorted(set(skip) - set(OPTIONAL))
     if bad:
         raise ValueError(f"cannot skip {', '.join(bad)}: only {', '.join(OPTIONAL)} can be left out")

@@ -42,6 +42,19 @@ def _stdout_gone() -> bool:
 WRITES_A_FOLDER = frozenset({"cmd_render", "cmd_fit", "cmd_fit_many", "cmd_synth", "cmd_classify", "cmd_parse"})
 
 
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Every output path the command will write, checked before it starts: a file written after
+    minutes of training (``--save``, ``bench artdeco``'s ``--json``) must not fail only then."""
+    from .io import check_file_out, check_out
+
+    name = args.func.__name__
+    if getattr(args, "out", None) and name in WRITES_A_FOLDER | {"cmd_artdeco"}:
+        check_out(args.out)  # artdeco's --out: a folder of side-by-side images
+    for option in ("json", "save") + (("out",) if name == "cmd_derive" else ()):
+        if getattr(args, option, None):
+            check_file_out(getattr(args, option), f"--{option}")
+
+
 def _parse(parser: argparse.ArgumentParser, argv: list[str] | None) -> argparse.Namespace:
     """``parse_args``, except that an option a sub-command does not know is reported with that
     sub-command's usage and the nearest option it has (argparse reports it at the top level)."""
@@ -79,10 +92,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
-        if getattr(args, "out", None) and args.func.__name__ in WRITES_A_FOLDER:
-            from .io import check_out
-
-            check_out(args.out)  # now, not after a fit of minutes
+        _check_outputs(args)  # now, not after a fit of minutes
         return int(args.func(args) or 0)
     except PSMLError as e:
         print(f"error: {e}" if e.line is None else str(e), file=sys.stderr)

@@ -169,19 +169,68 @@ def gray01(im: Image.Image, name: str) -> np.ndarray:
 
 
 # -- writing -------------------------------------------------------------------------------------
-def _atomic(path: str | os.PathLike, data: bytes) -> Path:
+def _kind(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "folder"
+    if stat.S_ISFIFO(mode):
+        return "FIFO"
+    if stat.S_ISSOCK(mode):
+        return "socket"
+    return "device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "special file"
+
+
+def check_file_out(path: str | os.PathLike, option: str | None = None) -> Path:
+    """The file a write of ``path`` replaces, or a PSMLError before anything is written.
+
+    A new name, or a regular file (replaced whole); a symbolic link to a regular file is written
+    through: the file it names is replaced and the link kept. A folder, FIFO, device or socket
+    (or a link to one, or to nothing) is refused: replacing it would leave its reader waiting, or
+    put a regular file where a device was. ``option``: how the command line names the path."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    todo = f"give {option or 'it'} the path of a file (a new name, or a regular file to replace)"
+    try:
+        st = os.stat(path)  # through links
+    except FileNotFoundError:
+        if path.is_symlink():
+            raise _error(f"the output path is a symbolic link to nothing; remove the link, or {todo}", path) from None
+        st = None
+    except NotADirectoryError:  # a file where a folder of the path should be: said below
+        st = None
+    except ValueError:
+        raise _error("the output path contains a NUL byte", repr(str(path))) from None
+    except OSError as e:  # a link loop, no permission
+        raise _error(f"cannot write here ({e.strerror or e}); {todo}", path) from None
+    if st is not None:
+        if not stat.S_ISREG(st.st_mode):
+            link = "a symbolic link to " if path.is_symlink() else ""
+            raise _error(f"the output path is {link}a {_kind(st.st_mode)}, not a regular file; {todo}", path)
+        target = Path(os.path.realpath(path)) if path.is_symlink() else path
+        if not os.access(target.parent, os.W_OK | os.X_OK):
+            raise _error(f"cannot write in {target.parent}; {todo} in a folder you can write", path)
+        return target
+    for up in path.absolute().parents:
+        if up.exists():
+            if not up.is_dir():
+                raise _error(f"{up} is a file, so no folder can be made under it; {todo}", path)
+            if not os.access(up, os.W_OK | os.X_OK):
+                raise _error(f"cannot write in {up}; {todo} in a folder you can write", path)
+            break
+    return path
+
+
+def _atomic(path: str | os.PathLike, data: bytes) -> Path:
+    target = check_file_out(path)
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
         os.chmod(tmp, 0o666 & ~_UMASK)
-        os.replace(tmp, path)
+        os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-    return path
+    return Path(path)
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
