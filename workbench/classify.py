@@ -23,6 +23,29 @@ from .model import BACKGROUND
 from .palette import label_colors
 
 UNLABELLED = -1
+# A classifier's features and posteriors grow with the photo's pixels: `parse` with an auto-context
+# classifier peaked at 1.65 GB on a 1024² photo and 5.7 GB on a 2048² one (README); larger photos
+# are refused from their header. The Art-deco photos are at most 661×720 (475,920 pixels).
+MAX_PHOTO_PIXELS = 2048 * 2048
+MIN_PHOTO_SIDE = 32  # a facade's storeys and bays need some pixels; 1×1 broke the features' gradients
+
+
+def photo_size_error(width: int, height: int) -> str | None:
+    """Why a photo of this size cannot be classified, or None."""
+    if width * height > MAX_PHOTO_PIXELS:
+        return (f"the photo is {width}×{height} ({width * height:,} pixels), more than the {MAX_PHOTO_PIXELS:,} "
+                "(2048×2048) a classifier takes (its memory grows with the pixels): resize it to fit")  # fmt: skip
+    if min(width, height) < MIN_PHOTO_SIDE:
+        return (f"the photo is {width}×{height} pixels; a facade photo needs at least {MIN_PHOTO_SIDE} on each "
+                "side: give a larger one")  # fmt: skip
+    return None
+
+
+def read_photo(path) -> np.ndarray:
+    """An RGB photo for a classifier, its size checked from the header before it is decoded."""
+    from .io import read_image
+
+    return read_image(path, mode="RGB", check=photo_size_error)
 
 
 def scribble_palette(labels: tuple[str, ...]) -> np.ndarray:
@@ -272,8 +295,11 @@ def classify_scribbles(image: np.ndarray, scribbles: np.ndarray, labels: tuple[s
     """Train on one image's scribbles and return its probabilities (L, H, W) and the classifier.
     ``names``: the scribbles' and the image's files, for the message when their sizes differ."""
     check_scribbles(scribbles, image, names)
-    t = scribble_targets(scribbles, labels)
-    clf = make_classifier(kind, labels, **settings).fit([image], [t])
+    try:
+        t = scribble_targets(scribbles, labels)
+        clf = make_classifier(kind, labels, **settings).fit([image], [t])
+    except ValueError as e:  # what is wrong is in the scribbles: name their file
+        raise ValueError(f"{names[0]}: {e}") if names else e from None
     return clf.predict_proba(image), clf
 
 

@@ -100,9 +100,10 @@ def read_toml(path: str | os.PathLike, what: str) -> dict:
                      "than a few levels", path) from None  # fmt: skip
 
 
-def open_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None) -> Image.Image:
-    """Decode image bytes, refusing a decompression bomb (or a size other than ``shape``, (H, W))
-    from the header, before any pixel is decoded."""
+def open_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None, check=None) -> Image.Image:
+    """Decode image bytes, refusing a decompression bomb (or a size other than ``shape``, (H, W),
+    or one ``check(width, height)`` gives a reason against) from the header, before any pixel is
+    decoded."""
     from .psml.errors import PSMLError
 
     if len(data) > MAX_IMAGE_BYTES:
@@ -115,6 +116,8 @@ def open_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None) 
         if shape is not None and (h, w) != tuple(shape):
             raise _error(f"image is {w}×{h}; the scene's camera is {shape[1]}×{shape[0]}", name,
                          hint="use an image of the camera's size")  # fmt: skip
+        if check is not None and (why := check(w, h)):
+            raise _error(why, name)
         im.load()
         return im
     except Image.DecompressionBombError:
@@ -128,10 +131,11 @@ def open_image(data: bytes, name: str, *, shape: tuple[int, int] | None = None) 
 
 
 def read_image(path: str | os.PathLike, *, mode: str | None = None,
-               shape: tuple[int, int] | None = None) -> np.ndarray:  # fmt: skip
+               shape: tuple[int, int] | None = None, check=None) -> np.ndarray:  # fmt: skip
     """Read an image as an array (``mode`` as in PIL: "L", "RGB", "RGBA"); errors name the file.
-    ``shape`` (H, W): any other size is refused from the header, before decoding."""
-    im = open_image(read_bytes_limited(path, MAX_IMAGE_BYTES, "image"), str(path), shape=shape)
+    ``shape`` (H, W): any other size is refused from the header, before decoding; so is a size
+    ``check(width, height)`` returns a reason against."""
+    im = open_image(read_bytes_limited(path, MAX_IMAGE_BYTES, "image"), str(path), shape=shape, check=check)
     if mode is not None and im.mode != mode:
         im = im.convert(mode)
     return np.asarray(im).copy()

@@ -58,7 +58,7 @@ def cmd_classify(args) -> int:
 
 
 def _train_on_scribbles(args):
-    from .classify import classify_scribbles
+    from .classify import classify_scribbles, read_photo
     from .io import read_image
 
     if not args.image or not args.scribbles:
@@ -75,7 +75,7 @@ def _train_on_scribbles(args):
         labels = _labels_option(args.labels)
     else:
         raise ValueError("give the labels: --labels wall,window,... or --scene scene.toml")
-    image = read_image(args.image, mode="RGB")
+    image = read_photo(args.image)
     scribbles = read_image(args.scribbles, mode="RGBA")
     kind = args.classifier or "forest"
     prob, clf = classify_scribbles(image, scribbles, labels, kind, names=(str(args.scribbles), str(args.image)))
@@ -151,8 +151,10 @@ def cmd_parse(args) -> int:
     from .fit import write_fit
     from .parse import FIT, QUICK_FIT, parse
 
-    if not Path(args.photo).is_file():
-        raise ValueError(f"{args.photo}: " + ("a folder, not a photo" if Path(args.photo).is_dir() else "no such photo"))
+    photo = Path(args.photo)
+    if not photo.is_file():
+        raise ValueError(f"{args.photo}: " + ("a folder, not a photo" if photo.is_dir() else "no such photo"
+                         if not photo.exists() else "not a regular file (a FIFO, device or socket): give a photo file"))
     from .instances import refine_instances
     from .io import write_image_atomic
     from .overlay import label_image

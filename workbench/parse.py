@@ -168,6 +168,9 @@ def read_stored(path) -> Stored:
         raise ValueError(f"{path}: not a classifier written by `workbench classify --save`")
     from .autocontext import AutoContextForest
 
+    if why := _malformed(doc):
+        raise ValueError(f"{path}: not a classifier written by `workbench classify --save` ({why}); train one "
+                         "again, or give the right file")  # fmt: skip
     version = doc.get("version", 1)
     if version > CLASSIFIER_VERSION:
         raise ValueError(f"{path}: written by a newer workbench (classifier file version {version}); update it")
@@ -180,6 +183,44 @@ def read_stored(path) -> Stored:
         raise ValueError(f"{path}: its guided stage does not belong to its classifier; train it again with "
                          f"`workbench classify --dataset DIR --save {path.name}`")  # fmt: skip
     return Stored(doc["classifier"], dict(about) if isinstance(about, dict) else {}, guided)
+
+
+def _malformed(doc: dict) -> str | None:
+    """What makes a file's contents no classifier of save_classifier's, or None: the unpickler
+    admits only the right classes, but not that they sit where they belong, trained."""
+    from sklearn.ensemble import RandomForestClassifier
+    from sklearn.mixture import GaussianMixture
+
+    from .autocontext import AutoContextForest
+    from .classify import ColourGMM, ForestClassifier
+
+    version = doc.get("version", 1)
+    if type(version) is not int or version < 1:
+        return f"its version is {version!r}, not a whole number"
+    if "classifier" not in doc:
+        return "it holds no classifier"
+    clf = doc["classifier"]
+    if isinstance(clf, AutoContextForest):
+        parts = getattr(clf, "chain", None)
+        if not isinstance(parts, tuple) or not parts or not all(isinstance(c, ForestClassifier) for c in parts):
+            return "its auto-context chain holds no trained forests"
+    elif isinstance(clf, (ForestClassifier, ColourGMM)):
+        parts = (clf,)
+    else:
+        return f"its classifier is of type {type(clf).__name__}, not one of the workbench's"
+    labels = getattr(clf, "labels", None)
+    if not isinstance(labels, tuple) or len(labels) < 2 or not all(isinstance(x, str) for x in labels):
+        return "its classifier has no labels"
+    for c in parts:
+        prior, t = getattr(c, "prior", None), getattr(c, "temperature", None)
+        trained = (isinstance(getattr(c, "_rf", None), RandomForestClassifier) if isinstance(c, ForestClassifier)
+                   else isinstance(getattr(c, "_gmms", None), dict)
+                   and all(isinstance(g, GaussianMixture) for g in c._gmms.values()))  # fmt: skip
+        number = isinstance(t, (float, int)) and not isinstance(t, bool) and 0 < t < np.inf
+        if (getattr(c, "labels", None) != labels or not trained or not number or not isinstance(prior, np.ndarray)
+                or prior.shape != (len(labels),) or prior.dtype != np.float64 or not np.isfinite(prior).all()):
+            return "its classifier is not a trained one"
+    return None
 
 
 def _stage_of(guided, clf) -> bool:
@@ -211,10 +252,11 @@ def classifier_likelihoods(classifier, image: np.ndarray, labels: tuple[str, ...
 
 
 def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=None, scribbles=None,
-                      posterior: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+                      posterior: np.ndarray | None = None, names: tuple[str, str] | None = None) -> np.ndarray:  # fmt: skip
     """p(x | L) (len(labels), H, W) from a stored classifier, the photo's scribbles, or both
     (their likelihoods multiplied: independent evidence). ``posterior``: the classifier's
-    posteriors of ``image``, when already computed."""
+    posteriors of ``image``, when already computed; ``names``: the scribbles' and the photo's
+    files, for messages."""
     from .classify import classify_scribbles
 
     if classifier is None and scribbles is None:
@@ -223,7 +265,7 @@ def photo_likelihoods(image: np.ndarray, labels: tuple[str, ...], classifier=Non
     if classifier is not None:
         q *= classifier_likelihoods(classifier, image, labels, posterior)
     if scribbles is not None:
-        prob, clf = classify_scribbles(image, scribbles, labels)
+        prob, clf = classify_scribbles(image, scribbles, labels, names=names)
         q *= classifier_likelihoods(clf, image, labels, prob)
     q[0] = 0.0  # the facade fills the photo: background is never likely
     return (q / np.maximum(q.sum(0, keepdims=True), 1e-300)).astype(np.float32)
@@ -253,15 +295,20 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
     has one, comes with it and replaces ``guided``); ``guided``: a learned guided stage for an
     in-memory auto-context classifier; ``scribbles``: an RGBA array or path. With scribbles, or
     a stage trained for another grammar's text, ``guided`` is the fusion and ``note`` says why."""
+    from .classify import photo_size_error, read_photo
     from .guided import guided_labels
     from .io import read_image
     from .likelihood import from_probabilities
     from .scene import Scene
 
-    image = read_image(photo, mode="RGB") if isinstance(photo, (str, Path)) else np.asarray(photo)
+    if isinstance(photo, (str, Path)):
+        image = read_photo(photo)
+    elif why := photo_size_error((image := np.asarray(photo)).shape[1], image.shape[0]):
+        raise ValueError(why)
     if isinstance(classifier, (str, Path)):
         stored = read_stored(classifier)
         classifier, guided = stored.classifier, stored.guided
+    names = None
     if isinstance(scribbles, (str, Path)):
         from .classify import check_scribbles
 
@@ -286,7 +333,7 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
     if guided is not None:  # the chain's first-stage features, which the guided stage reads too
         f1 = classifier.chain[0].features(image)
         posterior = classifier.predict_proba(image, features=f1)
-    prob = photo_likelihoods(image, labels, classifier, scribbles, posterior)
+    prob = photo_likelihoods(image, labels, classifier, scribbles, posterior, names)
     scene = Scene(Path(photo if isinstance(photo, (str, Path)) else "photo"), grammar, A.frontal_camera(w, h),
                   image, from_probabilities(prob, labels), 0.0)  # fmt: skip
     full, result = fit_facade(scene, settings or FIT)

@@ -387,6 +387,7 @@ class Workbench:
     def apply_classifier(self, name: str) -> str:
         """Likelihoods of the shown photo from the stored classifier ``name`` (one of
         :func:`classifiers_available`'s, looked up again now); returns what the page shows."""
+        from ..classify import photo_size_error
         from ..parse import check_labels, classifier_likelihoods, read_stored
 
         found = classifiers_available(self.root)
@@ -396,6 +397,8 @@ class Workbench:
         st = self.state
         image = st.shown.image
         guide = None
+        if why := photo_size_error(image.shape[1], image.shape[0]):
+            raise InputError(f"`{shown(name)}`: {why}")
         try:
             stored = read_stored(found[name])
             clf, stage = stored.classifier, stored.guided

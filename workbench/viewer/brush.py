@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..classify import classify_strokes, make_classifier, scribble_palette
+from ..classify import classify_strokes, make_classifier, photo_size_error, scribble_palette
 from .inputs import InputError, fenced, finite
 from .paint import ERASE, Scribbles, draw_scribbles, pixel_of_ray, screen_ray
 from .worker import Newest
@@ -161,6 +161,9 @@ class Brush:
             return
         kind = self.app.panels.classifier_kind()
         image = st.shown.image
+        if why := photo_size_error(image.shape[1], image.shape[0]):
+            self.app.panels.paint_status(f"Not classified: {why}.")
+            return
         feats = self.features(image, kind)
         prob, _ = classify_strokes(image, t, st.scene.labels, kind, features=feats)
         # image=: dropped if another photo is shown by now (a view switch, an upload)

@@ -508,10 +508,12 @@ class Panels:
                                        "since it was uploaded; upload it again for it.")  # fmt: skip
 
     def _upload_scribbles(self, f) -> None:
-        from ..classify import classify_scribbles
+        from ..classify import classify_scribbles, photo_size_error
 
         st = self.app.state
         cam = st.shown.camera
+        if why := photo_size_error(cam.width, cam.height):
+            raise InputError(f"`{shown(f.name)}`: {why}")
         img = read_upload(f.name, f.content, (cam.height, cam.width), "RGBA")
         kind = self.classifier_kind()
         self._scene_msg.content = f"Training a {kind} classifier on `{shown(f.name)}`…"
