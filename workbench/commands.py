@@ -282,9 +282,10 @@ def cmd_synth(args) -> int:
     from .camera import camera_from_dict
     from .io import read_toml
     from .psml import read_properties
+    from .scene import VIEW_NAME_RULE, is_view_name
     from .synth import Noise, synthesize
 
-    views = []
+    views, named = [], []
     for path in args.camera:  # one view per camera file; two or more make a multi-view scene
         cam_doc = read_toml(path, "camera")
         table = cam_doc.get("camera", cam_doc)
@@ -296,6 +297,15 @@ def cmd_synth(args) -> int:
                             hint='write name = "front", say')  # fmt: skip
         view = {k: v for k, v in table.items() if k != "name"}
         camera_from_dict(view, file=str(path))  # checked here, so a mistake names this file, not the scene made
+        if len(args.camera) > 1:  # the rule load_scene holds the scene's views to, or the scene made is unreadable
+            if not is_view_name(name):
+                raise PSMLError(f"the view's name {name!r} (the file's stem, or its name key) is not one a scene "
+                                f"takes ({VIEW_NAME_RULE}): rename the file or write name = \"front\", say, in it",
+                                file=path)  # fmt: skip
+            if (other := next((p for n, p in named if n.lower() == name.lower()), None)) is not None:
+                raise PSMLError(f"views need different, non-empty names: {name!r} is {other}'s too (ignoring case); "
+                                'give one of them a name key of its own (name = "left", say)', file=path)  # fmt: skip
+            named.append((name, path))
         views.append((name, view))
     table = views[0][1] if len(views) == 1 else views
     truth_p = read_properties(args.truth)
@@ -415,6 +425,16 @@ def cmd_serve(args) -> int:
     return 0
 
 
+def _origin_option(text: str) -> str:
+    from .viewer.guard import _origin
+
+    try:
+        _origin(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+    return text
+
+
 def register_serve(sub) -> None:
     c = sub.add_parser("serve", help="the browser workbench (default scene: datasets/three_blocks)")
     c.add_argument("scene", nargs="?")
@@ -424,7 +444,7 @@ def register_serve(sub) -> None:
     c.add_argument("--port", type=PORT, default=8080, help="port (default 8080; a busy port is an error)")
     c.add_argument("--root", metavar="DIR",
                    help="Save and Export write only inside this folder (default: the current folder)")
-    c.add_argument("--allow-origin", dest="allow_origin", action="append", metavar="URL",
+    c.add_argument("--allow-origin", dest="allow_origin", action="append", metavar="URL", type=_origin_option,
                    help="another page origin allowed to drive the server, e.g. http://myhost:8080 "
                         "(repeatable)")  # fmt: skip
     c.set_defaults(func=cmd_serve)

@@ -18,6 +18,12 @@ from .psml import Grammar, ParameterSet, PSMLError, load_grammar, read_propertie
 
 MAX_VIEWS = 16
 _VIEW_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_-]{0,63}\Z")
+VIEW_NAME_RULE = "letters, digits, _ or -, starting with a letter or _, at most 64 characters"
+
+
+def is_view_name(key) -> bool:
+    """Whether ``key`` may name a view of a multi-view scene (it names the view's folder)."""
+    return isinstance(key, str) and bool(_VIEW_NAME.match(key))
 
 
 @dataclass(frozen=True, eq=False)
@@ -213,9 +219,8 @@ def _view_tables(doc: dict, name: str) -> list[tuple[str, dict]]:
     out, seen = [], {}
     for k, v in enumerate(views, 1):
         key = v.get("name")
-        if not isinstance(key, str) or not _VIEW_NAME.match(key):
-            raise PSMLError(f"view {k} needs a name: letters, digits, _ or -, starting with a letter or _, "
-                            f"at most 64 characters; got {key!r}", file=name,
+        if not is_view_name(key):
+            raise PSMLError(f"view {k} needs a name: {VIEW_NAME_RULE}; got {key!r}", file=name,
                             hint="it names the view's sub-folder in render and fit output")  # fmt: skip
         if key.lower() in seen:
             raise PSMLError(f"views {seen[key.lower()]} and {k} are both named {key!r}", file=name,

@@ -43,10 +43,11 @@ class Properties:
         return value
 
     def boolean(self, key: str) -> bool:
-        """``true``/``false`` (also yes/no, on/off, 1/0), or a positioned error."""
+        """``true`` or ``false`` (any case), or a positioned error: PSML names only ``true``, and a
+        ``yes`` read as true would fix a parameter the author may have meant otherwise."""
         raw = self.values[key].strip().lower()
-        if raw in _TRUE or raw in _FALSE:
-            return raw in _TRUE
+        if raw in ("true", "false"):
+            return raw == "true"
         raise self.error(key, f"value of {key!r} must be true or false, got {self.values[key]!r}")
 
     def error(self, key: str, message: str, hint: str | None = None) -> PSMLError:
@@ -55,7 +56,6 @@ class Properties:
         return PSMLError(message, file=self.file, line=line, column=col, source=self.source, hint=hint)
 
 
-_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
 _NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 
 

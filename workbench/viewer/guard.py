@@ -43,8 +43,13 @@ def new_token() -> str:
 def _origin(url: str) -> str:
     """``scheme://host[:port]`` of a URL, lower case, as browsers send it in ``Origin``."""
     parts = urlsplit(url.strip())
-    if parts.scheme not in ("http", "https") or not parts.netloc or parts.path not in ("", "/"):
-        raise ValueError(f"{url!r} is not an origin like http://host:8080")
+    try:
+        port_ok = parts.port is None or parts.port > 0
+    except ValueError:  # http://a:b, http://a:99999
+        port_ok = False
+    if (parts.scheme not in ("http", "https") or not parts.hostname or parts.path not in ("", "/") or not port_ok
+            or parts.username is not None or parts.query or parts.fragment or parts.netloc.endswith(":")):  # fmt: skip
+        raise ValueError(f"{url!r} is not an origin like http://host:8080 (a port is a number, 1 to 65535)")
     return f"{parts.scheme}://{parts.netloc}".lower()
 
 
