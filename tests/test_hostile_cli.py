@@ -407,3 +407,199 @@ def test_ctrl_c_to_the_process_group_stops_a_fit_with_worker_processes_too(tmp_p
     _, err = p.communicate(timeout=120)
     assert p.returncode == 130 and "stopped by Ctrl-C after" in err and "Traceback" not in err, err
     assert json.loads((out / "result.json").read_text())["stopped"] is True
+
+
+# -- a second pass (2026-12-21): outputs that are no regular file, late checks, photo sizes -------
+def _derive(*extra, timeout=60):
+    from conftest import run_cli
+
+    return run_cli("derive", GRAMMARS / "house.psml", *extra, timeout=timeout)
+
+
+def test_an_output_file_that_is_no_regular_file_is_refused_before_anything_is_written(tmp_path):
+    import stat
+
+    fifo, folder, fifo_link, dangling = (tmp_path / n for n in ("ff.json", "adir", "link.json", "dangling.json"))
+    os.mkfifo(fifo)
+    folder.mkdir()
+    fifo_link.symlink_to(fifo)  # as a link to /proc/self/fd/1 was: replaced by a regular file
+    dangling.symlink_to(tmp_path / "nowhere")
+    (tmp_path / "afile").write_text("x")
+    hint = "give --json the path of a file (a new name, or a regular file to replace)"
+    for path, message in ((fifo, "the output path is a FIFO, not a regular file"),
+                          (folder, "the output path is a folder, not a regular file"),
+                          (fifo_link, "the output path is a symbolic link to a FIFO, not a regular file"),
+                          (dangling, "the output path is a symbolic link to nothing"),
+                          (tmp_path / "afile" / "d.json", f"{tmp_path / 'afile'} is a file, so no folder")):  # fmt: skip
+        rc, out, err = _derive("--json", path)
+        assert rc == 1 and err.startswith(f"error: {path}: {message}") and hint in err, err
+        assert ".tmp" not in err and "Traceback" not in err and out == ""
+    os.mkfifo(tmp_path / "m.glb")
+    rc, out, err = _derive("--json", tmp_path / "new.json", "--out", tmp_path / "m.glb")  # checked before the JSON
+    assert rc == 1 and f"{tmp_path / 'm.glb'}: the output path is a FIFO" in err and "give --out" in err, err
+    assert not (tmp_path / "new.json").exists()
+    assert stat.S_ISFIFO(os.stat(fifo).st_mode) and stat.S_ISFIFO(os.stat(tmp_path / "m.glb").st_mode)
+    assert folder.is_dir() and fifo_link.is_symlink()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "afile", "dangling.json", "ff.json", "link.json",
+                                                          "m.glb"]  # fmt: skip
+
+
+def test_a_link_to_a_regular_file_is_written_through_and_kept(tmp_path):
+    target, link = tmp_path / "real" / "doc.json", tmp_path / "doc.json"
+    target.parent.mkdir()
+    target.write_text("old")
+    link.symlink_to(target)
+    rc, _, err = _derive("--json", link)
+    assert rc == 0, err
+    assert link.is_symlink() and json.loads(target.read_text())["parameters"][0]["name"] == "house.width"
+    assert sorted(p.name for p in target.parent.iterdir()) == ["doc.json"]  # no temporary file left
+
+
+def test_every_atomic_writer_refuses_a_fifo(tmp_path):
+    from workbench.io import write_json_atomic, write_text_atomic
+    from workbench.psml import PSMLError
+
+    os.mkfifo(tmp_path / "f")
+    for write, value in ((write_text_atomic, "x"), (write_json_atomic, {"a": 1})):
+        with pytest.raises(PSMLError, match="the output path is a FIFO, not a regular file"):
+            write(tmp_path / "f", value)
+    assert os.listdir(tmp_path) == ["f"]
+
+
+def test_classify_save_is_checked_before_the_training(tmp_path, capsys):
+    import time
+
+    from PIL import Image
+
+    photo, scribbles = tmp_path / "photo.png", tmp_path / "s.png"
+    truth = np.zeros((120, 160), np.uint8)
+    truth[:, 80:] = 1
+    from conftest import scribbles_from
+
+    Image.fromarray(np.zeros((120, 160, 3), np.uint8) + 90).save(photo)
+    Image.fromarray(scribbles_from(truth, ("background", "wall"), step=5)).save(scribbles)
+    (tmp_path / "d.joblib").mkdir()
+    for save, message in ((tmp_path / "d.joblib", "the output path is a folder, not a regular file; give --save"),
+                          (photo / "c.joblib", f"{photo} is a file, so no folder can be made under it")):  # fmt: skip
+        t = time.perf_counter()
+        rc, err = _err(["classify", photo, "--scribbles", scribbles, "--labels", "wall", "--save", save], capsys)
+        assert rc == 1 and f"error: {save}: {message}" in err, err
+        assert time.perf_counter() - t < 2.0  # before the features (≈ 9 s on a 1024² photo)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d.joblib", "photo.png", "s.png"]
+
+
+def test_bench_artdeco_checks_its_out_and_json_before_it_trains(tmp_path):
+    import time
+
+    from conftest import run_cli
+    from test_learning import FIXTURES
+
+    (tmp_path / "adir").mkdir()
+    (tmp_path / "afile").write_text("x")
+    base = ["bench", "artdeco", "--data", FIXTURES, "--split", "train", "--limit", "1", "--quick"]
+    for extra, message in ((["--json", tmp_path / "adir", "--out", tmp_path / "x"],
+                            f"{tmp_path / 'adir'}: the output path is a folder"),
+                           (["--out", tmp_path / "afile" / "o", "--json", tmp_path / "x.json"],
+                            f"{tmp_path / 'afile'} is a file, so no folder")):  # fmt: skip
+        t = time.perf_counter()
+        rc, _, err = run_cli(*base, *extra, timeout=60)
+        assert rc == 1 and message in err and "Traceback" not in err, err
+        assert time.perf_counter() - t < 20  # the training alone takes minutes
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["adir", "afile"]
+
+
+def test_a_photo_past_the_classifiers_pixel_limit_or_too_small_is_refused_from_its_header(tmp_path, capsys):
+    import time
+
+    from PIL import Image
+
+    big, tiny = tmp_path / "big.png", tmp_path / "tiny.png"
+    Image.new("RGB", (2049, 2048)).save(big)  # one column past 2048²: a PNG of a few KB
+    Image.new("RGB", (1, 1)).save(tiny)
+    os.mkfifo(tmp_path / "fifo.png")
+    parse = ["--grammar", GRAMMARS / "artdeco_groups.psml", "--quick", "--out", tmp_path / "o"]
+    for argv, message in (
+        (["classify", big, "--scribbles", big, "--labels", "wall", "--out", tmp_path / "o"],
+         f"{big}: the photo is 2049×2048 (4,196,352 pixels), more than the 4,194,304 (2048×2048) a classifier takes "
+         "(its memory grows with the pixels): resize it"),
+        (["parse", big, "--scribbles", big, *parse], f"{big}: the photo is 2049×2048 (4,196,352 pixels)"),
+        (["parse", tiny, "--scribbles", tiny, *parse], f"{tiny}: the photo is 1×1 pixels; a facade photo needs at "
+                                                       "least 32 on each side"),
+        (["parse", tmp_path / "fifo.png", "--scribbles", tiny, *parse],
+         f"{tmp_path / 'fifo.png'}: not a regular file (a FIFO, device or socket)"),
+    ):  # fmt: skip
+        t = time.perf_counter()
+        rc, err = _err(argv, capsys)
+        assert rc == 1 and f"error: {message}" in err, err
+        assert time.perf_counter() - t < 5.0  # from the header: the 4 Mpx photo was 5.7 GB and a minute in parse
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("doc, why", [
+    ({"format": "workbench-classifier", "version": 2}, "it holds no classifier"),
+    ({"format": "workbench-classifier", "version": "2", "classifier": 1}, "its version is '2', not a whole number"),
+    ({"format": "workbench-classifier", "version": True, "classifier": 1}, "its version is True, not a whole number"),
+    ({"format": "workbench-classifier", "version": 2, "classifier": 1},
+     "its classifier is of type int, not one of the workbench's"),
+    ({"format": "workbench-classifier", "version": 2, "classifier": "forest"}, "its classifier is of type str"),
+    ("autocontext", "its auto-context chain holds no trained forests"),
+    ("forest", "its classifier is not a trained one"),
+])  # fmt: skip
+def test_a_crafted_classifier_file_is_one_line_naming_it(tmp_path, capsys, doc, why):
+    from workbench import artdeco as A
+    from workbench.autocontext import AutoContextForest
+    from workbench.classify import ForestClassifier
+
+    if doc == "autocontext":
+        doc = {"format": "workbench-classifier", "version": 2, "classifier": AutoContextForest(A.LABELS)}
+    elif doc == "forest":  # never trained: no forest inside
+        doc = {"format": "workbench-classifier", "version": 2, "classifier": ForestClassifier(A.LABELS)}
+    path = tmp_path / "x.joblib"
+    joblib.dump(doc, path)
+    rc, err = _err(["parse", DATASETS / "facade" / "input.png", "--grammar", GRAMMARS / "artdeco_groups.psml",
+                    "--classifier", path, "--quick", "--out", tmp_path / "p"], capsys)  # fmt: skip
+    assert rc == 1 and err == f"error: {path}: not a classifier written by `workbench classify --save` ({why}" + \
+        err[err.index(why) + len(why):], err  # fmt: skip
+    assert err.count("\n") == 1 and not (tmp_path / "p").exists()
+
+
+def test_scribbles_that_mark_too_little_name_their_file(tmp_path, capsys):
+    from PIL import Image
+
+    photo, scribbles = tmp_path / "photo.png", tmp_path / "s.png"
+    Image.new("RGB", (64, 48), (90, 90, 90)).save(photo)
+    Image.new("RGBA", (64, 48), (255, 255, 255, 255)).save(scribbles)  # white: background strokes only
+    for argv in (["classify", photo, "--scribbles", scribbles, "--labels", "wall", "--out", tmp_path / "o"],
+                 ["parse", photo, "--scribbles", scribbles, "--grammar", GRAMMARS / "artdeco_groups.psml", "--quick",
+                  "--out", tmp_path / "o"]):  # fmt: skip
+        rc, err = _err(argv, capsys)
+        assert rc == 1 and f"error: {scribbles}: scribbles must mark at least two labels (found background)" in err, err
+    assert not (tmp_path / "o").exists()
+
+
+def test_synth_refuses_a_view_name_its_scene_could_not_hold_naming_the_camera_file(tmp_path, capsys):
+    cam = '[camera]\nwidth = 96\nheight = 72\neye = [20.0, 8.0, 22.0]\ntarget = [5.0, 2.0, 4.0]\n'
+    for name in ("3cam", "front", "Front"):
+        (tmp_path / f"{name}.toml").write_text(cam)
+    base = ["synth", GRAMMARS / "house.psml", "--truth", GRAMMARS / "house.properties", "--out", tmp_path / "s"]
+    rc, err = _err([*base, "--camera", tmp_path / "front.toml", "--camera", tmp_path / "3cam.toml"], capsys)
+    assert rc == 1 and err.startswith(f"error: {tmp_path / '3cam.toml'}: the view's name '3cam' (the file's stem, or "
+                                      "its name key) is not one a scene takes (letters, digits, _ or -, starting "
+                                      "with a letter or _"), err  # fmt: skip
+    rc, err = _err([*base, "--camera", tmp_path / "front.toml", "--camera", tmp_path / "Front.toml"], capsys)
+    assert rc == 1 and f"error: {tmp_path / 'Front.toml'}: views need different, non-empty names: 'Front' is " \
+                       f"{tmp_path / 'front.toml'}'s too" in err, err  # fmt: skip
+    assert not (tmp_path / "s").exists()
+    rc, err = _err([*base, "--camera", tmp_path / "3cam.toml"], capsys)  # one view: its name names no folder
+    assert rc == 0, err
+    load_scene(tmp_path / "s")
+
+
+@pytest.mark.parametrize("origin", ["http://a:b", "http://a:99999", "http://a:", "http://user@a:80", "http://:80"])
+def test_serve_refuses_an_allow_origin_that_is_no_origin(origin, capsys):
+    from workbench.cli import build_parser
+
+    with pytest.raises(SystemExit) as info:  # at the parser, before any server could start
+        build_parser().parse_args(["serve", "--allow-origin", origin])
+    err = capsys.readouterr().err
+    assert info.value.code == 2 and f"argument --allow-origin: {origin!r} is not an origin like http://host:8080" in err

@@ -244,6 +244,9 @@ def test_negative_split_sizes_yield_no_piece_and_take_no_room():
     ("a = 1\nb = 2\na = 3\n", "key 'a' is defined twice (first at line 1)", 3),
     ("a = 5\na.min = 0\na.max = 2\n", "a = 5 lies outside its own bounds [0, 2]", 1),
     ("a = 1\na.fixed = maybe\n", "value of 'a.fixed' must be true or false, got 'maybe'", 2),
+    ("a = 1\na.fixed = yes\n", "value of 'a.fixed' must be true or false, got 'yes'", 2),  # PSML names only true
+    ("a = 1\na.fixed = 1\n", "value of 'a.fixed' must be true or false, got '1'", 2),
+    ("a = 1\na.fixed = off\n", "value of 'a.fixed' must be true or false, got 'off'", 2),
     ("a = 1\na.step = -0.1\n", "a.step must be > 0, got -0.1", 2),
 ])  # fmt: skip
 def test_properties_mistakes_are_positioned_errors(text, message, line):
