@@ -424,14 +424,17 @@ def test_auto_context_chain_learns_from_held_out_posteriors(tmp_path):
     with pytest.raises(ValueError, match="two or more stages, not 1"):
         AutoContextForest(labels, stages=1).fit(imgs, targets)
     # a version-1 file of an auto-context forest (other features) is refused with what to do;
-    # a version-1 pixel forest still loads
+    # a version-1 pixel forest (trained: an untrained one is refused) still loads
     old = tmp_path / "old.joblib"
     joblib.dump({"format": "workbench-classifier", "version": 1, "classifier": clf}, old)
     with pytest.raises(ValueError, match=r"old\.joblib: an auto-context classifier from an older workbench.*"
                                          r"classify --dataset DIR --save old\.joblib"):  # fmt: skip
         load_classifier(old)
-    joblib.dump({"format": "workbench-classifier", "version": 1, "classifier": ForestClassifier(labels)}, old)
+    joblib.dump({"format": "workbench-classifier", "version": 1, "classifier": clf.chain[0]}, old)
     assert isinstance(load_classifier(old), ForestClassifier)
+    joblib.dump({"format": "workbench-classifier", "version": 1, "classifier": ForestClassifier(labels)}, old)
+    with pytest.raises(ValueError, match=r"old\.joblib: .*\(its classifier is not a trained one\)"):
+        load_classifier(old)
 
 
 def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
