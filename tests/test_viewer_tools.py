@@ -547,28 +547,22 @@ def test_strokes_trained_on_one_photo_never_become_another_photos_likelihoods(wb
     pal = scribble_palette(wb.scene.labels)
     scr[80:120, 80:120, :3], scr[380:420, 480:520, :3] = pal[1], pal[0]
     scr[80:120, 80:120, 3] = scr[380:420, 480:520, 3] = 255
-    train = classify.classify_scribbles
+    def then_show(fn, view):  # ``fn``, then another photo shown before its result is used
+        def wrapped(*a, **kw):
+            out = fn(*a, **kw)
+            wb.show_view(view)
+            return out
 
-    def switching(*a, **kw):
-        out = train(*a, **kw)
-        wb.show_view(names[0])
-        return out
+        return wrapped
 
-    monkeypatch.setattr(classify, "classify_scribbles", switching)
+    monkeypatch.setattr(classify, "classify_scribbles", then_show(classify.classify_scribbles, names[0]))
     wb.panels._upload_scribbles(SimpleNamespace(name="s.png", content=image_bytes(scr)))
     assert all(v.likelihood is b for v, b in zip(wb.scene.views, now))
     assert "not used: another photo or scene is shown" in wb.panels._scene_msg.content
     # and one label's likelihood, read while the view switches back
     import workbench.io as io
 
-    gray = io.gray01
-
-    def read_and_switch(*a, **kw):
-        out = gray(*a, **kw)
-        wb.show_view(names[1])
-        return out
-
-    monkeypatch.setattr(io, "gray01", read_and_switch)
+    monkeypatch.setattr(io, "gray01", then_show(io.gray01, names[1]))
     layer = image_bytes(np.full(scr.shape[:2], 200, np.uint8))
     wb.panels._upload_likelihood(SimpleNamespace(name="body.png", content=layer))
     assert all(v.likelihood is b for v, b in zip(wb.scene.views, now))
