@@ -568,3 +568,37 @@ def test_strokes_trained_on_one_photo_never_become_another_photos_likelihoods(wb
     assert all(v.likelihood is b for v, b in zip(wb.scene.views, now))
     assert "Likelihood `body.png` not used" in wb.panels._scene_msg.content
     wb.open_scene("three_blocks")
+
+
+def test_clearing_or_undoing_the_strokes_puts_the_photos_own_likelihoods_back(wb):
+    """Strokes of two labels train a classifier whose likelihoods replace the photo's; Clear (or
+    undoing to one label) left them in place while the status still described the erased strokes.
+    Now the likelihoods from before painting come back, and the status says so."""
+    from workbench.viewer.brush import Stroke
+
+    wb.open_scene("three_blocks")
+    own = wb.scene.likelihood
+    truth = wb.scene.truth_labels
+
+    def paint_two():
+        for k in (1, 2):
+            ys, xs = np.nonzero(truth == k)
+            wb.brush.paint(Stroke(k, (xs[len(xs) // 2] + 0.5, ys[len(ys) // 2] + 0.5), radius=4.0))
+        wait_for(lambda: wb.brush.idle.is_set() and wb.scene.likelihood is not own, timeout=60)
+
+    paint_two()
+    e_painted = wb.objective.energy(wb.theta)
+    wb.brush.clear()
+    wait_for(lambda: wb.scene.likelihood is own, timeout=60)
+    assert wb.panels._paint_msg.content == "No strokes left. The likelihoods from before painting are back."
+    assert wb.objective.energy(wb.theta) != e_painted
+    paint_two()
+    assert wb.brush.undo()  # one label left: no classifier
+    wait_for(lambda: wb.scene.likelihood is own, timeout=60)
+    msg = wb.panels._paint_msg.content
+    assert msg.startswith("Painted ") and msg.endswith("paint a second label to classify. The likelihoods from "
+                                                       "before painting are back.")  # fmt: skip
+    assert wb.brush.undo()
+    wb.brush.idle.wait(60)
+    assert wb.scene.likelihood is own
+    wb.open_scene("three_blocks")

@@ -440,6 +440,18 @@ class Workbench:
         self.rerender()
         return True
 
+    def restore_likelihood(self, likelihood, guide, serial: int, image: np.ndarray) -> bool:
+        """Score against ``likelihood`` again (with its learned ``guide``): the shown photo's own
+        from before its strokes trained a classifier; False if the scene or photo changed."""
+        with self.lock:
+            if self.state.serial != serial or self.state.shown.image is not image:
+                return False
+            st = self.state
+            self._commit(st.with_shown(st.shown.with_likelihood(likelihood)), serial)
+            self.guide = guide
+        self.rerender()
+        return True
+
     # -- the render worker ----------------------------------------------------------------------
     def request(self, theta: np.ndarray) -> None:
         """Ask for a render of θ; only the latest request is ever rendered."""

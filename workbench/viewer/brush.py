@@ -40,6 +40,7 @@ class Brush:
         self.scribbles: Scribbles | None = None
         self._serial = -1
         self._features: tuple[object, np.ndarray] | None = None  # (image it belongs to, features)
+        self._before: tuple | None = None
         self._lock = threading.Lock()
         self.last_ms: float | None = None  # stroke → likelihoods, the last time
         self._worker = Newest(self._train, "workbench-classify")
@@ -52,6 +53,7 @@ class Brush:
         """A new scene or photo: forget the strokes (they belonged to the old image)."""
         with self._lock:
             self.scribbles, self._serial = Scribbles(*shape), serial
+            self._before = None  # (photo, likelihood, guide) before the strokes' first classifier
 
     def targets(self) -> np.ndarray | None:
         s = self.scribbles
@@ -151,27 +153,45 @@ class Brush:
     def _train_checked(self, serial: int, t0: float) -> None:
         st = self.app.state
         t = self.targets()
-        if st.serial != serial or t is None:
+        if st.serial != serial:
             return
-        present = np.unique(t[t >= 0])
-        if len(present) < 2:
-            only = st.scene.labels[present[0]]
-            self.app.panels.paint_status(f"Painted {int((t >= 0).sum())} pixels of **{only}**; paint a second "
-                                         "label to classify.")  # fmt: skip
+        present = np.unique(t[t >= 0]) if t is not None else ()
+        if len(present) < 2:  # cleared, or undone to one label: no classifier, so none of its likelihoods
+            back = " The likelihoods from before painting are back." if self._restore(serial, st) else ""
+            if len(present):
+                only = st.scene.labels[present[0]]
+                self.app.panels.paint_status(f"Painted {int((t >= 0).sum())} pixels of **{only}**; paint a second "
+                                             f"label to classify.{back}")  # fmt: skip
+            elif back:
+                self.app.panels.paint_status(f"No strokes left.{back}")
             return
         kind = self.app.panels.classifier_kind()
         image = st.shown.image
         if why := photo_size_error(image.shape[1], image.shape[0]):
             self.app.panels.paint_status(f"Not classified: {why}.")
             return
+        before = (image, st.shown.likelihood, self.app.guide)
         feats = self.features(image, kind)
         prob, _ = classify_strokes(image, t, st.scene.labels, kind, features=feats)
         # image=: dropped if another photo is shown by now (a view switch, an upload)
         if self.app.set_likelihood(prob, serial, scribbles=True, image=image):
+            with self._lock:
+                self._before = self._before or before
             self.last_ms = (time.perf_counter() - t0) * 1e3
             names = ", ".join(st.scene.labels[k] for k in present)
             self.app.panels.paint_status(f"Likelihoods from a **{kind}** on {int((t >= 0).sum())} painted pixels "
                                          f"({names}): {self.last_ms:.0f} ms after the stroke.")  # fmt: skip
+
+    def _restore(self, serial: int, st) -> bool:
+        """Put back the shown photo's likelihoods (and learned guide) from before its strokes."""
+        with self._lock:
+            b = self._before
+        if b is None or b[0] is not st.shown.image or not self.app.restore_likelihood(b[1], b[2], serial, b[0]):
+            return False
+        with self._lock:
+            if self._before is b:
+                self._before = None
+        return True
 
     def close(self) -> None:
         self._worker.close()
