@@ -62,3 +62,21 @@ def test_energies_from_threads_equal_the_sequential_ones():
     threaded = _in_threads(obj.energy, chunks)
     assert threaded == sequential
     assert obj.evaluations - evals == 75  # the counters are locked too
+
+
+def test_the_label_map_an_objective_keeps_for_its_next_call_cannot_be_edited():
+    """label_map(θ) returns the array the objective keeps for the next call at θ (energy, report,
+    other threads): a caller zeroing it changed every later E there (red team, 2026-12-21)."""
+    import pytest
+
+    sc = load_scene(DATASETS / "three_blocks")
+    obj = objective_for(sc)
+    theta = sc.parameters.values
+    e = obj.energy(theta)
+    for lm in (obj.label_map(theta), obj.label_map(theta * 1.001)):
+        with pytest.raises(ValueError, match="read-only"):
+            lm[:] = 0
+    obj.energy_and_gradient(theta)  # the gradient's render is kept too
+    with pytest.raises(ValueError, match="read-only"):
+        obj.label_map(theta)[0, 0] = 1
+    assert obj.energy(theta) == e == objective_for(sc).energy(theta)

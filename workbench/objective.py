@@ -214,6 +214,7 @@ class Objective(Problem):
             if self._last is not None and self._last[0] == key:
                 return self._last[1]
             lm = self.renderer.render(model, camera, self.label_ids)
+            lm.flags.writeable = False  # kept for the next call at this θ: a caller's edit would change it
             self._counts.add(renders=1)
             self._last = (key, lm)
         return lm
@@ -271,6 +272,7 @@ class Objective(Problem):
         lm, terms, depth = self.renderer.render_ids(model, camera, self.label_ids)
         self._counts.add(renders=1)
         with self._lock:  # label_map(θ) of the same θ need not render again
+            lm.flags.writeable = False
             self._last = (self._key(model, camera), lm)
         total = self.energy_fn.total(lm)
         bd = gradient.find_boundary(lm, terms, depth, self.likelihood.cost, camera)
