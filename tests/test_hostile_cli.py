@@ -603,3 +603,24 @@ def test_serve_refuses_an_allow_origin_that_is_no_origin(origin, capsys):
         build_parser().parse_args(["serve", "--allow-origin", origin])
     err = capsys.readouterr().err
     assert info.value.code == 2 and f"argument --allow-origin: {origin!r} is not an origin like http://host:8080" in err
+
+
+def test_synth_refuses_a_model_of_more_labels_than_a_scene_holds(tmp_path, capsys):
+    """255 labels besides background: synth wrote a scene (its truth map using 255, the
+    unlabelled value) that render and fit then refused; 300 gave a bare 'label ids must be in
+    0..255'. Both are refused now, before anything is written, naming the grammar."""
+    from workbench.model import MAX_LABELS
+
+    cam = tmp_path / "cam.toml"
+    cam.write_text('[camera]\nwidth = 64\nheight = 48\neye = [0.5, 0.5, 3.0]\ntarget = [0.5, 0.5, 0.0]\n')
+    (tmp_path / "t.properties").write_text("w = 1\n")
+    for n in (MAX_LABELS + 1, 300):
+        names = ", ".join(f"l{i}" for i in range(n))
+        rules = f'Axiom::i("box", {{1, 1, 1}}) split("x", {{{", ".join(["flt(1)"] * n)}}}){{{names}}};'
+        g = tmp_path / f"m{n}.psml"
+        g.write_text("grammar T { method main() { rules {\n" + rules + "\n} } }\n")
+        rc, err = _err(["synth", g, "--truth", tmp_path / "t.properties", "--camera", cam, "--out", tmp_path / "s"],
+                       capsys)  # fmt: skip
+        assert rc == 1 and f"error: {g}: the truth's model has {n} labels besides background; a scene holds at most " \
+                           f"{MAX_LABELS}" in err, err  # fmt: skip
+        assert not (tmp_path / "s").exists()

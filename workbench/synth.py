@@ -17,7 +17,7 @@ from scipy import ndimage
 
 from .camera import Camera
 from .io import child, result_set, write_image_atomic, write_text_atomic
-from .model import BACKGROUND, Model
+from .model import BACKGROUND, MAX_LABELS, Model
 from .overlay import label_image
 from .palette import label_colors
 from .psml import Grammar, ParameterSet, PSMLError, format_properties
@@ -144,6 +144,9 @@ def synthesize(grammar_path: str | os.PathLike, truth: dict[str, float], camera_
                         "(a quarter of the image's shorter side)", file="<synth>")  # fmt: skip
     model = g.derive(truth)
     labels = (BACKGROUND, *model.labels)
+    if len(labels) > MAX_LABELS + 1:  # label maps are 8-bit, 255 unlabelled: load_scene would refuse it
+        raise PSMLError(f"the truth's model has {len(labels) - 1} labels besides background; a scene holds at most "
+                        f"{MAX_LABELS}", file=str(grammar_path), hint="merge labels in the grammar")  # fmt: skip
     ids = {lab: k for k, lab in enumerate(labels)}
     renderer = PyrenderLabelRenderer()
     truth_maps = [renderer.render(model, c, ids) for c in cameras]
