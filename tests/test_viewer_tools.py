@@ -292,12 +292,14 @@ def test_a_change_of_scene_state_stops_a_run_and_a_step_waits_for_no_run(wb):
     wb.open_scene("three_blocks")
     wb.fitter.run(FitRequest("robust", {"seed": 0}))
     wait_for(lambda: len(wb.history) >= 2, timeout=60)
-    with pytest.raises(InputError, match="a Run is going"):
+    assert wb.panels.buttons["Step"].disabled  # greyed out on the page while the Run goes
+    with pytest.raises(InputError, match="a Run is going"):  # and refused if a page clicks it anyway
         wb.step()
     layer = np.full(wb.scene.likelihood.shape, 0.3, np.float32)
     assert wb.set_likelihood_layer("east", layer, wb.state.serial)  # an upload while it runs
     n = len(wb.history)
     wb.fitter.join()
+    assert not wb.panels.buttons["Step"].disabled
     assert not wb.fit_thread.is_alive() and wb.last_fit is None
     assert len(wb.history) <= n + 1  # at most the iteration in flight when the upload landed
     assert "the scene changed" in wb.panels._status.content

@@ -155,6 +155,13 @@ class Fitter:
 
     def _run(self, st, theta: np.ndarray, req: FitRequest) -> None:
         panels = self.app.panels
+        panels.running(True)  # Step greyed out: a refusal in the status line would be overwritten at once
+        try:
+            self._run_fit(st, theta, req, panels)
+        finally:
+            panels.running(False)
+
+    def _run_fit(self, st, theta: np.ndarray, req: FitRequest, panels) -> None:
         try:
             obj = self.objective(st, req)  # its own counters and cache
         except Exception as e:

@@ -409,6 +409,10 @@ class Panels:
             self._history.value = self._history_echo = max(0, n - 1)
             self._history.disabled = n < 2
 
+    def running(self, on: bool) -> None:
+        """A Run goes (``on``): Step is disabled meanwhile (the server refuses it too)."""
+        self.buttons["Step"].disabled = on
+
     def progress(self, value: float, running: bool) -> None:
         self._progress.value = value
         self._progress.animated = running
