@@ -376,14 +376,16 @@ def test_an_upload_for_a_scene_closed_meanwhile_is_dropped_quietly(wb):
 
 def test_unwritable_output_folders_give_a_message(wb, page):
     (wb.root / "afile").write_text("x")
-    for folder, reason in (("a" * 300, "File name too long"), ("afile/sub", "Not a directory"),
-                           ("afile", "File exists")):  # fmt: skip
+    # checked before anything is written (io.check_file_out), each with why and what to do
+    a_file = f"{wb.root / 'afile'} is a file, so no folder can be made under it; write to another file or folder"
+    for folder, reason in (("a" * 300, "cannot write here (File name too long)"), ("afile/sub", a_file),
+                           ("afile", a_file)):  # fmt: skip
         page.update(wb.panels._out, folder)
         wait_for(lambda f=folder: wb.panels._out.value == f)
         wb.panels._files_msg.content = ""
         page.update(wb.panels.buttons["Save parameters"], True)
         msg = wait_for(lambda: wb.panels._files_msg.content)
-        assert msg.startswith("**Could not write**") and reason in msg, msg
+        assert reason in msg and "Traceback" not in msg, msg
     (wb.root / "afile").unlink()
 
 

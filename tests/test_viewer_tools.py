@@ -536,8 +536,9 @@ def test_strokes_trained_on_one_photo_never_become_another_photos_likelihoods(wb
     # and the same strokes on the photo now shown do train
     wb.brush.paint(Stroke(1, (100.0, 100.0), radius=20))
     wb.brush.paint(Stroke(0, (500.0, 400.0), radius=20))
-    wait_for(lambda: wb.scene.views[1].likelihood is not before[1], timeout=60)
-    assert wb.scene.views[0].likelihood is before[0]
+    # settled: the second stroke's training may run again after the first commit
+    wait_for(lambda: wb.brush.idle.is_set() and wb.scene.views[1].likelihood is not before[1], timeout=60)
+    assert wb.brush.idle.wait(60) and wb.scene.views[0].likelihood is before[0]
     # an uploaded scribble file trained on the back photo while the front one is brought back
     import workbench.classify as classify
     from workbench.classify import scribble_palette

@@ -191,7 +191,8 @@ def check_file_out(path: str | os.PathLike, option: str | None = None) -> Path:
     (or a link to one, or to nothing) is refused: replacing it would leave its reader waiting, or
     put a regular file where a device was. ``option``: how the command line names the path."""
     path = Path(path)
-    todo = f"give {option or 'it'} the path of a file (a new name, or a regular file to replace)"
+    todo = (f"give {option} the path of a file (a new name, or a regular file to replace)" if option
+            else "write to another file or folder")
     try:
         st = os.stat(path)  # through links
     except FileNotFoundError:
