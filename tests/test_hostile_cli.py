@@ -593,6 +593,16 @@ def test_synth_refuses_a_view_name_its_scene_could_not_hold_naming_the_camera_fi
     rc, err = _err([*base, "--camera", tmp_path / "3cam.toml"], capsys)  # one view: its name names no folder
     assert rc == 0, err
     load_scene(tmp_path / "s")
+    # the Python API holds its views to the same rule
+    import tomllib
+
+    from workbench.psml import PSMLError
+    from workbench.synth import synthesize
+
+    table = tomllib.loads(cam)["camera"]
+    with pytest.raises(PSMLError, match=r"the view's name '3cam' is not one a scene takes \(letters, digits"):
+        synthesize(GRAMMARS / "house.psml", {}, [("front", table), ("3cam", table)], tmp_path / "api")
+    assert not (tmp_path / "api").exists()
 
 
 @pytest.mark.parametrize("origin", ["http://a:b", "http://a:99999", "http://a:", "http://user@a:80", "http://:80"])

@@ -213,14 +213,19 @@ def check_file_out(path: str | os.PathLike, option: str | None = None) -> Path:
         if not os.access(target.parent, os.W_OK | os.X_OK):
             raise _error(f"cannot write in {target.parent}; {todo} in a folder you can write", path)
         return target
+    _check_parents(path, f"; {todo}", f"; {todo} in a folder you can write")
+    return path
+
+
+def _check_parents(path: Path, todo: str, writable: str, hint: str | None = None, hint_w: str | None = None) -> None:
+    """The nearest existing folder above ``path`` must be a folder one can write in."""
     for up in path.absolute().parents:
         if up.exists():
             if not up.is_dir():
-                raise _error(f"{up} is a file, so no folder can be made under it; {todo}", path)
+                raise _error(f"{up} is a file, so no folder can be made under it{todo}", path, hint=hint)
             if not os.access(up, os.W_OK | os.X_OK):
-                raise _error(f"cannot write in {up}; {todo} in a folder you can write", path)
-            break
-    return path
+                raise _error(f"cannot write in {up}{writable}", path, hint=hint_w)
+            return
 
 
 def _atomic(path: str | os.PathLike, data: bytes) -> Path:
@@ -321,14 +326,7 @@ def check_out(out: str | os.PathLike) -> Path:
     if out.is_symlink() and not out.exists():
         raise _error("the output path is a symbolic link to nothing", out,
                      hint="remove the link, or give --out a folder")  # fmt: skip
-    for up in out.absolute().parents:
-        if up.exists():
-            if not up.is_dir():
-                raise _error(f"{up} is a file, so no folder can be made under it", out,
-                             hint="give --out a folder path")  # fmt: skip
-            if not os.access(up, os.W_OK | os.X_OK):
-                raise _error(f"cannot write in {up}", out, hint="give --out a folder you can write")
-            break
+    _check_parents(out, "", "", hint="give --out a folder path", hint_w="give --out a folder you can write")
     return out
 
 

@@ -22,6 +22,7 @@ from .overlay import label_image
 from .palette import label_colors
 from .psml import Grammar, ParameterSet, PSMLError, format_properties
 from .render.pyrender_backend import _GL_LOCK, _import_pyrender
+from .scene import VIEW_NAME_RULE, is_view_name
 
 
 @dataclass(frozen=True)
@@ -137,6 +138,8 @@ def synthesize(grammar_path: str | os.PathLike, truth: dict[str, float], camera_
     names = [n.lower() for n, _ in views]
     if len(views) > 1 and (len(set(names)) < len(names) or "" in names):
         raise PSMLError(f"views need different, non-empty names; got {', '.join(map(repr, names))}", file="<synth>")
+    if len(views) > 1 and (bad := next((n for n, _ in views if not is_view_name(n)), None)) is not None:
+        raise PSMLError(f"the view's name {bad!r} is not one a scene takes ({VIEW_NAME_RULE})", file="<synth>")
     cameras = [camera_from_dict(t, str(final / "scene.toml")) for _, t in views]
     shortest = min(min(c.width, c.height) for c in cameras)
     if not 0 <= blur_sigma <= shortest / 4:  # what load_scene will accept

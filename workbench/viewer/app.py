@@ -371,7 +371,7 @@ class Workbench:
         scene; False if another scene was opened since ``serial`` (or, with ``image``, another
         photo is shown)."""
         with self.lock:
-            if self.state.serial != serial or (image is not None and self.state.shown.image is not image):
+            if self._stale(serial, image):
                 return False
             st = self.state
             s = st.shown
@@ -427,7 +427,7 @@ class Workbench:
         ``scribbles``: they come from the strokes painted in the page (which stay); ``guide``:
         (learned guided stage, its :meth:`LearnedGuide.photo_of`) of a stored classifier."""
         with self.lock:
-            if self.state.serial != serial or (image is not None and self.state.shown.image is not image):
+            if self._stale(serial, image):
                 return False
             st = self.state
             s = st.shown
@@ -440,11 +440,16 @@ class Workbench:
         self.rerender()
         return True
 
+    def _stale(self, serial: int, image: np.ndarray | None) -> bool:
+        """Work begun for scene ``serial`` (and, given, the photo ``image``) that the state on
+        screen has moved past: another scene, or another photo shown (a view switch, an upload)."""
+        return self.state.serial != serial or (image is not None and self.state.shown.image is not image)
+
     def restore_likelihood(self, likelihood, guide, serial: int, image: np.ndarray) -> bool:
         """Score against ``likelihood`` again (with its learned ``guide``): the shown photo's own
         from before its strokes trained a classifier; False if the scene or photo changed."""
         with self.lock:
-            if self.state.serial != serial or self.state.shown.image is not image:
+            if self._stale(serial, image):
                 return False
             st = self.state
             self._commit(st.with_shown(st.shown.with_likelihood(likelihood)), serial)
