@@ -634,3 +634,44 @@ def test_synth_refuses_a_model_of_more_labels_than_a_scene_holds(tmp_path, capsy
         assert rc == 1 and f"error: {g}: the truth's model has {n} labels besides background; a scene holds at most " \
                            f"{MAX_LABELS}" in err, err  # fmt: skip
         assert not (tmp_path / "s").exists()
+
+
+def test_check_warns_of_more_labels_than_a_scene_holds(tmp_path, capsys):
+    """check said "ok" for a grammar of 255 labels, which synth, render and scenes then refuse:
+    it still says ok (the grammar is fine) but warns first, naming the count and the limit."""
+    from workbench.model import MAX_LABELS
+
+    for n, warned in ((MAX_LABELS, False), (MAX_LABELS + 1, True)):
+        names = ", ".join(f"l{i}" for i in range(n))
+        g = tmp_path / f"m{n}.psml"
+        g.write_text("grammar T { method main() { rules {\n"
+                     f'Axiom::i("box", {{1, 1, 1}}) split("x", {{{", ".join(["flt(1)"] * n)}}}){{{names}}};'
+                     "\n} } }\n")  # fmt: skip
+        assert main(["check", str(g)]) == 0
+        out = capsys.readouterr().out
+        warning = f"{g}: warning: the model at the properties' values has {n} labels; a scene, a render and synth " \
+                  f"hold at most {MAX_LABELS} besides background"  # fmt: skip
+        assert (warning in out) is warned, out
+        assert f"{g}: ok: {n} visible terminal(s)" in out
+
+
+def test_scribbles_of_another_size_are_refused_from_the_header(tmp_path, capsys):
+    """A scribble file of the wrong size was decoded whole before its size was compared (a
+    large one cost its decode first): now the header decides. Its pixel data is cut short here,
+    so a decode would fail with another message; both commands name both files and sizes."""
+    import io as _io
+
+    from PIL import Image
+
+    buf = _io.BytesIO()
+    Image.fromarray(np.random.default_rng(0).integers(0, 255, (300, 400, 4), np.uint8)).save(buf, "PNG")
+    (tmp_path / "cut.png").write_bytes(buf.getvalue()[:2000])  # header whole, pixels cut
+    photo = DATASETS / "facade" / "input.png"
+    message = f"{tmp_path / 'cut.png'}: the scribbles are 400×300, the photo {photo} is 640×480: paint them on that photo"
+    for argv in (["parse", photo, "--grammar", GRAMMARS / "artdeco.psml", "--quick", "--scribbles",
+                  tmp_path / "cut.png", "--out", tmp_path / "o"],
+                 ["classify", photo, "--scribbles", tmp_path / "cut.png", "--labels", "wall,window",
+                  "--out", tmp_path / "o"]):  # fmt: skip
+        rc, err = _err(argv, capsys)
+        assert rc == 1 and message in err, err
+    assert not (tmp_path / "o").exists()

@@ -279,14 +279,29 @@ def make_classifier(kind: str, labels: tuple[str, ...], **settings) -> PixelClas
     return CLASSIFIERS[kind](tuple(labels), **settings)
 
 
+def scribble_size_error(sw: int, sh: int, image_shape: tuple[int, ...], photo: str | None = None) -> str | None:
+    """Why scribbles of sw×sh cannot go with an image of ``image_shape`` (None when they can)."""
+    h, w = image_shape[:2]
+    if (sh, sw) == (h, w):
+        return None
+    if photo is not None:
+        return f"the scribbles are {sw}×{sh}, the photo {photo} is {w}×{h}: paint them on that photo, at its size"
+    return f"scribbles are {sw}×{sh}, the image is {w}×{h}: draw them on the same image"
+
+
+def read_scribbles(path, image: np.ndarray, photo: str) -> np.ndarray:
+    """A scribble image (RGBA) for ``image`` (read from the file ``photo``): another size is
+    refused from the file's header, before a pixel is decoded."""
+    from .io import read_image
+
+    return read_image(path, mode="RGBA", check=lambda sw, sh: scribble_size_error(sw, sh, image.shape, photo))
+
+
 def check_scribbles(scribbles: np.ndarray, image: np.ndarray, names: tuple[str, str] | None = None) -> None:
     """Refuse scribbles of another size than the image (``names``: their files, for the message)."""
-    if scribbles.shape[:2] != image.shape[:2]:
-        sw, sh, w, h = scribbles.shape[1], scribbles.shape[0], image.shape[1], image.shape[0]
-        if names:
-            raise ValueError(f"{names[0]}: the scribbles are {sw}×{sh}, the photo {names[1]} is {w}×{h}: paint "
-                             "them on that photo, at its size")  # fmt: skip
-        raise ValueError(f"scribbles are {sw}×{sh}, the image is {w}×{h}: draw them on the same image")
+    why = scribble_size_error(scribbles.shape[1], scribbles.shape[0], image.shape, names[1] if names else None)
+    if why:
+        raise ValueError(f"{names[0]}: {why}" if names else why)
 
 
 def classify_scribbles(image: np.ndarray, scribbles: np.ndarray, labels: tuple[str, ...],

@@ -58,8 +58,7 @@ def cmd_classify(args) -> int:
 
 
 def _train_on_scribbles(args):
-    from .classify import classify_scribbles, read_photo
-    from .io import read_image
+    from .classify import classify_scribbles, read_photo, read_scribbles
 
     if not args.image or not args.scribbles:
         raise ValueError("give a photo and its --scribbles S.png (or --dataset DIR to train on labelled photos)")
@@ -76,7 +75,7 @@ def _train_on_scribbles(args):
     else:
         raise ValueError("give the labels: --labels wall,window,... or --scene scene.toml")
     image = read_photo(args.image)
-    scribbles = read_image(args.scribbles, mode="RGBA")
+    scribbles = read_scribbles(args.scribbles, image, str(args.image))
     kind = args.classifier or "forest"
     prob, clf = classify_scribbles(image, scribbles, labels, kind, names=(str(args.scribbles), str(args.image)))
     about = {"classifier": kind, "scribbled_pixels": clf.trained_on, "image": str(args.image),

@@ -297,7 +297,6 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
     a stage trained for another grammar's text, ``guided`` is the fusion and ``note`` says why."""
     from .classify import photo_size_error, read_photo
     from .guided import guided_labels
-    from .io import read_image
     from .likelihood import from_probabilities
     from .scene import Scene
 
@@ -310,11 +309,10 @@ def parse(photo, grammar_path, *, classifier=None, scribbles=None, labels: tuple
         classifier, guided = stored.classifier, stored.guided
     names = None
     if isinstance(scribbles, (str, Path)):
-        from .classify import check_scribbles
+        from .classify import read_scribbles
 
         names = (str(scribbles), str(photo) if isinstance(photo, (str, Path)) else "given")
-        scribbles = read_image(scribbles, mode="RGBA")
-        check_scribbles(scribbles, image, names)  # now, not after seconds of the classifier's features
+        scribbles = read_scribbles(scribbles, image, names[1])  # now, not after seconds of the classifier's features
     h, w = image.shape[:2]
     grammar = A.grammar_for(w, h, grammar_path, labels)
     if classifier is not None:  # before seconds of features

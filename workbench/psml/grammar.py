@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ..io import MAX_TEXT_BYTES, read_bytes_limited
-from ..model import Model, ModelBatch
+from ..model import MAX_LABELS, Model, ModelBatch
 from . import ast
 from .errors import PSMLError, PSMLWarning
 from .interp import Derivation, Interpreter, Limits
@@ -107,6 +107,11 @@ class Grammar:
         once): what ``workbench check`` and the browser's Apply do first."""
         d = self.derivation(cancel=cancel)
         d.warnings.extend(_unread(self.program, d.params))
+        if len(d.model.labels) > MAX_LABELS:  # a grammar may, but no scene, render or synth can hold it
+            d.warnings.append(PSMLWarning(
+                f"the model at the properties' values has {len(d.model.labels)} labels; a scene, a render and "
+                f"synth hold at most {MAX_LABELS} besides background (label maps are 8-bit, 255 is "
+                "unlabelled): merge labels to use it in one", self.file, None, None))  # fmt: skip
         if self.overlay is not None:
             d.warnings.extend(_unused(self.overlay, d.params))
         params = ParameterSet(tuple(
