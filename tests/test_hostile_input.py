@@ -371,3 +371,15 @@ def test_huge_positions_and_long_symbols_are_positioned_errors():
 
     with pytest.raises(PSMLError, match="zfar"):
         camera_from_dict({"width": 10, "height": 10, "eye": [0, 0, 5], "target": [0, 0, 0], "zfar": 1e308})
+
+
+def test_names_from_the_page_keep_their_letters_and_lose_their_markup():
+    """`shown` quotes a name inside markdown backticks: any script's letters and digits stay
+    (Export showed `dé/ü` as `d_/_`), markup, control, bidirectional-override and combining
+    characters and an undecodable byte's surrogate do not."""
+    from workbench.viewer.inputs import shown
+
+    assert shown("dé/ü 東京-2") == "dé/ü 東京-2"
+    assert shown("a`b\u202eX*[y](z)") == "a_b_X__y_(z)"
+    assert shown("caf\udce9") == "caf_" and shown("e\u0301") == "e_"
+    assert shown("x" * 130) == "x" * 120 + "…"

@@ -142,11 +142,14 @@ def _encodable(value):
     return value
 
 
-_SAFE = re.compile(r"[^A-Za-z0-9._ ()+/:-]")
+# letters and digits of any script (a folder named `dé` is shown as itself, not `d_`); no markup,
+# control, format (bidirectional overrides) or combining characters, no undecodable bytes' surrogates
+_SAFE = re.compile(r"[^\w._ ()+/:-]")
 
 
 def shown(name: object, limit: int = 120) -> str:
-    """A name (or path) safe inside markdown backticks: plain characters only, at most ``limit``."""
+    """A name (or path) safe inside markdown backticks: letters, digits and a few plain marks
+    only (anything else becomes ``_``), at most ``limit`` characters."""
     text = _SAFE.sub("_", str(name))
     return text[:limit] + ("…" if len(text) > limit else "")
 
