@@ -269,10 +269,14 @@ def test_a_scene_start_outside_its_bounds_names_its_file_and_line(tmp_path):
 
 
 def test_set_values_must_be_finite(capsys):
+    # a malformed option: argparse's usage error and exit code 2, as for --gamma nan (it was 1)
     from workbench.cli import main
 
-    assert main(["render", str(DATASETS / "three_blocks"), "--set", "building.width=nan", "--out", "/nonexistent"]) == 1
-    assert "--set 'building.width=nan': expected NAME=NUMBER (a finite number)" in capsys.readouterr().err
+    for value in ("building.width=nan", "building.width", "=3", "building.width=abc"):
+        with pytest.raises(SystemExit) as info:
+            main(["render", str(DATASETS / "three_blocks"), "--set", value, "--out", "/nonexistent"])
+        err = capsys.readouterr().err
+        assert info.value.code == 2 and f"argument --set: {value!r}: expected NAME=NUMBER (a finite number)" in err
 
 
 # -- what a red-team pass found ----------------------------------------------------------------
@@ -322,6 +326,9 @@ def _cli(argv, capsys) -> tuple[int, str]:
     (["fit", "SCENE", "--workers", "0", "--out", "O"], 2, "--workers: '0': must be"),
     (["render", "SCENE", "--set", "building.width=1e308", "--out", "O"], 1,
      "--set building.width=1e+308 lies outside its bounds [6, 14]"),
+    (["render", "SCENE", "--set", "building.width=100", "--out", "O"], 1,  # where to widen them: the scene's file
+     "hint: widen building.width.min / building.width.max in " + str(DATASETS / "three_blocks" / "init.properties")
+     + " (the scene's properties)"),
     (["serve", "--port", "-1"], 2, "--port: '-1': must be a finite number ≥ 0 and ≤ 65535"),
     (["serve", "--port", "99999"], 2, "--port: '99999'"),
     (["serve", "--host", "203.0.113.5", "--port", "0"], 1, "203.0.113.5 is not an address of this machine"),

@@ -198,3 +198,19 @@ def test_a_brace_never_closed_is_pointed_at_when_the_text_ends():
     # the innermost one is named
     assert e.hint == "the '{' at line 2, column 19 is never closed", e.hint
     assert text.splitlines()[1][18] == "{"
+
+
+def test_a_grammar_copied_away_from_its_properties_file_says_where_to_put_it(tmp_path):
+    """A new user copied house.psml out of grammars/: its useattributes() file was not found, with
+    no hint, and --properties did not help. The error now says what to copy where."""
+    from conftest import GRAMMARS
+
+    from workbench.psml import PSMLError, load_grammar
+
+    (tmp_path / "house.psml").write_text((GRAMMARS / "house.psml").read_text())
+    with pytest.raises(PSMLError) as info:
+        load_grammar(tmp_path / "house.psml").check()
+    e = info.value
+    assert e.message == f"properties file 'house.properties' not found (looked in {tmp_path})"
+    assert e.hint == ("copy house.properties into that folder (the shipped grammars' files are in grammars/); "
+                      "--properties adds a layer over it, it does not replace it")

@@ -282,7 +282,35 @@ def test_a_fit_that_ended_above_its_lowest_energy_says_where_that_was():
 
     assert lowest_note(res([3.0, 1.0, 2.0, 2.5]), 100) == ("; E was lowest at iteration 1 (100.0, against 250.0 at "
                                                              "the end): the history slider goes back there")  # fmt: skip
+    assert lowest_note(res([3.0, 1.0, 2.0, 2.5]), 100, {0: 4, 1: 5, 2: 6, 3: 7}).endswith(": history entry 5 goes "
+                                                                                       "back there")  # fmt: skip
     assert lowest_note(res([3.0, 2.0, 1.0]), 100) == "" and lowest_note(res([3.0]), 100) == ""
+
+
+def test_a_run_after_a_step_names_the_history_entry_of_its_lowest_energy(wb):
+    """A new user's find: after a Step, a Run's "lowest at iteration 11" was the history
+    slider's entry 13 (the start and the Step come first). The note now names the entry; Stop is
+    greyed out unless a Run goes."""
+    import re
+
+    from workbench.viewer.fitting import FitRequest
+
+    wb.open_scene("three_blocks")
+    assert wb.panels.buttons["Stop"].disabled
+    req = FitRequest("gd", {"gamma": 0.5, "eps": 1e-7, "gradient": "exact", "max_iter": 8})
+    wb.fitter.step(req)
+    assert len(wb.history) == 2  # the start and the Step
+    wb.fitter.run(req)
+    wb.fitter.join()
+    assert wb.panels.buttons["Stop"].disabled  # (enabled while a Run goes: the test below)
+    msg = wb.panels._status.content
+    m = re.search(r"E was lowest at iteration (\d+) \(([\d,.]+), against [\d,.]+ at the end\): history entry (\d+)", msg)
+    assert m, msg  # with γ = 0.5 plain gd climbs here (its E: 0.78, 1.65, 0.22, 1.21, … from θ0)
+    i, low, at = int(m[1]), float(m[2].replace(",", "")), int(m[3])
+    assert at == i + 2  # the Run's iteration 0 is entry 2, after the start and the Step
+    energies = [e.energy for e in wb.history]
+    assert abs(energies[at] - low) <= 0.05 + 1e-9 * low and energies[at] == min(energies[2:])
+    wb.fitter.reset()
 
 
 def test_a_change_of_scene_state_stops_a_run_and_a_step_waits_for_no_run(wb):
@@ -293,6 +321,7 @@ def test_a_change_of_scene_state_stops_a_run_and_a_step_waits_for_no_run(wb):
     wb.fitter.run(FitRequest("robust", {"seed": 0}))
     wait_for(lambda: len(wb.history) >= 2, timeout=60)
     assert wb.panels.buttons["Step"].disabled  # greyed out on the page while the Run goes
+    assert not wb.panels.buttons["Stop"].disabled  # and Stop, greyed out before, is not
     with pytest.raises(InputError, match="a Run is going"):  # and refused if a page clicks it anyway
         wb.step()
     layer = np.full(wb.scene.likelihood.shape, 0.3, np.float32)

@@ -17,18 +17,21 @@ from .psml import PSMLError
 DEFAULT_SCENE = Path(__file__).resolve().parent.parent / "datasets" / "three_blocks" / "scene.toml"
 
 
-def _sets(pairs: list[str] | None) -> dict[str, float]:
-    out = {}
-    for item in pairs or []:
-        key, sep, value = item.partition("=")
-        try:
-            if not sep or not math.isfinite(v := float(value)):
-                raise ValueError
-            out[key.strip()] = v
-        except ValueError:
-            raise PSMLError(f"--set {item!r}: expected NAME=NUMBER (a finite number), e.g. building.width=10",
-                            file="<command line>") from None  # fmt: skip
-    return out
+def _sets(pairs: list[tuple[str, float]] | None) -> dict[str, float]:
+    return dict(pairs or [])
+
+
+def _set_pair(item: str) -> tuple[str, float]:
+    """An argparse ``type`` for ``--set``: NAME=NUMBER, the number finite (a malformed option
+    exits 2, as argparse's own errors do)."""
+    key, sep, value = item.partition("=")
+    try:
+        if not sep or not key.strip() or not math.isfinite(v := float(value)):
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{item!r}: expected NAME=NUMBER (a finite number), e.g. "
+                                         "building.width=10") from None  # fmt: skip
+    return key.strip(), v
 
 
 def _number(kind: type, lo: float | None = None, *, above: bool = False, hi: float | None = None):
@@ -58,13 +61,14 @@ BLOBS = _number(int, 0, hi=10_000)  # synth's noise blobs per label: each is a p
 PORT = _number(int, 0, hi=65535)
 
 
-def _check_bounds(values: dict[str, float], params, where: str) -> None:
-    """``--set`` values must lie in the parameters' own bounds, as properties values must."""
+def _check_bounds(values: dict[str, float], params, where: str, widen: str = "a --properties file") -> None:
+    """``--set`` values must lie in the parameters' own bounds, as properties values must
+    (``widen``: where a user can widen them)."""
     for k, v in values.items():
         p = params[k]
         if not p.min <= v <= p.max:
             raise PSMLError(f"--set {k}={v:g} lies outside its bounds [{p.min:g}, {p.max:g}] in {where}",
-                            file="<command line>", hint=f"widen {k}.min / {k}.max in a properties file")  # fmt: skip
+                            file="<command line>", hint=f"widen {k}.min / {k}.max in {widen}")  # fmt: skip
 
 
 def _check_names(values: dict[str, float], names, where: str) -> None:
@@ -97,6 +101,11 @@ def cmd_derive(args) -> int:
     from .psml import load_grammar
 
     g = load_grammar(args.grammar, args.properties)
+    if g.overlay is not None:  # a misspelt key there changes nothing: say so, as check does
+        from .psml.grammar import unused_keys
+
+        for w in unused_keys(g.overlay, g.parameters.names):
+            print(w, file=sys.stderr)
     values = _sets(args.set)
     _check_names(values, g.parameters.names, args.grammar)
     _check_bounds(values, g.parameters, args.grammar)
@@ -124,7 +133,9 @@ def _scene_and_theta(args):
     scene = load_scene(args.scene)
     values = _sets(args.set)
     _check_names(values, scene.parameters.names, str(scene.path))
-    _check_bounds(values, scene.parameters, str(scene.path))
+    layer = scene.grammar.overlay  # the scene's own properties file, which a scene's bounds come from last
+    _check_bounds(values, scene.parameters, str(scene.path), f"{layer.file} (the scene's properties)" if layer is not None
+                  else "the properties file the grammar's useattributes reads")  # fmt: skip
     theta = scene.parameters.with_values(values).values
     return scene, theta
 
@@ -312,10 +323,12 @@ def cmd_synth(args) -> int:
     from .psml import load_grammar
 
     names = load_grammar(args.grammar).parameters.names
+    _known_keys(truth_p, names, args.grammar, "truth")
     truth = {n: truth_p.number(n) for n in names if n in truth_p}
     init = None
     if args.init:
         ip = read_properties(args.init)
+        _known_keys(ip, names, args.grammar, "starting guess")
         init = {n: ip.number(n) for n in names if n in ip}
     noise = Noise(shift=args.shift, morph=args.morph, blobs=args.blobs, blob_radius=args.blob_radius)
     path = synthesize(args.grammar, truth, table, args.out, init=init, blur_sigma=args.blur,
@@ -324,32 +337,47 @@ def cmd_synth(args) -> int:
     return 0
 
 
+def _known_keys(layer, names, grammar, what: str) -> None:
+    """A truth or starting-guess file whose key no parameter of the grammar has is refused at that
+    key: the value meant for it would be silently replaced by the grammar's default."""
+    from .psml.grammar import unknown_keys
+
+    if bad := unknown_keys(layer, names):
+        key, guess, (line, column) = bad[0]
+        raise PSMLError(f"{key!r} is no parameter of {Path(grammar).name}, so the {what} would keep its "
+                        f"default{guess}", file=layer.file, line=line, column=column,
+                        hint="give the grammar's parameter names (workbench check lists them), or leave the key "
+                        "out")  # fmt: skip
+
+
 def register(sub) -> None:
     """Add the pipeline's sub-commands to ``sub`` (an argparse sub-parser group)."""
     from .optimize import METHODS
     from .optimize.gd import GRADIENTS
 
     c = sub.add_parser("check", help="parse and derive a grammar once; print diagnostics")
-    c.add_argument("grammar")
+    c.add_argument("grammar", help="a .psml grammar file")
     c.add_argument("--properties", help="a properties layer read before the grammar's own")
     c.set_defaults(func=cmd_check)
 
     c = sub.add_parser("derive", help="build the model; JSON of parameters and terminals")
-    c.add_argument("grammar")
-    c.add_argument("--properties")
-    c.add_argument("--set", action="append", metavar="K=V", help="set a parameter (full name)")
+    c.add_argument("grammar", help="a .psml grammar file")
+    c.add_argument("--properties", help="a properties layer read before the grammar's own")
+    c.add_argument("--set", action="append", metavar="K=V", type=_set_pair,
+                   help="set a parameter (its full name, as check lists them) to a number")  # fmt: skip
     c.add_argument("--json", metavar="F", help="write the JSON here instead of stdout")
     c.add_argument("--out", metavar="MODEL.glb", help="export the model (.glb, .obj, .ply, .stl) too")
     c.set_defaults(func=cmd_derive)
 
     c = sub.add_parser("render", help="label masks, overlay and energy of a scene at θ")
-    c.add_argument("scene")
-    c.add_argument("--set", action="append", metavar="K=V")
-    c.add_argument("--out", required=True, metavar="DIR")
+    c.add_argument("scene", help="a scene folder, or its scene.toml")
+    c.add_argument("--set", action="append", metavar="K=V", type=_set_pair,
+                   help="set a parameter (its full name) instead of the scene's θ0")  # fmt: skip
+    c.add_argument("--out", required=True, metavar="DIR", help="the folder to write the result set into")
     c.set_defaults(func=cmd_render)
 
     c = sub.add_parser("fit", help="estimate θg for a scene")
-    c.add_argument("scene")
+    c.add_argument("scene", help="a scene folder, or its scene.toml")
     c.add_argument(
         "--method",
         default="robust",
@@ -358,7 +386,7 @@ def register(sub) -> None:
         "search; cmaes: the same without restarts; gd: the paper's gradient descent (on the "
         "exact gradient); lbfgs: L-BFGS-B on the exact gradient (local)",
     )
-    c.add_argument("--set", action="append", metavar="K=V", help="override θ0")
+    c.add_argument("--set", action="append", metavar="K=V", type=_set_pair, help="override θ0")
     c.add_argument("--seed", type=SEED, default=0)
     c.add_argument("--gamma", type=POSITIVE, help="gd step factor γ")
     c.add_argument("--eps", type=NONNEGATIVE, help="gd stop when |ΔE| per pixel < ε")

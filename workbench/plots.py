@@ -1,4 +1,4 @@
-"""energy.png: energy per iteration with small overlay snapshots along the curve (paper fig. 5g)."""
+"""energy.png: energy per iteration, with overlay snapshots of numbered points on the curve (paper fig. 5g)."""
 
 from __future__ import annotations
 
@@ -17,26 +17,30 @@ def energy_plot(scene, objective, history, path: Path, snapshots: int = 4) -> No
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from matplotlib.offsetbox import AnnotationBbox, OffsetImage
 
     its = np.array([h.index for h in history])
     es = np.array([h.energy for h in history]) * objective.npix
-    fig, ax = plt.subplots(figsize=(8, 4.2), dpi=100)
+    picks = sorted(set(np.linspace(0, len(history) - 1, min(snapshots, len(history))).astype(int)))
+    # the snapshots in a row of their own above the curve, numbered where they sit on it: drawn
+    # on the plot they hid its axis labels and whatever the curve did under them
+    fig = plt.figure(figsize=(8, 5.4), dpi=100)
+    grid = fig.add_gridspec(2, max(len(picks), 1), height_ratios=(1.0, 1.7))
+    ax = fig.add_subplot(grid[1, :])
     ax.plot(its, es, "-o", ms=2.5, lw=1.2, color="#1f77b4")
+    if es.size and es.min() > 0 and es.max() > 4 * es.min():  # a fall over decades reads on a log scale
+        ax.set_yscale("log")
     ax.set_xlabel("iteration")
     ax.set_ylabel("energy  E(θg) = Σ −log p")
-    ax.set_title(f"{printable(Path(scene.path).parent.name)}: {len(history) - 1} iterations")
     ax.grid(alpha=0.3)
-    if len(history) > 1:
-        ax.set_ylim(es.min() - 0.05 * np.ptp(es), es.max() + 0.45 * max(np.ptp(es), 1e-9))
-    picks = sorted(set(np.linspace(0, len(history) - 1, min(snapshots, len(history))).astype(int)))
-    zoom = 110 / max(scene.camera.width, 1)
-    for k in picks:
+    fig.suptitle(f"{printable(Path(scene.path).parent.name)}: {len(history) - 1} iterations")
+    for n, k in enumerate(picks, 1):
         h = history[k]
-        img = overlay(scene.image, objective.label_map(h.theta), scene.labels)
-        box = AnnotationBbox(OffsetImage(img, zoom=zoom), (its[k], es[k]), xybox=(0, 45),
-                             boxcoords="offset points", pad=0.2, arrowprops={"arrowstyle": "-"})  # fmt: skip
-        ax.add_artist(box)
+        ax.plot(its[k], es[k], "o", ms=7, mfc="none", mec="#d62728", mew=1.5)
+        ax.annotate(str(n), (its[k], es[k]), xytext=(5, 5), textcoords="offset points", color="#d62728")
+        thumb = fig.add_subplot(grid[0, n - 1])
+        thumb.imshow(overlay(scene.image, objective.label_map(h.theta), scene.labels))
+        thumb.set_title(f"{n}: iteration {its[k]}, E {es[k]:,.0f}", fontsize=8)
+        thumb.set_axis_off()
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")

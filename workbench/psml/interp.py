@@ -168,7 +168,9 @@ class Interpreter:
             cached = self._files.get(key)
         if cached is None:
             if not path.is_file():
-                raise _error(self.program, f"properties file {name!r} not found (looked in {self.base_dir})", pos)
+                raise _error(self.program, f"properties file {name!r} not found (looked in {self.base_dir})", pos,
+                             hint=f"copy {name} into that folder (the shipped grammars' files are in grammars/); "
+                             "--properties adds a layer over it, it does not replace it")  # fmt: skip
             cached = read_properties(path)
             with self._files_lock:
                 cached = self._files.setdefault(key, cached)

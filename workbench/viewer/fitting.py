@@ -61,16 +61,18 @@ def ended(req: FitRequest, res: FitResult) -> str:
     return f"converged after {n} iterations" if req.method in ITERATION_LIMITED else f"finished ({n} iterations)"
 
 
-def lowest_note(res: FitResult, npix: int) -> str:
+def lowest_note(res: FitResult, npix: int, positions: dict[int, int] | None = None) -> str:
     """Where a fit ended above the lowest E it passed (plain gd can climb: its step is fixed),
-    which iteration that was, so the history slider can go back; else nothing."""
+    which iteration that was and, from ``positions`` (iteration → its history entry; the history
+    also holds the Steps and Runs before this one), where the history slider finds it."""
     energies = np.array([h.energy for h in res.history])
     if len(energies) < 2 or energies[-1] <= energies.min() * (1 + 1e-9):
         return ""
     k = int(energies.argmin())
     low, end = energies[k] * npix, energies[-1] * npix
-    return (f"; E was lowest at iteration {res.history[k].index} ({low:,.1f}, against {end:,.1f} at the end): "
-            "the history slider goes back there")
+    i = res.history[k].index
+    where = f"history entry {positions[i]}" if positions and i in positions else "the history slider"
+    return f"; E was lowest at iteration {i} ({low:,.1f}, against {end:,.1f} at the end): {where} goes back there"
 
 
 class Fitter:
@@ -96,14 +98,15 @@ class Fitter:
         self._stop.set()
         self._stepper = None
 
-    def _append(self, st, obj, theta: np.ndarray, energy: float, what: str) -> bool:
-        """Add an entry unless the session changed since ``st`` (then the entry is not this one's)."""
+    def _append(self, st, obj, theta: np.ndarray, energy: float, what: str) -> int | None:
+        """Add an entry unless the session changed since ``st`` (then the entry is not this one's,
+        and None is returned); returns its position in the history."""
         entry = Entry(np.array(theta[: obj.n_model], float), float(energy), cameras_at(obj, theta), what)
         with self.app.lock:
             if not self.app.state.same_state(st):
-                return False
+                return None
             self.history = (*self.history, entry)
-            return True
+            return len(self.history) - 1
 
     def objective(self, st, req: FitRequest):
         return objective_for(st.scene, st.objective.renderer, fit_view=req.fit_view, fixed=req.fixed)
@@ -135,7 +138,7 @@ class Fitter:
             self.app.panels.fit_status(f"{req.method}: nothing left to do (converged)")
             return float(self.app.last_energy or 0.0)
         self.seconds += time.perf_counter() - t0
-        if not self._append(st, obj, step.theta, step.energy * obj.npix, f"step ({req.method})"):
+        if self._append(st, obj, step.theta, step.energy * obj.npix, f"step ({req.method})") is None:
             return float(self.app.last_energy or 0.0)  # the scene changed while it ran
         self._publish(step.theta, obj)
         if obj.view is not None:  # the stepped view becomes the scene's camera (the next Step starts there)
@@ -171,9 +174,12 @@ class Fitter:
         panels.progress(0.0 if limit else 100.0, running=True)  # no known end: an animated full bar
         panels.fit_status(f"{req.method}: starting…")
 
+        positions: dict[int, int] = {}  # iteration → its history entry, for the note on the lowest E
+
         def on_iteration(it: Iteration) -> None:
-            if not self._append(st, obj, it.theta, it.energy * obj.npix, req.method):
+            if (at := self._append(st, obj, it.theta, it.energy * obj.npix, req.method)) is None:
                 return
+            positions[it.index] = at
             self._publish(it.theta, obj)
             if limit:
                 panels.progress(min(100.0, 100.0 * it.index / limit), running=True)
@@ -200,7 +206,7 @@ class Fitter:
         if obj.view is not None:
             self.app.set_camera(cameras_at(obj, res.theta), st.serial)
         panels.fit_status(f"{req.method}: {ended(req, res)} in {res.seconds:.1f} s, {res.renders} renders"
-                          + lowest_note(res, obj.npix))  # fmt: skip
+                          + lowest_note(res, obj.npix, positions))  # fmt: skip
 
     def stop(self) -> None:
         self._stop.set()

@@ -75,6 +75,7 @@ class Panels:
             self._param_msg = gui.add_markdown("")
         with tabs.add_tab("Fit"):
             b_step, b_run, b_stop, b_reset = (self._button(n) for n in ("Step", "Run", "Stop", "Reset"))
+            b_stop.disabled = True  # until a Run goes (``running``)
             self._status = gui.add_markdown("*ready*")
             self._progress = gui.add_progress_bar(0.0, animated=False)
             self._plot = gui.add_uplot(
@@ -410,8 +411,9 @@ class Panels:
             self._history.disabled = n < 2
 
     def running(self, on: bool) -> None:
-        """A Run goes (``on``): Step is disabled meanwhile (the server refuses it too)."""
+        """A Run goes (``on``): Step is disabled meanwhile (the server refuses it too), Stop only then enabled."""
         self.buttons["Step"].disabled = on
+        self.buttons["Stop"].disabled = not on
 
     def progress(self, value: float, running: bool) -> None:
         self._progress.value = value
