@@ -80,3 +80,51 @@ def test_the_label_map_an_objective_keeps_for_its_next_call_cannot_be_edited():
     with pytest.raises(ValueError, match="read-only"):
         obj.label_map(theta)[0, 0] = 1
     assert obj.energy(theta) == e == objective_for(sc).energy(theta)
+
+
+_CLOSED_ELSEWHERE = """
+import threading
+from workbench.render import gl_backend as G
+from workbench.scene import load_scene
+
+s = load_scene({scene!r})
+model, ids = s.grammar.derive(), {{l: k + 1 for k, l in enumerate(s.labels[1:])}}
+want = G.GLLabelRenderer().render(model, s.camera, ids)
+# 1. a drawn on the main thread, closed on another: the main thread's next bind flushed a's
+# freed context (a segfault before the fix)
+a, b = G.GLLabelRenderer(), G.GLLabelRenderer()
+a.render(model, s.camera, ids)
+pa = a._platform
+t = threading.Thread(target=a.close)
+t.start(); t.join()
+assert (b.render(model, s.camera, ids) == want).all()
+assert pa._context is None and not getattr(G, "_DOOMED", ())  # freed, once no thread had it current
+# 2. c current in a thread that lives on, closed here; that thread then draws with d
+c, d = G.GLLabelRenderer(), G.GLLabelRenderer()
+go, drawn, out = threading.Event(), threading.Event(), []
+def worker():
+    c.render(model, s.camera, ids)
+    drawn.set(); go.wait()
+    out.append(d.render(model, s.camera, ids))
+t = threading.Thread(target=worker)
+t.start(); drawn.wait()
+pc = c._platform
+c.close()
+go.set(); t.join()
+assert (out[0] == want).all() and pc._context is None and not getattr(G, "_DOOMED", ())
+print("ok")
+"""
+
+
+def test_a_renderer_closed_on_another_thread_than_the_one_it_last_drew_on(tmp_path):
+    """A GL renderer garbage-collected on a worker thread destroyed its OSMesa context while the
+    main thread still had it current; the main thread's next bind then made Mesa flush freed
+    memory: a segfault that killed a CI run (2026-12-21). Such a context now waits until no
+    other living thread has it current. In a subprocess, so the old crash fails this test."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "closed_elsewhere.py"
+    script.write_text(_CLOSED_ELSEWHERE.format(scene=str(DATASETS / "three_blocks")))
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", (r.returncode, r.stderr[-2000:])

@@ -11,6 +11,8 @@ z-fighting of coplanar faces (tested).
 from __future__ import annotations
 
 import ctypes
+import sys
+import threading
 from collections.abc import Sequence
 
 import numpy as np
@@ -77,8 +79,7 @@ class GLLabelRenderer:
         self.uploads = 0
 
     def _make_current(self) -> None:
-        from OpenGL import GL, arrays
-        from OpenGL.osmesa import OSMesaMakeCurrent
+        from OpenGL import arrays
 
         if self._platform is None:
             _import_pyrender()
@@ -87,8 +88,8 @@ class GLLabelRenderer:
             self._platform = OSMesaPlatform(1, 1)
             self._platform.init_context()
             self._window = arrays.GLubyteArray.zeros((1, 1, 4))  # OSMesa needs one; frames go to the FBOs
-        if not OSMesaMakeCurrent(self._platform._context, self._window, GL.GL_UNSIGNED_BYTE, 1, 1):
-            raise RuntimeError("OSMesaMakeCurrent failed")
+        _bind(self._platform, self._window)
+        _destroy_released()
         if not hasattr(self, "_program"):
             self._setup()
 
@@ -238,12 +239,12 @@ class GLLabelRenderer:
             return rgba, z
 
     def close(self) -> None:
-        """Free the GL context (also on garbage collection, from whichever thread runs it)."""
+        """Free the GL context (also on garbage collection, from whichever thread runs it; a
+        context another living thread still has current is freed once none has)."""
         with _GL_LOCK:
             if self._platform is not None and self._platform._context is not None:
-                # Mesa wants a context current when it is destroyed (pyrender does the same)
-                self._make_current()
-                self._platform.delete_context()
+                _DOOMED.append((self._platform, self._window))
+                _destroy_released()
             self._platform = None
 
     def __del__(self) -> None:
@@ -251,6 +252,48 @@ class GLLabelRenderer:
             self.close()
         except Exception:
             pass
+
+
+# Which OSMesa context each thread made current last (thread id → platform), under _GL_LOCK.
+# Mesa flushes a thread's current context when that thread makes another one current, so a
+# context destroyed while another thread still has it current crashed that thread's next
+# OSMesaMakeCurrent (a segfault in CI, 2026-12-21: a renderer collected on a worker thread while
+# the main thread had last drawn with it). A context is therefore destroyed only once no living
+# thread but the destroying one has it current; until then it waits in _DOOMED.
+_CURRENT: dict[int, tuple[object, object]] = {}  # thread id → (platform, window)
+_DOOMED: list[tuple[object, object]] = []  # (platform, window) to destroy
+
+
+def _bind(platform, window) -> None:
+    from OpenGL import GL
+    from OpenGL.osmesa import OSMesaMakeCurrent
+
+    if not OSMesaMakeCurrent(platform._context, window, GL.GL_UNSIGNED_BYTE, 1, 1):
+        raise RuntimeError("OSMesaMakeCurrent failed")
+    _CURRENT[threading.get_ident()] = (platform, window)
+
+
+def _destroy_released() -> None:
+    """Destroy each doomed context that no other living thread has current (under _GL_LOCK).
+    Mesa wants the context current to destroy it, and afterwards restores this thread's previous
+    one, or none when it was the one destroyed."""
+    if not _DOOMED:
+        return
+    # (sys._current_frames, not threading.enumerate: this may run in __del__ on any thread, and
+    # enumerate takes a lock that thread may hold)
+    me, alive = threading.get_ident(), sys._current_frames().keys()
+    for tid in [t for t in _CURRENT if t not in alive]:  # a thread's current context ends with it
+        del _CURRENT[tid]
+    held = {id(p) for tid, (p, _) in _CURRENT.items() if tid != me}
+    mine = _CURRENT.get(me)
+    ready = [d for d in _DOOMED if id(d[0]) not in held]
+    _DOOMED[:] = [d for d in _DOOMED if id(d[0]) in held]
+    for platform, window in ready:
+        _bind(platform, window)
+        platform.delete_context()
+        _CURRENT.pop(me, None)
+    if mine is not None and mine[0]._context is not None and me not in _CURRENT:
+        _bind(*mine)  # this thread's context before, if it still lives
 
 
 class _Target:
