@@ -112,6 +112,12 @@ pc = c._platform
 c.close()
 go.set(); t.join()
 assert (out[0] == want).all() and pc._context is None and not getattr(G, "_DOOMED", ())
+# 3. a renderer drawing again after close: it set up nothing on its new context, drawing with
+# names of the old one (a wrong map, no error)
+e = G.GLLabelRenderer()
+e.render(model, s.camera, ids)
+e.close()
+assert (e.render(model, s.camera, ids) == want).all()
 print("ok")
 """
 

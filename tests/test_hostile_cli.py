@@ -623,7 +623,7 @@ def test_synth_refuses_a_model_of_more_labels_than_a_scene_holds(tmp_path, capsy
 
     cam = tmp_path / "cam.toml"
     cam.write_text('[camera]\nwidth = 64\nheight = 48\neye = [0.5, 0.5, 3.0]\ntarget = [0.5, 0.5, 0.0]\n')
-    (tmp_path / "t.properties").write_text("# the grammar has no parameters\n")
+    (tmp_path / "t.properties").write_text("w = 1\n")
     for n in (MAX_LABELS + 1, 300):
         names = ", ".join(f"l{i}" for i in range(n))
         rules = f'Axiom::i("box", {{1, 1, 1}}) split("x", {{{", ".join(["flt(1)"] * n)}}}){{{names}}};'
@@ -677,22 +677,25 @@ def test_scribbles_of_another_size_are_refused_from_the_header(tmp_path, capsys)
     assert not (tmp_path / "o").exists()
 
 
-def test_a_truth_or_start_file_with_a_key_the_grammar_lacks_is_refused_at_that_key(tmp_path, capsys):
+def test_a_truth_or_start_file_with_a_key_the_grammar_lacks_is_warned_of_at_that_key(tmp_path, capsys):
     """A new user's find: `synth --truth` with `house.widht = 11` wrote a scene whose truth was
     the default width 8, silently (and three_blocks' init.properties was taken as a house's truth).
-    Now the key is refused at its line with the closest name; derive --properties warns."""
+    Now each such key is warned of at its line with the closest name, as check and derive
+    --properties do. A warning, not an error: artdeco.properties serves both facade grammars."""
     (tmp_path / "typo.properties").write_text("house.wallheight = 4\nhouse.widht = 11\n")
     cam = DATASETS / "three_blocks" / "scene.toml"
     house = GRAMMARS / "house.psml"
     rc, err = _err(["synth", house, "--truth", tmp_path / "typo.properties", "--camera", cam, "--out",
                     tmp_path / "s"], capsys)  # fmt: skip
-    assert rc == 1 and f"{tmp_path / 'typo.properties'}:2:15: 'house.widht' is no parameter of house.psml, so the " \
-                       "truth would keep its default (did you mean house.width?)" in err, err  # fmt: skip
+    assert rc == 0 and f"{tmp_path / 'typo.properties'}:2:15: warning: 'house.widht' is no parameter this grammar " \
+                       "reads, so it changes nothing (did you mean house.width?)" in err, err  # fmt: skip
+    assert "house.width = 8\n" in (tmp_path / "s" / "truth.properties").read_text()  # the default, as warned
     rc, err = _err(["synth", house, "--truth", GRAMMARS / "house.properties", "--init",
-                    DATASETS / "three_blocks" / "init.properties", "--camera", cam, "--out", tmp_path / "s"], capsys)
-    assert rc == 1 and "init.properties:2:18: 'building.width' is no parameter of house.psml, so the starting " \
-                       "guess would keep its default" in err, err  # fmt: skip
-    assert not (tmp_path / "s").exists()
+                    DATASETS / "three_blocks" / "init.properties", "--camera", cam, "--out", tmp_path / "s2"], capsys)
+    assert rc == 0 and "init.properties:2:18: warning: 'building.width' is no parameter this grammar reads" in err, err
+    rc, err = _err(["synth", GRAMMARS / "house.psml", "--truth", GRAMMARS / "house.properties", "--camera", cam,
+                    "--out", tmp_path / "s3"], capsys)  # fmt: skip
+    assert rc == 0 and "warning" not in err, err  # a grammar's own properties: nothing to say
     assert main(["derive", str(house), "--properties", str(tmp_path / "typo.properties"), "--json",
                  str(tmp_path / "d.json")]) == 0  # fmt: skip
     assert f"{tmp_path / 'typo.properties'}:2:15: warning: 'house.widht' is no parameter this grammar reads" in \

@@ -323,12 +323,12 @@ def cmd_synth(args) -> int:
     from .psml import load_grammar
 
     names = load_grammar(args.grammar).parameters.names
-    _known_keys(truth_p, names, args.grammar, "truth")
+    _warn_unknown_keys(truth_p, names)
     truth = {n: truth_p.number(n) for n in names if n in truth_p}
     init = None
     if args.init:
         ip = read_properties(args.init)
-        _known_keys(ip, names, args.grammar, "starting guess")
+        _warn_unknown_keys(ip, names)
         init = {n: ip.number(n) for n in names if n in ip}
     noise = Noise(shift=args.shift, morph=args.morph, blobs=args.blobs, blob_radius=args.blob_radius)
     path = synthesize(args.grammar, truth, table, args.out, init=init, blur_sigma=args.blur,
@@ -337,17 +337,16 @@ def cmd_synth(args) -> int:
     return 0
 
 
-def _known_keys(layer, names, grammar, what: str) -> None:
-    """A truth or starting-guess file whose key no parameter of the grammar has is refused at that
-    key: the value meant for it would be silently replaced by the grammar's default."""
-    from .psml.grammar import unknown_keys
+def _warn_unknown_keys(layer, names) -> None:
+    """A warning at each key of a truth or starting-guess file that names no parameter the
+    grammar reads at its defaults: its value is not used (a misspelt name was dropped silently).
+    Not an error: one properties file may serve two grammars (artdeco.properties holds
+    artdeco_groups.psml's side bays too), and a parameter read only in a branch the defaults do
+    not take is not one of θg."""
+    from .psml.grammar import unused_keys
 
-    if bad := unknown_keys(layer, names):
-        key, guess, (line, column) = bad[0]
-        raise PSMLError(f"{key!r} is no parameter of {Path(grammar).name}, so the {what} would keep its "
-                        f"default{guess}", file=layer.file, line=line, column=column,
-                        hint="give the grammar's parameter names (workbench check lists them), or leave the key "
-                        "out")  # fmt: skip
+    for w in unused_keys(layer, names):
+        print(w, file=sys.stderr)
 
 
 def register(sub) -> None:

@@ -151,22 +151,18 @@ def _unread(program: ast.Program, read) -> list[PSMLWarning]:
 
 
 def unused_keys(layer: Properties, read) -> list[PSMLWarning]:
-    """A warning at each key of a properties layer (``--properties``) that no parameter the
-    derivation read is named by: a misspelt name would otherwise change nothing, silently."""
-    return [PSMLWarning(f"{key!r} is no parameter this grammar reads, so it changes nothing{guess}", layer.file, *at)
-            for key, guess, at in unknown_keys(layer, read)]  # fmt: skip
-
-
-def unknown_keys(layer: Properties, names) -> list[tuple[str, str, tuple[int | None, int | None]]]:
-    """(key, " (did you mean NAME?)" or "", its position) for each key of ``layer`` that names
-    none of the parameters ``names`` (a key's ``.min``, ``.max``, … names its parameter)."""
+    """A warning at each key of a properties layer (``--properties``, a truth file) that no
+    parameter the derivation read is named by: a misspelt name would otherwise change nothing,
+    silently."""
     out = []
     for key in layer.keys():  # noqa: SIM118 (a Properties, not a dict)
         suffix = next((m for m in META_SUFFIXES if key.endswith(m)), "")
         name = key[: len(key) - len(suffix)]
-        if name not in names:
-            close = difflib.get_close_matches(name, list(names), 1)
-            out.append((key, f" (did you mean {close[0]}?)" if close else "", layer.positions.get(key, (None, None))))
+        if name not in read:
+            close = difflib.get_close_matches(name, list(read), 1)
+            hint = f" (did you mean {close[0]}?)" if close else ""
+            out.append(PSMLWarning(f"{key!r} is no parameter this grammar reads, so it changes nothing{hint}",
+                                   layer.file, *layer.positions.get(key, (None, None))))  # fmt: skip
     return out
 
 

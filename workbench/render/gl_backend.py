@@ -11,7 +11,6 @@ z-fighting of coplanar faces (tested).
 from __future__ import annotations
 
 import ctypes
-import sys
 import threading
 from collections.abc import Sequence
 
@@ -246,6 +245,10 @@ class GLLabelRenderer:
                 _DOOMED.append((self._platform, self._window))
                 _destroy_released()
             self._platform = None
+            # its program, buffer and framebuffers went with the context: a later render sets
+            # them up on a new one (it drew with the old names, which were no longer there)
+            self.__dict__.pop("_program", None)
+            self._capacity = 0
 
     def __del__(self) -> None:
         try:
@@ -259,9 +262,12 @@ class GLLabelRenderer:
 # context destroyed while another thread still has it current crashed that thread's next
 # OSMesaMakeCurrent (a segfault in CI, 2026-12-21: a renderer collected on a worker thread while
 # the main thread had last drawn with it). A context is therefore destroyed only once no living
-# thread but the destroying one has it current; until then it waits in _DOOMED.
-_CURRENT: dict[int, tuple[object, object]] = {}  # thread id → (platform, window)
+# thread but the destroying one has it current; until then it waits in _DOOMED (and is freed at
+# the next bind of any GL renderer after that: a context closed while an idle thread holds it
+# stays until then).
+_CURRENT: dict[threading.Thread, tuple[object, object]] = {}  # thread → (platform, window)
 _DOOMED: list[tuple[object, object]] = []  # (platform, window) to destroy
+_REAPING = False  # a collection during the reaping may close another renderer: it only joins _DOOMED
 
 
 def _bind(platform, window) -> None:
@@ -270,30 +276,37 @@ def _bind(platform, window) -> None:
 
     if not OSMesaMakeCurrent(platform._context, window, GL.GL_UNSIGNED_BYTE, 1, 1):
         raise RuntimeError("OSMesaMakeCurrent failed")
-    _CURRENT[threading.get_ident()] = (platform, window)
+    _CURRENT[threading.current_thread()] = (platform, window)
 
 
 def _destroy_released() -> None:
     """Destroy each doomed context that no other living thread has current (under _GL_LOCK).
-    Mesa wants the context current to destroy it, and afterwards restores this thread's previous
-    one, or none when it was the one destroyed."""
-    if not _DOOMED:
+    Mesa wants the context current to destroy it, and afterwards leaves none current; this
+    thread's previous one is bound again. Threads are keyed as objects, not ids, which a new
+    thread may reuse."""
+    global _REAPING
+    if not _DOOMED or _REAPING:
         return
-    # (sys._current_frames, not threading.enumerate: this may run in __del__ on any thread, and
-    # enumerate takes a lock that thread may hold)
-    me, alive = threading.get_ident(), sys._current_frames().keys()
-    for tid in [t for t in _CURRENT if t not in alive]:  # a thread's current context ends with it
-        del _CURRENT[tid]
-    held = {id(p) for tid, (p, _) in _CURRENT.items() if tid != me}
-    mine = _CURRENT.get(me)
-    ready = [d for d in _DOOMED if id(d[0]) not in held]
-    _DOOMED[:] = [d for d in _DOOMED if id(d[0]) in held]
-    for platform, window in ready:
-        _bind(platform, window)
-        platform.delete_context()
-        _CURRENT.pop(me, None)
-    if mine is not None and mine[0]._context is not None and me not in _CURRENT:
-        _bind(*mine)  # this thread's context before, if it still lives
+    _REAPING = True
+    try:
+        me = threading.current_thread()
+        mine = _CURRENT.get(me)
+        while True:  # until nothing more can go (a collection meanwhile may doom another)
+            for t in [t for t in list(_CURRENT) if not t.is_alive()]:  # its current context ended with it
+                _CURRENT.pop(t, None)
+            held = {id(p) for t, (p, _) in list(_CURRENT.items()) if t is not me}
+            ready = [d for d in list(_DOOMED) if id(d[0]) not in held]
+            if not ready:
+                break
+            for d in ready:
+                _DOOMED[:] = [x for x in _DOOMED if x is not d]
+                _bind(*d)
+                d[0].delete_context()
+                _CURRENT.pop(me, None)
+        if mine is not None and mine[0]._context is not None and me not in _CURRENT:
+            _bind(*mine)  # this thread's context before, if it still lives
+    finally:
+        _REAPING = False
 
 
 class _Target:
