@@ -102,10 +102,7 @@ def cmd_derive(args) -> int:
 
     g = load_grammar(args.grammar, args.properties)
     if g.overlay is not None:  # a misspelt key there changes nothing: say so, as check does
-        from .psml.grammar import unused_keys
-
-        for w in unused_keys(g.overlay, g.parameters.names):
-            print(w, file=sys.stderr)
+        _warn_unknown_keys(g.overlay, g.parameters.names)
     values = _sets(args.set)
     _check_names(values, g.parameters.names, args.grammar)
     _check_bounds(values, g.parameters, args.grammar)
@@ -338,11 +335,11 @@ def cmd_synth(args) -> int:
 
 
 def _warn_unknown_keys(layer, names) -> None:
-    """A warning at each key of a truth or starting-guess file that names no parameter the
-    grammar reads at its defaults: its value is not used (a misspelt name was dropped silently).
-    Not an error: one properties file may serve two grammars (artdeco.properties holds
-    artdeco_groups.psml's side bays too), and a parameter read only in a branch the defaults do
-    not take is not one of θg."""
+    """A warning on stderr at each key of a properties layer, truth or starting-guess file that
+    names no parameter the grammar reads at its defaults: its value is not used (a misspelt name
+    was dropped silently). Not an error: one properties file may serve two grammars
+    (artdeco.properties holds artdeco_groups.psml's side bays too), and a parameter read only in
+    a branch the defaults do not take is not one of θg."""
     from .psml.grammar import unused_keys
 
     for w in unused_keys(layer, names):

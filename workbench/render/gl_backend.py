@@ -257,7 +257,7 @@ class GLLabelRenderer:
             pass
 
 
-# Which OSMesa context each thread made current last (thread id → platform), under _GL_LOCK.
+# Which OSMesa context each thread made current last (_CURRENT), under _GL_LOCK.
 # Mesa flushes a thread's current context when that thread makes another one current, so a
 # context destroyed while another thread still has it current crashed that thread's next
 # OSMesaMakeCurrent (a segfault in CI, 2026-12-21: a renderer collected on a worker thread while
