@@ -84,10 +84,14 @@ def look_through(page, wb):
     settled(wb)
 
 
-def settled(wb, quiet: float = 0.6) -> None:
-    """Wait until the browser's camera reports stop changing (viser animates camera moves)."""
+def settled(wb, quiet: float = 0.6, at=None) -> None:
+    """Wait until the browser's camera reports stop changing (viser animates camera moves), and,
+    given ``at``, until its eye is there: a busy page may be quiet for a while before its first
+    report of the camera the server gave it (CI saw its built-in default, (3, 3, 3), then)."""
     def still():
         a = np.asarray(client_of(wb).camera.position).copy()
+        if at is not None and not np.allclose(a, at, atol=1e-3):
+            return False
         time.sleep(quiet)
         return np.array_equal(a, client_of(wb).camera.position)
 
@@ -133,7 +137,7 @@ def test_a_click_ray_is_the_screen_ray_of_the_browser_camera(page, wb):
 
     got = []
     wb.server.scene.on_click(modifier="shift")(got.append)  # beside the brush's own
-    settled(wb)
+    settled(wb, at=wb.server.initial_camera.position)
     page.keyboard.down("Shift")
     page.mouse.click(300, 500)
     page.keyboard.up("Shift")
@@ -240,7 +244,7 @@ def test_the_plot_shows_iteration_numbers_on_its_x_axis(page, wb):
 
 def test_arrow_keys_move_a_slider_by_a_hundredth_and_not_the_camera(page, wb):
     page.get_by_role("tab", name="Parameters").click()
-    settled(wb)  # the page's first camera reports may still be coming in
+    settled(wb, at=wb.server.initial_camera.position)  # the page's first reports may be stale
     cam_before = np.asarray(client_of(wb).camera.position).copy()
     p = wb.objective.params.params[0]
     before = wb.theta[0]

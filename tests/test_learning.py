@@ -17,6 +17,22 @@ FIXTURES = ROOT / "tests" / "fixtures" / "artdeco"
 
 
 @pytest.fixture(scope="module")
+def stored(tmp_path_factory):
+    """A classifier trained by ``classify --dataset`` on fixture facades 1 and 2 (an auto-context
+    chain and the learned guided stage after it, for artdeco_groups.psml) and stored; what the
+    command printed. The parse and bench tests share it: training one takes most of a minute."""
+    import contextlib
+    import io
+
+    path, said = tmp_path_factory.mktemp("clf") / "c.joblib", io.StringIO()
+    with contextlib.redirect_stdout(said):
+        rc = main(["classify", "--dataset", str(FIXTURES), "--facades", "1-2", "--quick", "--workers", "2",
+                   "--save", str(path)])  # fmt: skip
+    assert rc == 0, said.getvalue()
+    return path, said.getvalue()
+
+
+@pytest.fixture(scope="module")
 def three_blocks():
     scene = load_scene(DATASETS / "three_blocks")
     return scene, scribbles_from(scene.truth_labels, scene.labels)
@@ -172,14 +188,26 @@ def test_perspective_warp_is_the_turned_cameras_view_of_the_plane():
     assert agree > 0.9  # nearest-pixel sampling differs only at label edges
 
 
-def test_bench_artdeco_cli_on_a_fixture_facade(tmp_path, capsys):
-    out = tmp_path / "doc.json"
-    rc = main(["bench", "artdeco", "--data", str(FIXTURES), "--limit", "1", "--workers", "1", "--quick",
-               "--out", str(tmp_path / "img"), "--json", str(out)])  # fmt: skip
-    assert rc == 0
+def test_bench_artdeco_cli_on_a_fixture_facade(stored, tmp_path, capsys):
+    # scored with the stored classifier (trained on facades 1 and 2 as the bench itself would: the
+    # same train_guided; the bench's own training is run by the cross-validation test below)
+    from workbench.parse import load_classifier
+
+    clf_path, out = stored[0], tmp_path / "doc.json"
+    bench = ["bench", "artdeco", "--data", str(FIXTURES), "--limit", "1", "--workers", "1", "--quick",
+             "--out", str(tmp_path / "img")]  # fmt: skip
+    assert main([*bench, "--classifier", str(clf_path), "--json", str(out)]) == 0
     doc = json.loads(out.read_text())
     assert doc["images"] == 1 and doc["split"] == "test" and doc["settings"]["quick"]
-    assert doc["settings"]["guided"] == "learned"  # auto-context trained here: the learned guided stage
+    assert doc["settings"]["guided"] == "learned"  # the file's own stage: the bench fits artdeco_groups.psml
+    assert doc["settings"]["classifier"]["guided_fit"]["scale"] == 0.25  # its fits were classify --quick's
+    assert doc["settings"]["classifier"]["file"] == str(clf_path) and doc["settings"]["train"] == [1, 2]
+    assert doc["settings"]["classifier"]["facades"] == [1, 2]
+    # its classifier row is that classifier's accuracy on facade 50, counted here directly
+    clf = load_classifier(clf_path)
+    img50, lab50 = A.load_facade(FIXTURES, 50)
+    direct = (A.to_classes(clf.predict_proba(img50).argmax(0)) == lab50)[lab50 < 255].mean()
+    assert doc["classifier"]["pixel_accuracy_pooled"] == pytest.approx(direct, abs=1e-9)
     rows = ("classifier", "grammar", "instances", "guided", "oracle", "oracle_instances", "perspective")
     acc = {v: doc[v]["pixel_accuracy_pooled"] for v in rows}
     # trained on two photos, auto-context's last stage already beats its first on a held-out
@@ -208,6 +236,18 @@ def test_bench_artdeco_cli_on_a_fixture_facade(tmp_path, capsys):
     capsys.readouterr()
     assert main(["bench", "artdeco", "--data", str(tmp_path)]) == 1  # no dataset: a message, not a traceback
     assert f"{tmp_path}: no Art-deco dataset here" in capsys.readouterr().err
+    # refused: a file that saw a scored facade, one that does not say, a classifier name it does not know
+    from workbench.parse import save_classifier
+
+    save_classifier(clf, tmp_path / "seen.joblib", {"classifier": "autocontext", "facades": [1, 50]})
+    save_classifier(clf, tmp_path / "mute.joblib")
+    assert main([*bench, "--classifier", str(tmp_path / "seen.joblib")]) == 1
+    assert f"{tmp_path / 'seen.joblib'}: trained on facades 50, which this run scores" in capsys.readouterr().err
+    assert main([*bench, "--classifier", str(tmp_path / "mute.joblib")]) == 1
+    assert f"{tmp_path / 'mute.joblib'}: the file does not say which facades trained it" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main([*bench, "--classifier", "gmm"])
+    assert e.value.code == 2 and "gmm: autocontext, forest, or a FILE.joblib" in capsys.readouterr().err
 
 
 def test_bench_artdeco_cross_validation_folds(tmp_path, capsys):
@@ -225,7 +265,8 @@ def test_bench_artdeco_cross_validation_folds(tmp_path, capsys):
     assert not {"oracle", "oracle_instances", "perspective"} & set(doc)
     assert doc["settings"]["skipped"] == ["oracle", "perspective"] and doc["settings"]["guided"] == "fusion"
     # each fold trains a pixel forest: no held-out posteriors (an auto-context fold trains the learned
-    # stage through the same _train as the fixed split, tested above; here it took 139 s against 29)
+    # stage through _train's train_guided, which `classify --dataset` runs in the stored fixture;
+    # here it took 139 s against 29)
     assert doc["cv5"]["guided_method"] == "fusion"
     cv = doc["cv5"]
     assert [f["facades"] for f in cv["folds"]] == [[1], [2], [50]] and cv["images"] == 3
@@ -437,15 +478,12 @@ def test_auto_context_chain_learns_from_held_out_posteriors(tmp_path):
         load_classifier(old)
 
 
-def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
-    # train on fixture facades 1 and 2 (an auto-context chain and the learned guided stage after
-    # it, for artdeco_groups.psml), store them, and parse facade 50 with them
+def test_classifier_saved_and_parse_on_a_photo(stored, tmp_path, capsys):
+    # the stored classifier (facades 1 and 2) parses facade 50
     from workbench.parse import load_classifier, read_stored
 
-    clf_path = tmp_path / "c.joblib"
-    assert main(["classify", "--dataset", str(FIXTURES), "--facades", "1-2", "--quick", "--workers", "2",
-                 "--save", str(clf_path)]) == 0  # fmt: skip
-    assert "with the guided stage for artdeco_groups.psml" in capsys.readouterr().out
+    clf_path, said = stored
+    assert "with the guided stage for artdeco_groups.psml" in said
     clf = load_classifier(clf_path)
     stage = read_stored(clf_path).guided
     assert stage.grammar == "artdeco_groups.psml" and stage.forest.trained_on > 0
@@ -523,33 +561,6 @@ def test_classifier_saved_and_parse_on_a_photo(tmp_path, capsys):
     assert "mug.psml" in err and "facade.width" in err
     assert main(["parse", str(photo), "--grammar", str(ROOT / "grammars" / "artdeco.psml"), "--out", str(out)]) == 1
     assert "give --classifier FILE" in capsys.readouterr().err
-
-    # the benchmark scores facade 50 with the stored classifier instead of training one: its
-    # classifier row is that classifier's accuracy on facade 50, counted here directly
-    img50, lab50 = A.load_facade(FIXTURES, 50)
-    direct = (A.to_classes(clf.predict_proba(img50).argmax(0)) == lab50)[lab50 < 255].mean()
-    bench = ["bench", "artdeco", "--data", str(FIXTURES), "--limit", "1", "--workers", "1", "--quick",
-             "--skip", "oracle,perspective", "--out", str(tmp_path / "img")]  # fmt: skip
-    assert main([*bench, "--classifier", str(clf_path), "--json", str(tmp_path / "b.json")]) == 0
-    doc = json.loads((tmp_path / "b.json").read_text())
-    assert doc["classifier"]["pixel_accuracy_pooled"] == pytest.approx(direct, abs=1e-9)
-    assert doc["settings"]["guided"] == "learned"  # the file's own stage: the bench fits artdeco_groups.psml
-    assert doc["settings"]["classifier"]["guided_fit"]["scale"] == 0.25  # its fits were classify --quick's
-    assert doc["settings"]["classifier"]["file"] == str(clf_path) and doc["settings"]["train"] == [1, 2]
-    assert doc["settings"]["classifier"]["facades"] == [1, 2]
-    # refused: a file that saw a scored facade, one that does not say, a classifier name it does not know
-    from workbench.parse import save_classifier
-
-    capsys.readouterr()
-    save_classifier(clf, tmp_path / "seen.joblib", {"classifier": "autocontext", "facades": [1, 50]})
-    save_classifier(clf, tmp_path / "mute.joblib")
-    assert main([*bench, "--classifier", str(tmp_path / "seen.joblib")]) == 1
-    assert f"{tmp_path / 'seen.joblib'}: trained on facades 50, which this run scores" in capsys.readouterr().err
-    assert main([*bench, "--classifier", str(tmp_path / "mute.joblib")]) == 1
-    assert f"{tmp_path / 'mute.joblib'}: the file does not say which facades trained it" in capsys.readouterr().err
-    with pytest.raises(SystemExit) as e:
-        main([*bench, "--classifier", "gmm"])
-    assert e.value.code == 2 and "gmm: autocontext, forest, or a FILE.joblib" in capsys.readouterr().err
 
 
 def test_classify_save_and_dataset_mistakes_are_one_line_each(three_blocks, tmp_path, capsys):
