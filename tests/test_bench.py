@@ -93,15 +93,12 @@ def test_bench_speed_table_reports_the_json(tmp_path, capsys):
 @pytest.mark.parametrize("name", ["three_blocks", "facade", "house", "silo", "mug"])
 def test_the_papers_way_scores_the_same_energy(name):
     # the baseline renders with pyrender, one pass per label: an independent renderer and energy
-    import pyrender
+    from workbench.render.contexts import offscreen
 
     scene = load_scene(DATASETS / name)
     theta = suite.starts(scene.parameters, 1, seed=5)[0]
-    r = pyrender.OffscreenRenderer(scene.camera.width, scene.camera.height)
-    try:
+    with offscreen(scene.camera.width, scene.camera.height) as r:
         paper = bench.paper_way_energy(scene, theta, r)
-    finally:
-        r.delete()
     assert paper == pytest.approx(objective_for(scene).report(theta).total, rel=2e-3)
 
 

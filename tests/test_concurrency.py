@@ -84,7 +84,8 @@ def test_the_label_map_an_objective_keeps_for_its_next_call_cannot_be_edited():
 
 _CLOSED_ELSEWHERE = """
 import threading
-from workbench.render import gl_backend as G
+from workbench.render import contexts as C, gl_backend as G
+from workbench.render.pyrender_backend import PyrenderLabelRenderer
 from workbench.scene import load_scene
 
 s = load_scene({scene!r})
@@ -98,7 +99,7 @@ pa = a._platform
 t = threading.Thread(target=a.close)
 t.start(); t.join()
 assert (b.render(model, s.camera, ids) == want).all()
-assert pa._context is None and not getattr(G, "_DOOMED", ())  # freed, once no thread had it current
+assert pa._context is None and not C.waiting()  # freed, once no thread had it current
 # 2. c current in a thread that lives on, closed here; that thread then draws with d
 c, d = G.GLLabelRenderer(), G.GLLabelRenderer()
 go, drawn, out = threading.Event(), threading.Event(), []
@@ -111,13 +112,30 @@ t.start(); drawn.wait()
 pc = c._platform
 c.close()
 go.set(); t.join()
-assert (out[0] == want).all() and pc._context is None and not getattr(G, "_DOOMED", ())
+assert (out[0] == want).all() and pc._context is None and not C.waiting()
 # 3. a renderer drawing again after close: it set up nothing on its new context, drawing with
 # names of the old one (a wrong map, no error)
 e = G.GLLabelRenderer()
 e.render(model, s.camera, ids)
 e.close()
 assert (e.render(model, s.camera, ids) == want).all()
+# 4. the same with pyrender's renderer (its own OffscreenRenderer binds and destroys contexts):
+# drawn here, closed on another thread, then a GL render here (a segfault before, 3 runs of 6);
+# dropped on another thread (garbage collected there); drawn again after close
+pwant = PyrenderLabelRenderer().render(model, s.camera, ids)
+for drop in (False, True):
+    p = PyrenderLabelRenderer()
+    p.render(model, s.camera, ids)
+    pp, box = p._renderer._platform, [p]
+    t = threading.Thread(target=box.clear if drop else p.close)
+    del p
+    t.start(); t.join()
+    assert (G.GLLabelRenderer().render(model, s.camera, ids) == want).all()
+    assert pp._context is None and not C.waiting()
+q = PyrenderLabelRenderer()
+q.render(model, s.camera, ids)
+q.close()
+assert (q.render(model, s.camera, ids) == pwant).all()
 print("ok")
 """
 

@@ -82,7 +82,7 @@ def _box_costs(obj: Objective, theta: np.ndarray, n: int) -> dict:
 
 def speed(scene_path, n: int = 30) -> dict:
     """Box costs on a scene at its θ0, beside the paper's way of evaluating the same energy."""
-    import pyrender
+    from .render.contexts import offscreen
 
     scene = load_scene(scene_path)
     obj = objective_for(scene)
@@ -94,9 +94,8 @@ def speed(scene_path, n: int = 30) -> dict:
     else:
         out = _box_costs(obj, theta, n)
     views = [scene.view(i) for i in range(len(scene.views))]
-    r = pyrender.OffscreenRenderer(scene.camera.width, scene.camera.height)
-    paper_ms = _per_call(lambda i: sum(paper_way_energy(v, jitter(i), r) for v in views), max(3, n // 5))
-    r.delete()
+    with offscreen(scene.camera.width, scene.camera.height) as r:
+        paper_ms = _per_call(lambda i: sum(paper_way_energy(v, jitter(i), r) for v in views), max(3, n // 5))
     out["paper_way_ms_per_eval"] = paper_ms
     out["speedup_vs_paper_way"] = paper_ms / out["ms_per_eval"]
     # θ0 often sits on a repeat-count jump (17.5 / 3.5 floors) that a proportional jitter keeps:

@@ -21,7 +21,8 @@ from .model import BACKGROUND, MAX_LABELS, Model
 from .overlay import label_image
 from .palette import label_colors
 from .psml import Grammar, ParameterSet, PSMLError, format_properties
-from .render.pyrender_backend import _GL_LOCK, _import_pyrender
+from .render.contexts import import_pyrender as _import_pyrender
+from .render.contexts import offscreen
 from .scene import VIEW_NAME_RULE, is_view_name
 
 
@@ -58,12 +59,8 @@ def shaded_image(model: Model, camera: Camera, rng: np.random.Generator) -> np.n
     sun = trimesh.transformations.rotation_matrix(np.radians(-50), [1, 0.3, 0])
     scene.add(pyrender.DirectionalLight(intensity=3.5), pose=sun)
     scene.add(pyrender.DirectionalLight(intensity=1.2), pose=camera.pose)
-    with _GL_LOCK:
-        r = pyrender.OffscreenRenderer(camera.width, camera.height)
-        try:
-            color, _ = r.render(scene)
-        finally:
-            r.delete()
+    with offscreen(camera.width, camera.height) as r:
+        color, _ = r.render(scene)
     img = color.astype(np.float32)
     grain = ndimage.gaussian_filter(rng.normal(0, 1, img.shape[:2]), 1.2)[..., None] * 18
     img = img + grain + rng.normal(0, 4, img.shape)

@@ -11,7 +11,6 @@ z-fighting of coplanar faces (tested).
 from __future__ import annotations
 
 import ctypes
-import threading
 from collections.abc import Sequence
 
 import numpy as np
@@ -19,7 +18,8 @@ import numpy as np
 from ..camera import Camera
 from ..geometry import indexed_triangles, indexed_triangles_many
 from ..model import Model
-from .pyrender_backend import _GL_LOCK, _import_pyrender
+from . import contexts
+from .contexts import LOCK as _GL_LOCK
 
 _VERT = """#version 330 core
 layout(location = 0) in vec3 position;
@@ -78,17 +78,9 @@ class GLLabelRenderer:
         self.uploads = 0
 
     def _make_current(self) -> None:
-        from OpenGL import arrays
-
         if self._platform is None:
-            _import_pyrender()
-            from pyrender.platforms.osmesa import OSMesaPlatform
-
-            self._platform = OSMesaPlatform(1, 1)
-            self._platform.init_context()
-            self._window = arrays.GLubyteArray.zeros((1, 1, 4))  # OSMesa needs one; frames go to the FBOs
-        _bind(self._platform, self._window)
-        _destroy_released()
+            self._platform = contexts.osmesa_platform(1, 1)  # a 1×1 window: frames go to the FBOs
+        contexts.bind(self._platform)
         if not hasattr(self, "_program"):
             self._setup()
 
@@ -241,9 +233,7 @@ class GLLabelRenderer:
         """Free the GL context (also on garbage collection, from whichever thread runs it; a
         context another living thread still has current is freed once none has)."""
         with _GL_LOCK:
-            if self._platform is not None and self._platform._context is not None:
-                _DOOMED.append((self._platform, self._window))
-                _destroy_released()
+            contexts.destroy(self._platform)
             self._platform = None
             # its program, buffer and framebuffers went with the context: a later render sets
             # them up on a new one (it drew with the old names, which were no longer there)
@@ -255,58 +245,6 @@ class GLLabelRenderer:
             self.close()
         except Exception:
             pass
-
-
-# Which OSMesa context each thread made current last (_CURRENT), under _GL_LOCK.
-# Mesa flushes a thread's current context when that thread makes another one current, so a
-# context destroyed while another thread still has it current crashed that thread's next
-# OSMesaMakeCurrent (a segfault in CI, 2026-12-21: a renderer collected on a worker thread while
-# the main thread had last drawn with it). A context is therefore destroyed only once no living
-# thread but the destroying one has it current; until then it waits in _DOOMED (and is freed at
-# the next bind of any GL renderer after that: a context closed while an idle thread holds it
-# stays until then).
-_CURRENT: dict[threading.Thread, tuple[object, object]] = {}  # thread → (platform, window)
-_DOOMED: list[tuple[object, object]] = []  # (platform, window) to destroy
-_REAPING = False  # a collection during the reaping may close another renderer: it only joins _DOOMED
-
-
-def _bind(platform, window) -> None:
-    from OpenGL import GL
-    from OpenGL.osmesa import OSMesaMakeCurrent
-
-    if not OSMesaMakeCurrent(platform._context, window, GL.GL_UNSIGNED_BYTE, 1, 1):
-        raise RuntimeError("OSMesaMakeCurrent failed")
-    _CURRENT[threading.current_thread()] = (platform, window)
-
-
-def _destroy_released() -> None:
-    """Destroy each doomed context that no other living thread has current (under _GL_LOCK).
-    Mesa wants the context current to destroy it, and afterwards leaves none current; this
-    thread's previous one is bound again. Threads are keyed as objects, not ids, which a new
-    thread may reuse."""
-    global _REAPING
-    if not _DOOMED or _REAPING:
-        return
-    _REAPING = True
-    try:
-        me = threading.current_thread()
-        mine = _CURRENT.get(me)
-        while True:  # until nothing more can go (a collection meanwhile may doom another)
-            for t in [t for t in list(_CURRENT) if not t.is_alive()]:  # its current context ended with it
-                _CURRENT.pop(t, None)
-            held = {id(p) for t, (p, _) in list(_CURRENT.items()) if t is not me}
-            ready = [d for d in list(_DOOMED) if id(d[0]) not in held]
-            if not ready:
-                break
-            for d in ready:
-                _DOOMED[:] = [x for x in _DOOMED if x is not d]
-                _bind(*d)
-                d[0].delete_context()
-                _CURRENT.pop(me, None)
-        if mine is not None and mine[0]._context is not None and me not in _CURRENT:
-            _bind(*mine)  # this thread's context before, if it still lives
-    finally:
-        _REAPING = False
 
 
 class _Target:

@@ -7,29 +7,14 @@ as long as the renderer; when the triangle count is unchanged only the vertex da
 
 from __future__ import annotations
 
-import os
-import threading
-
-os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
-
 import numpy as np
 
 from ..camera import Camera
 from ..geometry import model_triangles
 from ..model import Model
-
-_GL_LOCK = threading.RLock()  # one GL caller at a time, across every renderer in the process
-
-
-def _import_pyrender():
-    try:
-        import pyrender
-    except Exception as e:  # an ImportError, or OpenGL failing to find libOSMesa
-        raise RuntimeError(
-            f"pyrender/OSMesa is not available ({e}). Install the system library with "
-            "`apt-get install -y libosmesa6` and set PYOPENGL_PLATFORM=osmesa before importing."
-        ) from None
-    return pyrender
+from . import contexts
+from .contexts import LOCK as _GL_LOCK
+from .contexts import import_pyrender as _import_pyrender
 
 
 class PyrenderLabelRenderer:
@@ -58,6 +43,7 @@ class PyrenderLabelRenderer:
         elif self._size != (width, height):
             self._renderer.viewport_width, self._renderer.viewport_height = width, height
         self._size = (width, height)
+        contexts.bind(self._renderer._platform)  # pyrender binds it again itself; this records it
 
     def _upload(self, tris: np.ndarray, ids: np.ndarray) -> None:
         pyrender = _import_pyrender()
@@ -69,7 +55,6 @@ class PyrenderLabelRenderer:
         if n == self._n and n > 0:
             from OpenGL import GL
 
-            self._renderer._platform.make_current()
             data = np.ascontiguousarray(np.hstack([pos, col]).ravel())
             GL.glBindBuffer(GL.GL_ARRAY_BUFFER, self._prim._buffers[0])
             GL.glBufferSubData(GL.GL_ARRAY_BUFFER, 0, data.nbytes, data)
@@ -109,7 +94,17 @@ class PyrenderLabelRenderer:
         return self.render_triangles(tris, ids, camera)
 
     def close(self) -> None:
+        """Free the GL context (also on garbage collection, from whichever thread runs it; a
+        context another living thread still has current is freed once none has)."""
         with _GL_LOCK:
             if self._renderer is not None:
-                self._renderer.delete()
-                self._renderer = None
+                contexts.destroy(self._renderer._platform, self._renderer.delete)
+            # the scene's buffers went with the context: a later render builds them again
+            self._renderer = self._scene = self._cam_node = self._mesh_node = self._prim = None
+            self._size, self._n = None, -1
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:
+            pass
