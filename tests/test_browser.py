@@ -30,6 +30,14 @@ def energy_of(page) -> float:
     return float(ENERGY.search(page.get_by_text(ENERGY).first.inner_text()).group(1))
 
 
+def pick_method(page, wb, name: str) -> None:
+    """Choose the Fit tab's method in the page, as a user does (the default is robust)."""
+    page.get_by_role("tab", name="Fit").click()
+    page.get_by_label("method", exact=True).click()
+    page.get_by_role("option", name=name, exact=True).click()
+    wait_for(lambda: wb.panels._method.value == name)
+
+
 def wait_change(fn, old, timeout=20.0):
     end = time.time() + timeout
     while time.time() < end:
@@ -89,7 +97,7 @@ def test_step_lowers_the_energy(browser, workbench):
     e0 = workbench.last_energy
     wait_for(lambda: abs(energy_of(page) - e0) <= 0.05 + 1e-9 * abs(e0))  # θ0's energy, shown to 0.1
     before = energy_of(page)
-    page.get_by_role("tab", name="Fit").click()
+    pick_method(page, workbench, "gd")  # a descent step
     page.get_by_role("button", name="Step").click()
     after = wait_change(lambda: energy_of(page), before, timeout=30)
     assert after < before
@@ -147,7 +155,7 @@ def test_a_browser_fit_gives_the_clis_theta_every_time(browser, workbench, tmp_p
     serial = workbench.state.serial
     page.get_by_role("button", name="Open scene").click()
     wait_for(lambda: workbench.state.serial > serial)
-    page.get_by_role("tab", name="Fit").click()
+    pick_method(page, workbench, "gd")  # its settings show once it is chosen
     box = page.get_by_label("max iterations", exact=True)
     box.fill("12")
     box.press("Enter")

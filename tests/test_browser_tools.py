@@ -20,6 +20,7 @@ def wb(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("root")
     wb = serve(DATASETS / "three_blocks", port=free_port(), block=False, root=root)
+    wb.panels._method.value = "gd"  # these tests step the paper's descent (the page's default is robust)
     yield wb
     wb.close()
 

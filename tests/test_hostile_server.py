@@ -19,6 +19,7 @@ from workbench.viewer.guard import Access
 def wb(tmp_path_factory):
     root = tmp_path_factory.mktemp("root")
     wb = Workbench(DATASETS / "three_blocks", port=free_port(), root=root)
+    wb.panels._method.value = "gd"  # these tests step the paper's descent (the page's default is robust)
     yield wb
     wb.close()
 

@@ -155,11 +155,28 @@ def test_theta_from_an_uploaded_properties_file():
         theta_from_properties("t.properties", b"\xff\xfe", ps)
 
 
+def test_the_fit_tab_starts_on_the_method_workbench_fit_uses(tmp_path):
+    # the page's Run fits as `workbench fit SCENE` does with no --method (until 2026-12-21 it
+    # started on gd, which from θ0 climbs on the facade and fits no house or facade of the suite)
+    from workbench.cli import build_parser
+    from workbench.viewer import Workbench
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    cli_default = sub.choices["fit"].get_default("method")
+    wb = Workbench(DATASETS / "three_blocks", port=free_port(), root=tmp_path)
+    try:
+        assert wb.panels._method.value == cli_default == "robust"
+        assert wb.fit_request().method == "robust" and wb.fit_request().settings == {"seed": 0}
+    finally:
+        wb.close()
+
+
 @pytest.fixture(scope="module")
 def wb(tmp_path_factory):
     from workbench.viewer import Workbench
 
     wb = Workbench(DATASETS / "three_blocks", port=free_port(), root=tmp_path_factory.mktemp("root"))
+    wb.panels._method.value = "gd"  # these tests step the paper's descent (the page's default is robust)
     yield wb
     wb.close()
 
@@ -285,6 +302,14 @@ def test_a_fit_that_ended_above_its_lowest_energy_says_where_that_was():
     assert lowest_note(res([3.0, 1.0, 2.0, 2.5]), 100, {0: 4, 1: 5, 2: 6, 3: 7}).endswith(": history entry 5 goes "
                                                                                        "back there")  # fmt: skip
     assert lowest_note(res([3.0, 2.0, 1.0]), 100) == "" and lowest_note(res([3.0]), 100) == ""
+    # robust returns its best θ, and its last iteration may be a probe it turned down: the θ on
+    # screen is the lowest, so no note (a robust Run on the facade said "lowest at iteration 77
+    # … 8,444.7 at the end" of the θ it showed, whose E was 8,381.4)
+    its = [Iteration(i, np.full(1, float(i)), e, 0, 0) for i, e in enumerate([3.0, 1.0, 2.0])]
+    best = FitResult("robust", its[0].theta, its[1].theta, 1.0, 3.0, its)
+    assert lowest_note(best, 100) == ""
+    last = FitResult("gd", its[0].theta, its[2].theta, 2.0, 3.0, its)  # gd returns where it stopped
+    assert lowest_note(last, 100).startswith("; E was lowest at iteration 1 (100.0, against 200.0 at the end)")
 
 
 def test_a_run_after_a_step_names_the_history_entry_of_its_lowest_energy(wb):
@@ -310,6 +335,27 @@ def test_a_run_after_a_step_names_the_history_entry_of_its_lowest_energy(wb):
     assert at == i + 2  # the Run's iteration 0 is entry 2, after the start and the Step
     energies = [e.energy for e in wb.history]
     assert abs(energies[at] - low) <= 0.05 + 1e-9 * low and energies[at] == min(energies[2:])
+    wb.fitter.reset()
+
+
+def test_a_robust_run_ends_on_the_theta_it_returns(wb):
+    """robust returns its best θ, but its last iterations may be probes it turned down (the fine
+    CMA-ES's end): the θ on screen after the Run was not the history's last entry, where the
+    slider sat, and the status called it "lowest at iteration k … against E at the end"."""
+    from workbench.viewer.fitting import FitRequest
+
+    wb.open_scene("three_blocks")
+    wb.fitter.reset()
+    wb.fitter.run(FitRequest("robust", {"seed": 0}))
+    wb.fitter.join()
+    res, last = wb.last_fit, wb.history[-1]
+    turned_down = not np.array_equal(res.history[-1].theta[: len(res.theta)], res.theta)
+    assert turned_down  # this scene's Run does end on a rejected probe (so the test sees the case)
+    np.testing.assert_array_equal(last.theta, res.theta)
+    np.testing.assert_array_equal(wb.theta, res.theta)
+    assert last.energy == min(e.energy for e in wb.history) and "lowest" not in wb.panels._status.content
+    assert last.energy == pytest.approx(res.energy, rel=1e-9)  # the result's own report of its θ
+    assert wb.panels._history.value == len(wb.history) - 1
     wb.fitter.reset()
 
 

@@ -348,7 +348,7 @@ def _warn_unknown_keys(layer, names) -> None:
 
 def register(sub) -> None:
     """Add the pipeline's sub-commands to ``sub`` (an argparse sub-parser group)."""
-    from .optimize import METHODS
+    from .optimize import DEFAULT_METHOD, METHODS
     from .optimize.gd import GRADIENTS
 
     c = sub.add_parser("check", help="parse and derive a grammar once; print diagnostics")
@@ -376,7 +376,7 @@ def register(sub) -> None:
     c.add_argument("scene", help="a scene folder, or its scene.toml")
     c.add_argument(
         "--method",
-        default="robust",
+        default=DEFAULT_METHOD,
         choices=METHODS,
         help="robust (default): coarse-to-fine CMA-ES with restarts and a local pattern "
         "search; cmaes: the same without restarts; gd: the paper's gradient descent (on the "
@@ -424,7 +424,7 @@ def register(sub) -> None:
     c = sub.add_parser("fit-many", help="fit many scenes on Dask (a local cluster, or a scheduler by address)")
     c.add_argument("scenes", nargs="+", metavar="SCENE", help="scene files or folders")
     c.add_argument("--out", required=True, metavar="DIR", help="results in DIR/<scene-name>/, DIR/summary.json")
-    c.add_argument("--method", default="robust", choices=METHODS)
+    c.add_argument("--method", default=DEFAULT_METHOD, choices=METHODS)
     c.add_argument("--seed", type=SEED, default=0)
     c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd / lbfgs iteration limit")
     c.add_argument("--scheduler", metavar="tcp://HOST:8786", help="a running Dask scheduler (default: a local "

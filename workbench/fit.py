@@ -15,7 +15,7 @@ from .io import child, result_set, write_image_atomic, write_json_atomic, write_
 from .joint import GAUGE_FIXED, JointObjective
 from .metrics import segmentation_scores
 from .objective import Objective
-from .optimize import Iteration, make_optimizer
+from .optimize import DEFAULT_METHOD, Iteration, make_optimizer
 from .overlay import label_image, overlay
 from .psml import ParameterSet, write_properties
 from .scene import Scene
@@ -64,7 +64,7 @@ def objective_for(scene: Scene, renderer=None, *, fit_view: bool | Sequence[str]
                              params, renderer)  # fmt: skip
 
 
-def fit(scene: Scene, method: str = "robust", *, theta0: np.ndarray | None = None,
+def fit(scene: Scene, method: str = DEFAULT_METHOD, *, theta0: np.ndarray | None = None,
         objective: Objective | None = None, on_iteration: Callable[[Iteration], None] | None = None,
         should_stop: Callable[[], bool] | None = None, workers: int = 1, **settings) -> FitResult:  # fmt: skip
     """Search θg for ``scene`` from θ0 (default: the scene's starting guess).

@@ -25,4 +25,5 @@ def make_optimizer(method: str, **settings) -> Optimizer:
 
 
 METHODS = ("robust", "cmaes", "gd", "lbfgs")
-__all__ = ["METHODS", "Iteration", "Optimizer", "make_optimizer"]
+DEFAULT_METHOD = "robust"  # `workbench fit`'s, the API's and the page's: it fits every synthetic scene
+__all__ = ["DEFAULT_METHOD", "METHODS", "Iteration", "Optimizer", "make_optimizer"]

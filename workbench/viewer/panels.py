@@ -14,7 +14,7 @@ import numpy as np
 import viser.uplot as uplot
 
 from ..fit import truth_summary
-from ..optimize import METHODS
+from ..optimize import DEFAULT_METHOD, METHODS
 from ..optimize.gd import GRADIENTS
 from .brush import ERASE
 from .drawing import instance_labels
@@ -86,7 +86,7 @@ class Panels:
                 title="energy per iteration", aspect=1.6)  # fmt: skip
             self._history = gui.add_slider("history", min=0, max=1, step=1, initial_value=0, disabled=True)
             with gui.add_folder("settings"):
-                self._method = gui.add_dropdown("method", METHODS, initial_value="gd")
+                self._method = gui.add_dropdown("method", METHODS, initial_value=DEFAULT_METHOD)
                 self._fit_view = gui.add_checkbox("estimate the view (orbit yaw, pitch)", False)
                 self._settings = {
                     "seed": gui.add_number("seed", 0, min=0, max=2**31 - 1, step=1),
