@@ -4,6 +4,7 @@ scribbles (from several threads), the stroke classifier, fix toggles, uploads of
 import json
 import threading
 import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -252,6 +253,10 @@ def test_the_grammar_editor_saves_inside_the_root_and_marks_a_failed_apply_stale
     wb.apply_grammar(text)
     assert wb.apply_idle.wait(30)
     assert "**Error**" in wb.panels._grammar_msg.content
+    # named by the scene's grammar file, but of the editor's text: said so
+    name = Path(wb.scene.grammar.file).name
+    assert f"{name}:2:" in wb.panels._grammar_msg.content
+    assert f"(in the editor's text: {name} on disk is unchanged until Save grammar)" in wb.panels._grammar_msg.content
     assert wb.panels._tree.content.startswith("**Derivation — stale**")
     assert "background:rgba(230,60,60" in wb.panels._listing.content  # the error's line, highlighted
     wb.panels._revert()

@@ -319,7 +319,10 @@ class Workbench:
                 self.panels.apply_done("cancelled; the last good model is kept", ok=False)
             return
         except PSMLError as e:
-            self.panels.apply_done(str(e), ok=False)
+            msg = str(e)
+            if e.file == st.scene.grammar.file:  # the file's name, but the editor's text and lines
+                msg += f"\n(in the editor's text: {Path(e.file).name} on disk is unchanged until Save grammar)"
+            self.panels.apply_done(msg, ok=False)
             return
         except Exception as e:  # a bug must not kill the thread silently
             self.panels.apply_done(f"internal error: {type(e).__name__}: {e}", ok=False)
