@@ -83,10 +83,15 @@ def test_the_label_map_an_objective_keeps_for_its_next_call_cannot_be_edited():
 
 
 _CLOSED_ELSEWHERE = """
+import sys
 import threading
 from workbench.render import contexts as C, gl_backend as G
 from workbench.render.pyrender_backend import PyrenderLabelRenderer
 from workbench.scene import load_scene
+
+def check(ok):  # not `assert`: the script runs under -O too
+    if not ok:
+        raise SystemExit(f"the check at line {{sys._getframe(1).f_lineno}} failed")
 
 s = load_scene({scene!r})
 model, ids = s.grammar.derive(), {{l: k + 1 for k, l in enumerate(s.labels[1:])}}
@@ -98,8 +103,8 @@ a.render(model, s.camera, ids)
 pa = a._platform
 t = threading.Thread(target=a.close)
 t.start(); t.join()
-assert (b.render(model, s.camera, ids) == want).all()
-assert pa._context is None and not C.waiting()  # freed, once no thread had it current
+check((b.render(model, s.camera, ids) == want).all())
+check(pa._context is None and not C.waiting())  # freed, once no thread had it current
 # 2. c current in a thread that lives on, closed here; that thread then draws with d
 c, d = G.GLLabelRenderer(), G.GLLabelRenderer()
 go, drawn, out = threading.Event(), threading.Event(), []
@@ -112,13 +117,13 @@ t.start(); drawn.wait()
 pc = c._platform
 c.close()
 go.set(); t.join()
-assert (out[0] == want).all() and pc._context is None and not C.waiting()
+check((out[0] == want).all() and pc._context is None and not C.waiting())
 # 3. a renderer drawing again after close: it set up nothing on its new context, drawing with
 # names of the old one (a wrong map, no error)
 e = G.GLLabelRenderer()
 e.render(model, s.camera, ids)
 e.close()
-assert (e.render(model, s.camera, ids) == want).all()
+check((e.render(model, s.camera, ids) == want).all())
 # 4. the same with pyrender's renderer (its own OffscreenRenderer binds and destroys contexts):
 # drawn here, closed on another thread, then a GL render here (a segfault before, 3 runs of 6);
 # dropped on another thread (garbage collected there); drawn again after close
@@ -130,12 +135,47 @@ for drop in (False, True):
     t = threading.Thread(target=box.clear if drop else p.close)
     del p
     t.start(); t.join()
-    assert (G.GLLabelRenderer().render(model, s.camera, ids) == want).all()
-    assert pp._context is None and not C.waiting()
+    check((G.GLLabelRenderer().render(model, s.camera, ids) == want).all())
+    check(pp._context is None and not C.waiting())
 q = PyrenderLabelRenderer()
 q.render(model, s.camera, ids)
 q.close()
-assert (q.render(model, s.camera, ids) == pwant).all()
+check((q.render(model, s.camera, ids) == pwant).all())
+# 5. a red-team's finds, 2026-12-21: pyrender made and destroyed contexts itself, on a change of
+# size (OSMesa cannot resize) and from its own __del__ (which runs for a reference cycle whatever
+# our finalizer does). Resized here while another thread has the old context current, then that
+# thread draws (a segfault, 6 of 6 runs before); resized to draw another model of as many
+# triangles (the old model's map, from stale buffers); a pyrender renderer in a cycle collected
+# while another thread holds its context (then an AttributeError from an unrelated render)
+import gc
+small, m2 = s.camera.scaled(0.5), s.grammar.derive(s.parameters.as_dict(s.parameters.values * 1.15))
+p, g, go, drawn, out = PyrenderLabelRenderer(), G.GLLabelRenderer(), threading.Event(), threading.Event(), []
+def worker():
+    p.render(model, s.camera, ids)
+    drawn.set(); go.wait()
+    out.append(g.render(model, s.camera, ids))
+t = threading.Thread(target=worker)
+t.start(); drawn.wait()
+got = p.render(m2, small, ids)
+go.set(); t.join()
+check((out[0] == want).all() and (got == PyrenderLabelRenderer().render(m2, small, ids)).all())
+check((got != PyrenderLabelRenderer().render(model, small, ids)).any())  # not the old model's map
+gc.disable()
+c, hold, drawn = PyrenderLabelRenderer(), threading.Event(), threading.Event()
+def keep():
+    c.render(model, s.camera, ids)
+    drawn.set(); hold.wait()
+t = threading.Thread(target=keep)
+t.start(); drawn.wait()
+pc = c._renderer._platform
+c.me = c
+del c
+gc.collect()
+check(pc._context is not None and C.waiting() == 1)  # the thread still has it current
+hold.set(); t.join()
+check((G.GLLabelRenderer().render(model, s.camera, ids) == want).all())
+check(pc._context is None and not C.waiting())
+gc.enable()
 print("ok")
 """
 
@@ -150,5 +190,7 @@ def test_a_renderer_closed_on_another_thread_than_the_one_it_last_drew_on(tmp_pa
 
     script = tmp_path / "closed_elsewhere.py"
     script.write_text(_CLOSED_ELSEWHERE.format(scene=str(DATASETS / "three_blocks")))
-    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0 and r.stdout.strip() == "ok", (r.returncode, r.stderr[-2000:])
+    for flags in ((), ("-O",)):  # -O: pyrender binds a context inside an `assert`, which it drops
+        r = subprocess.run([sys.executable, *flags, str(script)], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and r.stdout.strip() == "ok", (flags, r.returncode, r.stderr[-2000:])
+        assert "Warning" not in r.stderr, r.stderr[-2000:]  # nothing said at exit either

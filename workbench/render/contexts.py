@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import threading
+import warnings
 from collections.abc import Callable, Iterator
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "osmesa")
@@ -58,7 +60,7 @@ def bind(platform) -> None:
 
 def destroy(platform, free: Callable[[], None] | None = None) -> None:
     """Free ``platform``'s context now, or once no other living thread has it current. ``free``
-    (default: bind it and destroy it) is how; pyrender's ``OffscreenRenderer.delete`` for one."""
+    (default: bind it and destroy it) is how: a pyrender renderer's also deletes its GL objects."""
     with LOCK:
         if platform is None or platform._context is None:
             return
@@ -71,18 +73,55 @@ def waiting() -> int:
     return len(_DOOMED)
 
 
+def offscreen_renderer(width: int, height: int):
+    """pyrender's ``OffscreenRenderer``, its contexts bound and freed through this module: its
+    own ``delete`` destroys the context at once, and runs from its ``__del__`` (on whichever
+    thread collects it, also for a reference cycle, where a finalizer of ours cannot stop it) and
+    from ``render`` when the size changes (OSMesa has no resizable framebuffer, so pyrender makes
+    a new context). Use it under :data:`LOCK`, on one thread at a time."""
+    with LOCK:
+        return _offscreen_class()(width, height)
+
+
 @contextlib.contextmanager
 def offscreen(width: int, height: int) -> Iterator:
-    """A pyrender ``OffscreenRenderer`` for one thread's use inside the block (under
-    :data:`LOCK`), recorded as current and freed through :func:`destroy` after it."""
-    pyrender = import_pyrender()
+    """:func:`offscreen_renderer` for one thread's use inside the block, which holds
+    :data:`LOCK` throughout (so it must not wait for another thread that renders); freed after."""
     with LOCK:
-        r = pyrender.OffscreenRenderer(width, height)  # creating it made its context current
+        r = offscreen_renderer(width, height)
         try:
-            bind(r._platform)
             yield r
         finally:
-            destroy(r._platform, r.delete)
+            r.delete()
+
+
+_OFFSCREEN = None
+
+
+def _offscreen_class():
+    global _OFFSCREEN
+    if _OFFSCREEN is None:
+        pyrender = import_pyrender()
+
+        class Offscreen(pyrender.OffscreenRenderer):
+            def _create(self) -> None:
+                super()._create()  # a new context, made current by pyrender: recorded
+                bind(self._platform)
+
+            def delete(self) -> None:
+                p, r = getattr(self, "_platform", None), getattr(self, "_renderer", None)
+                self._platform = self._renderer = None
+                destroy(p, lambda: _free_pyrender(p, r))
+
+        _OFFSCREEN = Offscreen
+    return _OFFSCREEN
+
+
+def _free_pyrender(platform, renderer) -> None:
+    _make_current(platform)
+    if renderer is not None:
+        renderer.delete()  # its buffers, textures and programs, in their own context
+    platform.delete_context()
 
 
 def _make_current(platform) -> None:
@@ -107,7 +146,10 @@ def _reap() -> None:
         me = threading.current_thread()
         mine = _CURRENT.get(me)
         while True:  # until nothing more can go (a collection meanwhile may doom another)
-            for t in [t for t in list(_CURRENT) if not t.is_alive()]:  # its current context ended with it
+            # a thread's current context ends with it; a thread not started by `threading` is
+            # a dummy that is always "alive": it is known gone once it has no frame
+            frames = sys._current_frames()
+            for t in [t for t in list(_CURRENT) if not t.is_alive() or t.ident not in frames]:
                 _CURRENT.pop(t, None)
             held = [p for t, p in list(_CURRENT.items()) if t is not me]
             ready = [d for d in list(_DOOMED) if not any(d[0] is p for p in held)]
@@ -115,7 +157,11 @@ def _reap() -> None:
                 break
             for d in ready:
                 _DOOMED[:] = [x for x in _DOOMED if x is not d]
-                d[1]()
+                try:
+                    d[1]()
+                except Exception as e:  # not the business of whichever render reaps it
+                    if not sys.is_finalizing():  # at exit the process frees them all anyway
+                        warnings.warn(f"an OSMesa context could not be freed: {e}", RuntimeWarning, stacklevel=2)
                 _CURRENT.pop(me, None)
         if mine is not None and mine._context is not None and me not in _CURRENT:
             _make_current(mine)  # this thread's context before, if it still lives
@@ -124,4 +170,4 @@ def _reap() -> None:
         _REAPING = False
 
 
-__all__ = ["LOCK", "bind", "destroy", "import_pyrender", "offscreen", "osmesa_platform", "waiting"]
+__all__ = ["LOCK", "bind", "destroy", "import_pyrender", "offscreen", "offscreen_renderer", "osmesa_platform", "waiting"]

@@ -37,11 +37,13 @@ class PyrenderLabelRenderer:
 
     def _ensure(self, width: int, height: int) -> None:
         pyrender = _import_pyrender()
+        if self._renderer is not None and self._size != (width, height):
+            # pyrender would make a new context itself and fill its buffers from the host copies,
+            # which the in-place updates below leave stale (a wrong map of the old model)
+            self.close()
         if self._renderer is None:
-            self._renderer = pyrender.OffscreenRenderer(width, height)
+            self._renderer = contexts.offscreen_renderer(width, height)
             self._scene = pyrender.Scene(bg_color=[0, 0, 0, 0], ambient_light=[1, 1, 1])
-        elif self._size != (width, height):
-            self._renderer.viewport_width, self._renderer.viewport_height = width, height
         self._size = (width, height)
         contexts.bind(self._renderer._platform)  # pyrender binds it again itself; this records it
 
@@ -98,7 +100,7 @@ class PyrenderLabelRenderer:
         context another living thread still has current is freed once none has)."""
         with _GL_LOCK:
             if self._renderer is not None:
-                contexts.destroy(self._renderer._platform, self._renderer.delete)
+                self._renderer.delete()  # through contexts.destroy
             # the scene's buffers went with the context: a later render builds them again
             self._renderer = self._scene = self._cam_node = self._mesh_node = self._prim = None
             self._size, self._n = None, -1
