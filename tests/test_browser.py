@@ -111,6 +111,9 @@ def test_broken_grammar_shows_error_and_keeps_model(browser, workbench):
     box = page.locator("textarea").first
     assert "monospace" in box.evaluate("e => getComputedStyle(e).fontFamily")
     assert box.bounding_box()["height"] > 300  # a tall editor, not a 104 px box
+    # as wide as the panel (the Apply button's width), its label above it: beside it, the label
+    # took a third of the row and lines were cut after 25 characters (a new user's find)
+    assert box.bounding_box()["width"] >= 0.95 * page.get_by_role("button", name="Apply").bounding_box()["width"]
     box.fill('grammar Broken {\n  method main() { rules { Axiom::i("box" {a}; } }\n}\n')
     box.blur()
     time.sleep(0.5)

@@ -105,19 +105,23 @@ t = threading.Thread(target=a.close)
 t.start(); t.join()
 check((b.render(model, s.camera, ids) == want).all())
 check(pa._context is None and not C.waiting())  # freed, once no thread had it current
+def meanwhile(first, then, action):
+    # a thread draws with `first` and waits while this one runs `action`, then draws with
+    # `then`: (its second map, what `action` returned)
+    go, drawn, out = threading.Event(), threading.Event(), []
+    def worker():
+        first.render(model, s.camera, ids)
+        drawn.set(); go.wait()
+        out.append(then.render(model, s.camera, ids))
+    t = threading.Thread(target=worker)
+    t.start(); drawn.wait()
+    r = action()
+    go.set(); t.join()
+    return out[0], r
 # 2. c current in a thread that lives on, closed here; that thread then draws with d
 c, d = G.GLLabelRenderer(), G.GLLabelRenderer()
-go, drawn, out = threading.Event(), threading.Event(), []
-def worker():
-    c.render(model, s.camera, ids)
-    drawn.set(); go.wait()
-    out.append(d.render(model, s.camera, ids))
-t = threading.Thread(target=worker)
-t.start(); drawn.wait()
-pc = c._platform
-c.close()
-go.set(); t.join()
-check((out[0] == want).all() and pc._context is None and not C.waiting())
+drew, pc = meanwhile(c, d, lambda: (c._platform, c.close())[0])
+check((drew == want).all() and pc._context is None and not C.waiting())
 # 3. a renderer drawing again after close: it set up nothing on its new context, drawing with
 # names of the old one (a wrong map, no error)
 e = G.GLLabelRenderer()
@@ -149,16 +153,9 @@ check((q.render(model, s.camera, ids) == pwant).all())
 # while another thread holds its context (then an AttributeError from an unrelated render)
 import gc
 small, m2 = s.camera.scaled(0.5), s.grammar.derive(s.parameters.as_dict(s.parameters.values * 1.15))
-p, g, go, drawn, out = PyrenderLabelRenderer(), G.GLLabelRenderer(), threading.Event(), threading.Event(), []
-def worker():
-    p.render(model, s.camera, ids)
-    drawn.set(); go.wait()
-    out.append(g.render(model, s.camera, ids))
-t = threading.Thread(target=worker)
-t.start(); drawn.wait()
-got = p.render(m2, small, ids)
-go.set(); t.join()
-check((out[0] == want).all() and (got == PyrenderLabelRenderer().render(m2, small, ids)).all())
+p = PyrenderLabelRenderer()
+drew, got = meanwhile(p, G.GLLabelRenderer(), lambda: p.render(m2, small, ids))
+check((drew == want).all() and (got == PyrenderLabelRenderer().render(m2, small, ids)).all())
 check((got != PyrenderLabelRenderer().render(model, small, ids)).any())  # not the old model's map
 gc.disable()
 c, hold, drawn = PyrenderLabelRenderer(), threading.Event(), threading.Event()

@@ -173,15 +173,17 @@ def test_synth_writes_camera_strings_as_toml_and_refuses_a_name_that_is_not_one(
 
 
 @pytest.mark.parametrize("argv, code, message", [
-    (["fit", "SCENE", "--seed", "2147483648", "--out", "O"], 2, "--seed: '2147483648': must be a finite number ≥ 0 "
+    (["fit", "SCENE", "--seed", "2147483648", "--out", "O"], 2, "--seed: '2147483648': must be a whole number ≥ 0 "
                                                                  "and ≤ 2147483647"),
-    (["fit", "SCENE", "--workers", "1000", "--out", "O"], 2, "--workers: '1000': must be a finite number ≥ 1 and ≤ 256"),
+    (["fit", "SCENE", "--workers", "1000", "--out", "O"], 2, "--workers: '1000': must be a whole number ≥ 1 and ≤ 256"),
     (["synth", "HOUSE", "--truth", "TRUTH", "--camera", "CAM", "--blobs", "1000000000", "--out", "O"], 2,
      "--blobs: '1000000000'"),
     (["classify", "--dataset", "O", "--facades", "1-3000000000", "--save", "O/x.joblib"], 1,
      "--facades '1-3000000000': 1-3000000000 is not a range of facade numbers 1–9999, low to high"),
     (["classify", "--dataset", "O", "--facades", "9-3", "--save", "O/x.joblib"], 1, "9-3 is not a range"),
     (["fit", "HOUSE", "--out", "O"], 1, "house.psml: this is a psml file, not a scene"),  # a grammar for a scene
+    (["derive", "HOUSE", "--out", "XYZ"], 1, "o/house.xyz: unsupported model format '.xyz': name it "
+                                                   ".glb, .gltf, .obj, .ply or .stl"),  # the path, not the suffix alone
     # a misspelt option is the sub-command's mistake, said with its usage and the option meant
     (["fit", "SCENE", "--metod", "gd", "--out", "O"], 2, "usage: workbench fit "),
     (["fit", "SCENE", "--metod", "gd", "--out", "O"], 2, "workbench fit: error: unrecognized arguments: --metod gd "
@@ -192,7 +194,8 @@ def test_synth_writes_camera_strings_as_toml_and_refuses_a_name_that_is_not_one(
 ])  # fmt: skip
 def test_command_line_numbers_past_what_the_machine_can_do_are_refused(tmp_path, capsys, argv, code, message):
     subs = {"SCENE": DATASETS / "three_blocks", "O": tmp_path / "o", "HOUSE": GRAMMARS / "house.psml",
-            "TRUTH": GRAMMARS / "house.properties", "CAM": tmp_path / "cam.toml"}  # fmt: skip
+            "TRUTH": GRAMMARS / "house.properties", "CAM": tmp_path / "cam.toml",
+            "XYZ": tmp_path / "o" / "house.xyz"}  # fmt: skip
     try:
         rc = main([str(subs.get(a, a)) for a in argv])
     except SystemExit as e:  # argparse

@@ -321,7 +321,7 @@ def _cli(argv, capsys) -> tuple[int, str]:
 @pytest.mark.parametrize("argv, code, message", [
     (["fit", "SCENE", "--method", "gd", "--gamma", "nan", "--out", "O"], 2, "--gamma: 'nan': must be a finite number > 0"),
     (["fit", "SCENE", "--method", "gd", "--gamma", "-1", "--out", "O"], 2, "--gamma: '-1': must be a finite number > 0"),
-    (["fit", "SCENE", "--seed", "-1", "--out", "O"], 2, "--seed: '-1': must be a finite number ≥ 0"),
+    (["fit", "SCENE", "--seed", "-1", "--out", "O"], 2, "--seed: '-1': must be a whole number ≥ 0"),
     (["fit", "SCENE", "--method", "gd", "--max-iter", "0", "--out", "O"], 2, "--max-iter: '0': must be"),
     (["fit", "SCENE", "--workers", "0", "--out", "O"], 2, "--workers: '0': must be"),
     (["render", "SCENE", "--set", "building.width=1e308", "--out", "O"], 1,
@@ -329,7 +329,7 @@ def _cli(argv, capsys) -> tuple[int, str]:
     (["render", "SCENE", "--set", "building.width=100", "--out", "O"], 1,  # where to widen them: the scene's file
      "hint: widen building.width.min / building.width.max in " + str(DATASETS / "three_blocks" / "init.properties")
      + " (the scene's properties)"),
-    (["serve", "--port", "-1"], 2, "--port: '-1': must be a finite number ≥ 0 and ≤ 65535"),
+    (["serve", "--port", "-1"], 2, "--port: '-1': must be a whole number ≥ 0 and ≤ 65535"),
     (["serve", "--port", "99999"], 2, "--port: '99999'"),
     (["serve", "--host", "203.0.113.5", "--port", "0"], 1, "203.0.113.5 is not an address of this machine"),
     (["synth", "HOUSE", "--truth", "TRUTH", "--camera", "CAM", "--shift", "nan", "--out", "O"], 2, "--shift: 'nan'"),

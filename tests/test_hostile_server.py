@@ -238,9 +238,10 @@ def test_apply_runs_off_the_render_worker_and_can_be_cancelled(wb, monkeypatch):
     wb.request(wb.theta0 * 1.01)
     wait_for(lambda: wb.renders_done > done, timeout=10)
     assert not wb.apply_idle.is_set()
-    wb.cancel_apply()
+    assert wb.cancel_apply()
     assert wb.apply_idle.wait(10)
     assert "cancelled; the last good model is kept" in wb.panels._grammar_msg.content
+    assert not wb.cancel_apply()  # nothing left to stop (the page's Cancel then says so)
     assert len(wb.model.terminals) == len(good.terminals)
     for _ in range(5):  # clicks pile up no work: each cancels the one before, one thread does them
         wb.apply_grammar(SLOW)

@@ -344,9 +344,11 @@ def test_a_run_after_a_step_names_the_history_entry_of_its_lowest_energy(wb):
 
 
 def test_a_robust_run_ends_on_the_theta_it_returns(wb):
-    """robust returns its best θ, but its last iterations may be probes it turned down (the fine
+    """robust returns its best θ, but its last iteration may be a probe it turned down (the fine
     CMA-ES's end): the θ on screen after the Run was not the history's last entry, where the
-    slider sat, and the status called it "lowest at iteration k … against E at the end"."""
+    slider sat, the status called it "lowest at iteration k … against E at the end", and the
+    files (energy.csv, energy.png, result.json's history) ended on the probe. Its answer now
+    comes last, once more; the first entry of a Run from an empty history is the start."""
     from workbench.viewer.fitting import FitRequest
 
     wb.open_scene("three_blocks")
@@ -354,14 +356,26 @@ def test_a_robust_run_ends_on_the_theta_it_returns(wb):
     wb.fitter.run(FitRequest("robust", {"seed": 0}))
     wb.fitter.join()
     res, last = wb.last_fit, wb.history[-1]
-    turned_down = not np.array_equal(res.history[-1].theta[: len(res.theta)], res.theta)
-    assert turned_down  # this scene's Run does end on a rejected probe (so the test sees the case)
+    energies = [h.energy for h in res.history]
+    assert energies[-2] > energies[-1] == min(energies)  # this Run did end on a probe it turned down
+    assert any(np.array_equal(h.theta, res.theta) for h in res.history[:-1])  # the answer, repeated
+    np.testing.assert_array_equal(res.history[-1].theta, res.theta)
     np.testing.assert_array_equal(last.theta, res.theta)
     np.testing.assert_array_equal(wb.theta, res.theta)
     assert last.energy == min(e.energy for e in wb.history) and "lowest" not in wb.panels._status.content
     assert last.energy == pytest.approx(res.energy, rel=1e-9)  # the result's own report of its θ
     assert wb.panels._history.value == len(wb.history) - 1
+    assert wb.history[0].what == "start" and wb.history[1].what == "robust"
+    n = len(res.history) - 1
+    assert f"finished ({n} iterations)" in wb.panels._status.content and len(wb.history) == n + 1
+    # the files say the same: energy.csv and result.json's history end on the returned θ's energy
+    out = wb.export("robust")
+    rows = (out / "energy.csv").read_text().split()
+    assert rows[-1].split(",")[0] == str(n) and float(rows[-1].split(",")[1]) == pytest.approx(res.energy, rel=1e-6)
+    doc = json.loads((out / "result.json").read_text())
+    assert doc["history"][-1]["energy"] == pytest.approx(doc["energy"], rel=1e-6)
     wb.fitter.reset()
+    assert wb.panels._progress.value == 0.0  # not left full from the Run
 
 
 def test_a_change_of_scene_state_stops_a_run_and_a_step_waits_for_no_run(wb):

@@ -45,7 +45,7 @@ def _number(kind: type, lo: float | None = None, *, above: bool = False, hi: flo
         if bad:
             rng = "" if lo is None else (f" > {lo:g}" if above else f" ≥ {lo:g}")
             rng += "" if hi is None else f" and ≤ {hi:g}" if kind is float else f" and ≤ {hi}"
-            raise argparse.ArgumentTypeError(f"{text!r}: must be a finite number{rng}")
+            raise argparse.ArgumentTypeError(f"{text!r}: must be {'a whole' if kind is int else 'a finite'} number{rng}")
         return v
 
     parse.__name__ = kind.__name__  # argparse names the type in its messages

@@ -102,6 +102,12 @@ def fit(scene: Scene, method: str = DEFAULT_METHOD, *, theta0: np.ndarray | None
             stopped = True
             break
     assert best is not None
+    if method != "gd" and best is not history[-1]:
+        # the search ended on a point it turned down (robust's last narrow CMA-ES, a Stop after a
+        # probe): its answer comes last, so the plot, energy.csv and the history end on its θ
+        history.append(Iteration(history[-1].index + 1, best.theta, best.energy, obj.evaluations, obj.renders))
+        if on_iteration:
+            on_iteration(history[-1])
     theta = best.theta if method != "gd" else history[-1].theta  # gd reports where it stopped
     return FitResult(method, theta0, theta, obj.report(theta).total, obj.report(theta0).total,
                      history, obj.evaluations - ev0, obj.renders - r0,

@@ -259,7 +259,7 @@ def export(model: Model, path, *, include_void: bool = False) -> None:
     path = Path(path)
     fmt = path.suffix.lower().lstrip(".")
     if fmt not in {"glb", "gltf", "obj", "ply", "stl"}:
-        raise ValueError(f"unsupported model format {path.suffix!r}: use .glb, .obj, .ply or .stl")
+        raise ValueError(f"{path}: unsupported model format {path.suffix!r}: name it .glb, .gltf, .obj, .ply or .stl")
     scene = to_scene(model, include_void=include_void)
     if fmt in ("ply", "stl"):
         data = scene.to_mesh().export(file_type=fmt) if len(scene.geometry) else b""

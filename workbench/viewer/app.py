@@ -292,11 +292,14 @@ class Workbench:
         if older is not None:  # cancelled after the post, so it sees it was superseded and says nothing
             older.set()
 
-    def cancel_apply(self) -> None:
+    def cancel_apply(self) -> bool:
+        """Stop the Apply that runs or waits; False if there is none."""
         self._applier.drop()
         with self.lock:
-            if self._apply_cancel is not None:
-                self._apply_cancel.set()
+            if self._apply_cancel is None:
+                return False
+            self._apply_cancel.set()
+            return True
 
     def _apply(self, item: tuple[str, threading.Event]) -> None:
         text, cancel = item

@@ -180,7 +180,8 @@ class Fitter:
         positions: dict[int, int] = {}  # iteration → its history entry, for the note on the lowest E
 
         def on_iteration(it: Iteration) -> None:
-            if (at := self._append(st, obj, it.theta, it.energy * obj.npix, req.method)) is None:
+            what = "start" if not self.history else req.method  # a Run from an empty history, as a Step
+            if (at := self._append(st, obj, it.theta, it.energy * obj.npix, what)) is None:
                 return
             positions[it.index] = at
             self._publish(it.theta, obj)
@@ -205,10 +206,6 @@ class Fitter:
         self.last = replace(res, theta=res.theta[:n], theta0=res.theta0[:n],
                             history=[replace(h, theta=h.theta[:n]) for h in res.history])  # fmt: skip
         self.seconds += res.seconds
-        kept = next((h for h in reversed(res.history) if np.array_equal(h.theta, res.theta)), None)
-        if kept is not None and kept is not res.history[-1]:  # robust's last iterations were probes it
-            # turned down: the θ it returns (on screen now) is the history's last entry, where the slider sits
-            self._append(st, obj, res.theta, kept.energy * obj.npix, f"{req.method} result")
         self._publish(res.theta, obj)
         if obj.view is not None:
             self.app.set_camera(cameras_at(obj, res.theta), st.serial)
@@ -232,6 +229,7 @@ class Fitter:
         if any(v.camera is not c for v, c in zip(st.scene.views, cameras0)):
             self.app.set_camera(cameras0, st.serial)
         self._publish(theta0)
+        self.app.panels.progress(0.0, running=False)
         self.app.panels.fit_status("reset to θ0")  # after: a status seen means θ0 is on the sliders and requested
 
     def jump(self, index: int) -> Entry:

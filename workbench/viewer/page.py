@@ -22,6 +22,11 @@ textarea { font-family: ui-monospace, "DejaVu Sans Mono", Menlo, monospace !impo
            font-size: 12px !important; line-height: 1.35 !important; white-space: pre !important;
            overflow: auto !important; min-height: 32em !important; tab-size: 4; }
 pre, pre code { white-space: pre-wrap !important; word-break: break-word; }
+/* the editor's label above it, not beside: the whole width for the text (258 → 366 px) */
+.mantine-Flex-root:has(> div > .mantine-Textarea-root) { flex-direction: column !important;
+  align-items: stretch !important; gap: 2px !important; }
+.mantine-Flex-root:has(> div > .mantine-Textarea-root) > * { width: 100% !important;
+  max-width: none !important; flex: none !important; }
 </style><img alt="" style="display:none" src="data:image/gif;base64,AA=="
 onerror="if(!window.__wbKeys){window.__wbKeys=1;document.body.addEventListener('keydown',function(e){
 if(e.target&&e.target.closest&&e.target.closest('[role=slider]'))e.stopPropagation();});}">"""

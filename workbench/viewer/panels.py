@@ -161,7 +161,8 @@ class Panels:
         b_dl_res.on_click(g(lambda e: self._download(e, "workbench-result.zip", self.app.files.results_zip()),
                             self._files_error))  # fmt: skip
         b_apply.on_click(lambda _: self.app.apply_grammar(self._source.value))
-        b_cancel.on_click(lambda _: self.app.cancel_apply())
+        b_cancel.on_click(lambda _: self.app.cancel_apply() or self._grammar_said(
+            "No Apply is running: Cancel stops one (**Revert** puts back the grammar on screen)."))
         b_gsave.on_click(g(self._save_grammar, self._grammar_said))
         b_revert.on_click(lambda _: self._revert())
         b_undo.on_click(lambda _: self.app.brush.undo() or self.paint_status("nothing to undo"))
