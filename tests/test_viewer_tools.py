@@ -307,14 +307,6 @@ def test_a_fit_that_ended_above_its_lowest_energy_says_where_that_was():
     assert lowest_note(res([3.0, 1.0, 2.0, 2.5]), 100, {0: 4, 1: 5, 2: 6, 3: 7}).endswith(": history entry 5 goes "
                                                                                        "back there")  # fmt: skip
     assert lowest_note(res([3.0, 2.0, 1.0]), 100) == "" and lowest_note(res([3.0]), 100) == ""
-    # robust returns its best θ, and its last iteration may be a probe it turned down: the θ on
-    # screen is the lowest, so no note (a robust Run on the facade said "lowest at iteration 77
-    # … 8,444.7 at the end" of the θ it showed, whose E was 8,381.4)
-    its = [Iteration(i, np.full(1, float(i)), e, 0, 0) for i, e in enumerate([3.0, 1.0, 2.0])]
-    best = FitResult("robust", its[0].theta, its[1].theta, 1.0, 3.0, its)
-    assert lowest_note(best, 100) == ""
-    last = FitResult("gd", its[0].theta, its[2].theta, 2.0, 3.0, its)  # gd returns where it stopped
-    assert lowest_note(last, 100).startswith("; E was lowest at iteration 1 (100.0, against 200.0 at the end)")
 
 
 def test_a_run_after_a_step_names_the_history_entry_of_its_lowest_energy(wb):

@@ -64,15 +64,13 @@ def ended(req: FitRequest, res: FitResult) -> str:
 def lowest_note(res: FitResult, npix: int, positions: dict[int, int] | None = None) -> str:
     """Where a fit ended above the lowest E it passed (plain gd can climb: its step is fixed),
     which iteration that was and, from ``positions`` (iteration → its history entry; the history
-    also holds the Steps and Runs before this one), where the history slider finds it. A fit
-    that returns its best θ (every method but gd; robust's last iterations are probes it turned
-    down) ended at its lowest: no note."""
+    also holds the Steps and Runs before this one), where the history slider finds it. (Every
+    other method's last iteration is its answer, the lowest: :func:`~workbench.fit.fit`.)"""
     energies = np.array([h.energy for h in res.history])
-    returned = next((h for h in reversed(res.history) if np.array_equal(h.theta, res.theta)), res.history[-1])
-    if len(energies) < 2 or returned.energy <= energies.min() * (1 + 1e-9):
+    if len(energies) < 2 or energies[-1] <= energies.min() * (1 + 1e-9):
         return ""
     k = int(energies.argmin())
-    low, end = energies[k] * npix, returned.energy * npix
+    low, end = energies[k] * npix, energies[-1] * npix
     i = res.history[k].index
     where = f"history entry {positions[i]}" if positions and i in positions else "the history slider"
     return f"; E was lowest at iteration {i} ({low:,.1f}, against {end:,.1f} at the end): {where} goes back there"
