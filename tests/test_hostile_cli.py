@@ -182,6 +182,8 @@ def test_synth_writes_camera_strings_as_toml_and_refuses_a_name_that_is_not_one(
      "--facades '1-3000000000': 1-3000000000 is not a range of facade numbers 1–9999, low to high"),
     (["classify", "--dataset", "O", "--facades", "9-3", "--save", "O/x.joblib"], 1, "9-3 is not a range"),
     (["fit", "HOUSE", "--out", "O"], 1, "house.psml: this is a psml file, not a scene"),  # a grammar for a scene
+    (["fit", "TYPO", "--out", "O"], 1, "facde: scene file not found\n  hint: pass a scene.toml or a folder holding "
+                                        "one; did you mean "),  # the scene folder beside it, by name
     (["derive", "HOUSE", "--out", "XYZ"], 1, "o/house.xyz: unsupported model format '.xyz': name it "
                                                    ".glb, .gltf, .obj, .ply or .stl"),  # the path, not the suffix alone
     # a misspelt option is the sub-command's mistake, said with its usage and the option meant
@@ -195,13 +197,15 @@ def test_synth_writes_camera_strings_as_toml_and_refuses_a_name_that_is_not_one(
 def test_command_line_numbers_past_what_the_machine_can_do_are_refused(tmp_path, capsys, argv, code, message):
     subs = {"SCENE": DATASETS / "three_blocks", "O": tmp_path / "o", "HOUSE": GRAMMARS / "house.psml",
             "TRUTH": GRAMMARS / "house.properties", "CAM": tmp_path / "cam.toml",
-            "XYZ": tmp_path / "o" / "house.xyz"}  # fmt: skip
+            "XYZ": tmp_path / "o" / "house.xyz", "TYPO": DATASETS / "facde"}  # fmt: skip
     try:
         rc = main([str(subs.get(a, a)) for a in argv])
     except SystemExit as e:  # argparse
         rc = e.code
     err = capsys.readouterr().err
     assert (rc, "Traceback" in err) == (code, False) and message in err, err
+    if "TYPO" in argv:
+        assert err.rstrip().endswith(f"did you mean {DATASETS / 'facade'}?"), err
 
 
 def test_a_misspelt_properties_key_is_a_warning_at_its_line(tmp_path, capsys):

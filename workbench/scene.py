@@ -154,12 +154,28 @@ def scene_file(path: str | os.PathLike) -> Path:
         path = path / "scene.toml"
     if not path.exists():
         raise PSMLError("scene file not found", file=str(path),
-                        hint="pass a scene.toml or a folder holding one")  # fmt: skip
+                        hint="pass a scene.toml or a folder holding one" + _nearby_scene(path))  # fmt: skip
     if path.is_file() and path.suffix.lower() in (".psml", ".properties", ".png", ".jpg", ".jpeg"):  # a part of one
         raise PSMLError(f"this is a {path.suffix.lower()[1:]} file, not a scene", file=str(path),
                         hint="pass a scene.toml or a folder holding one; `workbench synth` makes one from a "
                              "grammar (see the README's quick start), `workbench parse` fits a photo")  # fmt: skip
     return path
+
+
+def _nearby_scene(missing: Path) -> str:
+    """``; did you mean F?`` for the scene folder beside ``missing`` whose name is closest (a
+    typo in a folder name), or nothing."""
+    import difflib
+    import itertools
+
+    folder = missing.parent.parent if missing.name == "scene.toml" else missing.parent
+    typed = (missing.parent if missing.name == "scene.toml" else missing).name
+    try:  # a look at the first few thousand entries, not a walk of a huge folder
+        names = [d.name for d in itertools.islice(folder.iterdir(), 5000) if (d / "scene.toml").is_file()]
+    except OSError:
+        return ""
+    close = difflib.get_close_matches(typed, names, n=1, cutoff=0.75)
+    return f"; did you mean {folder / close[0]}?" if close else ""
 
 
 def load_scene(path: str | os.PathLike) -> Scene:
