@@ -242,6 +242,10 @@ def test_apply_runs_off_the_render_worker_and_can_be_cancelled(wb, monkeypatch):
     assert wb.apply_idle.wait(10)
     assert "cancelled; the last good model is kept" in wb.panels._grammar_msg.content
     assert not wb.cancel_apply()  # nothing left to stop (the page's Cancel then says so)
+    wb.apply_grammar(SLOW)
+    wb.apply_grammar(SLOW)  # one runs (the first, cancelled by this one), one waits
+    assert wb.cancel_apply() and wb.apply_idle.wait(10)
+    assert not wb.cancel_apply()  # the dropped one never ran: it had left an Apply "running" (a review)
     assert len(wb.model.terminals) == len(good.terminals)
     for _ in range(5):  # clicks pile up no work: each cancels the one before, one thread does them
         wb.apply_grammar(SLOW)

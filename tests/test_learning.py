@@ -189,8 +189,10 @@ def test_perspective_warp_is_the_turned_cameras_view_of_the_plane():
 
 
 def test_bench_artdeco_cli_on_a_fixture_facade(stored, tmp_path, capsys):
-    # scored with the stored classifier (trained on facades 1 and 2 as the bench itself would: the
-    # same train_guided; the bench's own training is run by the cross-validation test below)
+    # scored with the stored classifier (trained on facades 1 and 2 by the same train_guided the
+    # bench's own training calls; that call inside `bench artdeco`, with auto-context, is run by
+    # no test since 2026-12-21: it cost most of a minute, and the cross-validation test below
+    # runs the bench's _train with a forest)
     from workbench.parse import load_classifier
 
     clf_path, out = stored[0], tmp_path / "doc.json"
@@ -265,8 +267,8 @@ def test_bench_artdeco_cross_validation_folds(tmp_path, capsys):
     assert not {"oracle", "oracle_instances", "perspective"} & set(doc)
     assert doc["settings"]["skipped"] == ["oracle", "perspective"] and doc["settings"]["guided"] == "fusion"
     # each fold trains a pixel forest: no held-out posteriors (an auto-context fold trains the learned
-    # stage through _train's train_guided, which `classify --dataset` runs in the stored fixture;
-    # here it took 139 s against 29)
+    # stage through _train's train_guided, which the stored fixture's `classify --dataset` runs
+    # outside the bench; here it took 139 s against 29)
     assert doc["cv5"]["guided_method"] == "fusion"
     cv = doc["cv5"]
     assert [f["facades"] for f in cv["folds"]] == [[1], [2], [50]] and cv["images"] == 3

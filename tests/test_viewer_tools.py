@@ -347,6 +347,7 @@ def test_a_robust_run_ends_on_the_theta_it_returns(wb):
     wb.fitter.reset()
     wb.fitter.run(FitRequest("robust", {"seed": 0}))
     wb.fitter.join()
+    assert not wb.fit_thread.is_alive()
     res, last = wb.last_fit, wb.history[-1]
     energies = [h.energy for h in res.history]
     assert energies[-2] > energies[-1] == min(energies)  # this Run did end on a probe it turned down
@@ -358,12 +359,14 @@ def test_a_robust_run_ends_on_the_theta_it_returns(wb):
     assert last.energy == pytest.approx(res.energy, rel=1e-9)  # the result's own report of its θ
     assert wb.panels._history.value == len(wb.history) - 1
     assert wb.history[0].what == "start" and wb.history[1].what == "robust"
-    n = len(res.history) - 1
-    assert f"finished ({n} iterations)" in wb.panels._status.content and len(wb.history) == n + 1
+    # the search's iterations are counted, not the answer's repeat, which keeps its own number
+    n, k = res.history[-2].index, [h.index for h in res.history[:-1] if np.array_equal(h.theta, res.theta)][-1]
+    assert res.history[-1].index == k < n and f"finished ({n} iterations)" in wb.panels._status.content
+    assert len(wb.history) == len(res.history)
     # the files say the same: energy.csv and result.json's history end on the returned θ's energy
     out = wb.export("robust")
     rows = (out / "energy.csv").read_text().split()
-    assert rows[-1].split(",")[0] == str(n) and float(rows[-1].split(",")[1]) == pytest.approx(res.energy, rel=1e-6)
+    assert rows[-1].split(",")[0] == str(k) and float(rows[-1].split(",")[1]) == pytest.approx(res.energy, rel=1e-6)
     doc = json.loads((out / "result.json").read_text())
     assert doc["history"][-1]["energy"] == pytest.approx(doc["energy"], rel=1e-6)
     wb.fitter.reset()

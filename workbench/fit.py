@@ -34,6 +34,12 @@ class FitResult:
     seconds: float = 0.0
     stopped: bool = False
 
+    @property
+    def iterations(self) -> int:
+        """How many iterations the search made: its answer, repeated last where it ended on
+        another point (:func:`fit`), keeps its own iteration's number."""
+        return max((h.index for h in self.history), default=0)
+
 
 def objective_for(scene: Scene, renderer=None, *, fit_view: bool | Sequence[str] = False,
                   fixed: Collection[str] = ()) -> Objective | JointObjective:  # fmt: skip
@@ -104,8 +110,9 @@ def fit(scene: Scene, method: str = DEFAULT_METHOD, *, theta0: np.ndarray | None
     assert best is not None
     if method != "gd" and best is not history[-1]:
         # the search ended on a point it turned down (robust's last narrow CMA-ES, a Stop after a
-        # probe): its answer comes last, so the plot, energy.csv and the history end on its θ
-        history.append(Iteration(history[-1].index + 1, best.theta, best.energy, obj.evaluations, obj.renders))
+        # probe): its answer comes last, under its own iteration's number, so the plot,
+        # energy.csv and the history end on the returned θ
+        history.append(Iteration(best.index, best.theta, best.energy, obj.evaluations, obj.renders))
         if on_iteration:
             on_iteration(history[-1])
     theta = best.theta if method != "gd" else history[-1].theta  # gd reports where it stopped
@@ -295,7 +302,7 @@ def _fit_files(scene: Scene, obj: Objective, result: FitResult, out: Path, comma
         "energy": result.energy,
         "initial_energy": result.initial_energy,
         "per_label": rep.per_label,
-        "iterations": len(result.history) - 1,
+        "iterations": result.iterations,
         "evaluations": result.evaluations,
         "renders": result.renders,
         "seconds": result.seconds,

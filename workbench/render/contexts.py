@@ -51,11 +51,12 @@ def osmesa_platform(width: int = 1, height: int = 1):
 
 
 def bind(platform) -> None:
-    """Make ``platform``'s context current on this thread (under :data:`LOCK`), then free any
-    closed context no other living thread holds any more."""
-    _make_current(platform)
-    _CURRENT[threading.current_thread()] = platform
-    _reap()
+    """Make ``platform``'s context current on this thread, then free any closed context no other
+    living thread holds any more."""
+    with LOCK:
+        _make_current(platform)
+        _CURRENT[threading.current_thread()] = platform
+        _reap()
 
 
 def destroy(platform, free: Callable[[], None] | None = None) -> None:
@@ -146,10 +147,10 @@ def _reap() -> None:
         me = threading.current_thread()
         mine = _CURRENT.get(me)
         while True:  # until nothing more can go (a collection meanwhile may doom another)
-            # a thread's current context ends with it; a thread not started by `threading` is
-            # a dummy that is always "alive": it is known gone once it has no frame
-            frames = sys._current_frames()
-            for t in [t for t in list(_CURRENT) if not t.is_alive() or t.ident not in frames]:
+            # a thread's current context ends with it. A thread not started by `threading` is a
+            # dummy, always "alive": its context is kept (a leak), since its Python frame may go
+            # while the thread, with the context current, lives on
+            for t in [t for t in list(_CURRENT) if not t.is_alive()]:
                 _CURRENT.pop(t, None)
             held = [p for t, p in list(_CURRENT.items()) if t is not me]
             ready = [d for d in list(_DOOMED) if not any(d[0] is p for p in held)]

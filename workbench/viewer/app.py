@@ -294,11 +294,13 @@ class Workbench:
 
     def cancel_apply(self) -> bool:
         """Stop the Apply that runs or waits; False if there is none."""
-        self._applier.drop()
+        dropped = self._applier.drop()
         with self.lock:
             if self._apply_cancel is None:
                 return False
             self._apply_cancel.set()
+            if dropped is not None and dropped[1] is self._apply_cancel:  # it will never run, so
+                self._apply_cancel = None  # nor clear itself (a later Cancel then said one ran)
             return True
 
     def _apply(self, item: tuple[str, threading.Event]) -> None:

@@ -50,7 +50,7 @@ class FitRequest:
 
 def ended(req: FitRequest, res: FitResult) -> str:
     """Why a fit ended, as a user reads it."""
-    n = len(res.history) - 1
+    n = res.iterations
     if res.stopped:
         return f"stopped at iteration {n}"
     if req.fit_view:
@@ -194,10 +194,10 @@ class Fitter:
             panels.fit_status(f"fit failed:\n{fenced(str(e))}")
             panels.progress(0.0, running=False)
             return
-        done = min(100.0, 100.0 * (len(res.history) - 1) / limit) if limit and res.stopped else 100.0
+        done = min(100.0, 100.0 * res.iterations / limit) if limit and res.stopped else 100.0
         panels.progress(done, running=False)
         if not self.app.state.same_state(st):  # an Apply, upload or stroke meanwhile: this fit is of the old one
-            panels.fit_status(f"{req.method}: stopped at iteration {len(res.history) - 1}: the scene changed "
+            panels.fit_status(f"{req.method}: stopped at iteration {res.iterations}: the scene changed "
                               "(an Apply, an upload or a stroke) while it ran")  # fmt: skip
             return
         n = obj.n_model  # the result as of the scene from now on: θg, the fitted view as its camera

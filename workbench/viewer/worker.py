@@ -27,11 +27,12 @@ class Newest:
             self.idle.clear()
         self._wake.set()
 
-    def drop(self) -> None:
-        """Forget the item waiting (not the one running)."""
+    def drop(self):
+        """Forget the item waiting (not the one running); returns it, or None."""
         with self._lock:
-            self._item = None
+            item, self._item = self._item, None
         self._wake.set()  # so that ``idle`` is set again if nothing runs
+        return item
 
     def _run(self) -> None:
         while not self._closing:
