@@ -228,6 +228,11 @@ def test_the_history_jumps_back_to_an_earlier_theta_with_its_energy(page, wb):
     wait_for(lambda: abs(energy_of(page) - entry.energy) <= 0.05 + 1e-9 * abs(entry.energy))  # shown to 0.1
     assert wb.last_energy == pytest.approx(entry.energy, rel=1e-6)
     assert "history entry 1" in wb.panels._status.content
+    # its marks name its ends; after Reset there is no entry, and no "1" (the range a slider needs)
+    ends = page.locator(".mantine-Slider-markLabel:visible")
+    assert ends.all_inner_texts() == ["0", "3"]
+    page.get_by_role("button", name="Reset").click()
+    wait_for(lambda: ends.all_inner_texts() == ["none"])
 
 
 def test_the_plot_shows_iteration_numbers_on_its_x_axis(page, wb):

@@ -208,6 +208,15 @@ def test_command_line_numbers_past_what_the_machine_can_do_are_refused(tmp_path,
         assert err.rstrip().endswith(f"did you mean {DATASETS / 'facade'}?"), err
 
 
+def test_a_usage_error_is_said_on_the_first_line_then_the_usage(tmp_path, capsys):
+    """A new user's find: argparse put the six-line usage of ``fit`` before its one-line error."""
+    with pytest.raises(SystemExit) as e:
+        main(["fit", str(DATASETS / "three_blocks"), "--max-iter", "x", "--out", str(tmp_path / "o")])
+    lines = capsys.readouterr().err.splitlines()
+    assert e.value.code == 2 and lines[0] == "workbench fit: error: argument --max-iter: 'x' is not a whole number"
+    assert lines[1].startswith("usage: workbench fit [-h]") and lines[-1] == "(`workbench fit --help` explains every option)"
+
+
 def test_a_misspelt_properties_key_is_a_warning_at_its_line(tmp_path, capsys):
     layer = tmp_path / "typo.properties"
     layer.write_text("# my guess\nbuilding.width = 9\nbuilding.widht = 12\nbuilding.westwidht.max = 9\n")

@@ -168,7 +168,9 @@ def test_a_decompression_bomb_is_refused_before_it_is_decoded(tmp_path, side, me
     ("eye = [nan, 10.0, 24.0]", "[camera] eye must be three finite numbers"),
     ("eye = [22.0, inf, 24.0]", "[camera] eye must be three finite numbers"),
     ("yfov_deg = nan", "[camera] yfov_deg must be a finite number"),
-    ("width = 640.5", "width and height must be whole numbers"),
+    ("width = 640.5", "[camera] width must be a whole number of pixels in 1..8192, got 640.5"),
+    ("height = 1e13", "[camera] height must be a whole number of pixels in 1..8192, got 1e+13"),
+    ("height = 9000", "[camera] height must be a whole number of pixels in 1..8192, got 9000"),
 ])  # fmt: skip
 def test_camera_values_must_be_finite(tmp_path, entry, message):
     d = scene_copy(tmp_path)

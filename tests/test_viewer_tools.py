@@ -335,20 +335,26 @@ def test_a_run_after_a_step_names_the_history_entry_of_its_lowest_energy(wb):
     wb.fitter.reset()
 
 
-def test_a_robust_run_ends_on_the_theta_it_returns(wb):
+def test_a_robust_run_ends_on_the_theta_it_returns(wb, monkeypatch):
     """robust returns its best θ, but its last iteration may be a probe it turned down (the fine
     CMA-ES's end): the θ on screen after the Run was not the history's last entry, where the
     slider sat, the status called it "lowest at iteration k … against E at the end", and the
     files (energy.csv, energy.png, result.json's history) ended on the probe. Its answer now
     comes last, once more; the first entry of a Run from an empty history is the start."""
-    from workbench.viewer.fitting import FitRequest
+    from workbench.viewer.fitting import RUN_DRAW_INTERVAL, FitRequest
 
     wb.open_scene("three_blocks")
     wb.fitter.reset()
+    shown, show_theta = [], wb.panels.show_theta
+    monkeypatch.setattr(wb.panels, "show_theta", lambda theta: (shown.append(time.perf_counter()), show_theta(theta)))
     wb.fitter.run(FitRequest("robust", {"seed": 0}))
     wb.fitter.join()
     assert not wb.fit_thread.is_alive()
     res, last = wb.last_fit, wb.history[-1]
+    # every iteration is in the history, but the page is sent one at most every RUN_DRAW_INTERVAL
+    # (and the answer at the end): a page drawing each of them stopped answering clicks
+    gaps = np.diff(shown[:-1])
+    assert len(res.history) > 20 and len(shown) < len(res.history) / 4 and (gaps >= RUN_DRAW_INTERVAL).all(), gaps
     energies = [h.energy for h in res.history]
     assert energies[-2] > energies[-1] == min(energies)  # this Run did end on a probe it turned down
     assert any(np.array_equal(h.theta, res.theta) for h in res.history[:-1])  # the answer, repeated

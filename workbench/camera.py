@@ -15,6 +15,7 @@ import numpy as np
 from .psml.errors import PSMLError
 
 MAX_VALUE = 1e12  # camera numbers beyond this are a mistake (and overflow the projection)
+MAX_PIXELS = 8192  # an image side
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,11 +130,18 @@ def camera_from_dict(d: Mapping, file: str = "<camera>") -> Camera:
             raise PSMLError(f"[camera] {key} must be three finite numbers, got {v!r}", file=file)
         return v
 
-    w, h = num("width"), num("height")
-    if not (w.is_integer() and h.is_integer() and 1 <= w <= 8192 and 1 <= h <= 8192):
-        raise PSMLError(f"[camera] width and height must be whole numbers in 1..8192, got {w:g}×{h:g}",
-                        file=file)  # fmt: skip
-    width, height = int(w), int(h)
+    def pixels(key):
+        if key not in d:
+            raise PSMLError(f"[camera] needs {key!r}", file=file)
+        v = d[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v == int(v)
+                                                                          and 1 <= v <= MAX_PIXELS):  # fmt: skip
+            got = f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else repr(v)
+            raise PSMLError(f"[camera] {key} must be a whole number of pixels in 1..{MAX_PIXELS}, got {got}",
+                            file=file)  # fmt: skip
+        return int(v)
+
+    width, height = pixels("width"), pixels("height")
     znear, zfar = num("znear", 0.05), num("zfar", 1000.0)
     if not 0 < znear < zfar or zfar / znear > 1e7:
         raise PSMLError(f"[camera] needs 0 < znear < zfar ≤ 10⁷ × znear (depth precision), got {znear}, {zfar}",

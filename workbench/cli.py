@@ -14,8 +14,17 @@ from . import bench_cli, commands
 from .psml import PSMLError
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse, with a usage error said first: its own usage block (six lines for ``fit``) came
+    before it and buried the one line that matters. Sub-commands' parsers are of this class too."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n{self.format_usage()}(`{self.prog} --help` explains "
+                     "every option)\n")  # fmt: skip
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = Parser(
         prog="workbench",
         description="PSML shape-grammar workbench: derive, render, score and fit a grammar to "
                     "one photograph.",

@@ -140,6 +140,9 @@ class Workbench:
             raise OSError(f"port {port} is in use (viser would have moved to {got}); stop the other server "
                           "or choose --port")  # fmt: skip
         self.server.scene.set_up_direction("+y")
+        # No shadow maps: a label model has nothing to gain from them, and without a GPU the page
+        # draws each frame about a quarter faster (the same picture, measured in Chromium).
+        self.server.scene.configure_default_lights(True, cast_shadow=False)
         limit_uploads(self.server)
         encodable_messages(self.server)
         self.root = Path(root or Path.cwd()).resolve()

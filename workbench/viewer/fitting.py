@@ -1,6 +1,7 @@
 """Fitting from the page: Step, Run, Stop, Reset and the θ history, over the API ``workbench fit``
-uses. Every Step and every iteration of a Run appends (θ, E) to the history; the page's
-scrubber jumps back to any entry, which sets θ and shows that entry's energy again."""
+uses. Every Step and every iteration of a Run appends (θ, E) to the history (a Run shows its
+newest at most twice a second); the page's scrubber jumps back to any entry, which sets θ and
+shows that entry's energy again."""
 
 from __future__ import annotations
 
@@ -16,6 +17,10 @@ from ..optimize import Iteration, make_optimizer
 from .inputs import InputError, fenced
 
 ITERATION_LIMITED = ("gd", "lbfgs")  # the methods whose iteration limit bounds the progress bar
+# A Run shows its newest iteration at most this often (every one still enters the history): each
+# shown θ sends meshes, images and the plot to every page, and a page that draws several a
+# second stops answering clicks (Stop) and takes the CPU the fit needs.
+RUN_DRAW_INTERVAL = 0.5
 
 
 @dataclass(frozen=True)
@@ -176,12 +181,16 @@ class Fitter:
         panels.fit_status(f"{req.method}: starting…")
 
         positions: dict[int, int] = {}  # iteration → its history entry, for the note on the lowest E
+        shown = [-RUN_DRAW_INTERVAL]  # when the page was last sent an iteration
 
         def on_iteration(it: Iteration) -> None:
             what = "start" if not self.history else req.method  # a Run from an empty history, as a Step
             if (at := self._append(st, obj, it.theta, it.energy * obj.npix, what)) is None:
                 return
             positions[it.index] = at
+            if (now := time.perf_counter()) - shown[0] < RUN_DRAW_INTERVAL:
+                return  # the end of the Run shows its answer whatever came last
+            shown[0] = now
             self._publish(it.theta, obj)
             if limit:
                 panels.progress(min(100.0, 100.0 * it.index / limit), running=True)
@@ -191,6 +200,7 @@ class Fitter:
             res = fit(st.scene, req.method, theta0=theta, objective=obj, on_iteration=on_iteration,
                       should_stop=self._stop.is_set, **req.settings)  # fmt: skip
         except Exception as e:
+            panels.show_history(self.history)  # the iterations before it, some perhaps not yet shown
             panels.fit_status(f"fit failed:\n{fenced(str(e))}")
             panels.progress(0.0, running=False)
             return

@@ -12,6 +12,7 @@ from pathlib import PurePath
 
 import numpy as np
 import viser.uplot as uplot
+from viser._messages import GuiSliderMark
 
 from ..fit import truth_summary
 from ..optimize import DEFAULT_METHOD, METHODS
@@ -26,6 +27,14 @@ NONE_STORED = "(none under the root)"
 CLASSIFIERS = ("forest", "gmm")
 ERASER = "(erase)"
 COST_VMAX = 7.0  # nats per pixel at which the cost view saturates
+
+
+def marks(points: tuple[tuple[float, str], ...]) -> tuple[GuiSliderMark, ...]:
+    """A slider's marks as viser's props hold them: its ``marks=`` exists only at creation, and
+    an assigned ``marks`` attribute would be dropped silently."""
+    return tuple(GuiSliderMark(float(v), label) for v, label in points)
+
+
 SETTINGS_OF = {  # which Fit settings each method reads
     "gd": {"γ (gd)", "ε (gd)", "gradient (gd)", "max iterations"},
     "lbfgs": {"max iterations"}, "robust": {"seed"}, "cmaes": {"seed"},
@@ -83,8 +92,10 @@ class Panels:
                 (uplot.Series(label="iteration"), uplot.Series(label="energy", stroke="#1f77b4", width=2)),
                 scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(distr=3, auto=True)},
                 axes=(uplot.Axis(label="iteration"), uplot.Axis(size=72, label="E (log)")),
-                title="energy per iteration", aspect=1.6)  # fmt: skip
-            self._history = gui.add_slider("history", min=0, max=1, step=1, initial_value=0, disabled=True)
+                title="energy per iteration", aspect=1.6, padding=(18, 16, 0, 0))  # fmt: skip  # top: the top tick's label
+            self._history = gui.add_slider("history", min=0, max=1, step=1, initial_value=0,
+                                           disabled=True)  # fmt: skip
+            self._history._marks = marks(((0, "none"),))
             with gui.add_folder("settings"):
                 self._method = gui.add_dropdown("method", METHODS, initial_value=DEFAULT_METHOD)
                 self._fit_view = gui.add_checkbox("estimate the view (orbit yaw, pitch)", False)
@@ -402,12 +413,13 @@ class Panels:
     def show_history(self, history) -> None:
         """The energy plot (x: iteration number, y: E on a log scale) and the scrubber's range."""
         n = len(history)
-        if not n:
-            self._plot.data = (np.zeros(1), np.zeros(1))
-        else:
-            self._plot.data = (np.arange(n, dtype=float), np.array([e.energy for e in history]))
         with self.server.atomic():
-            self._history.max = max(1, n - 1)
+            if not n:
+                self._plot.data = (np.zeros(1), np.full(1, np.nan))
+            else:
+                self._plot.data = (np.arange(n, dtype=float), np.array([e.energy for e in history]))
+            self._history.max = max(1, n - 1)  # a slider needs a range: one mark says what there is
+            self._history._marks = marks(((0, "0"), (n - 1, str(n - 1))) if n > 1 else ((0, "0" if n else "none"),))
             self._history.value = self._history_echo = max(0, n - 1)
             self._history.disabled = n < 2
 
