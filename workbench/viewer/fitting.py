@@ -207,6 +207,7 @@ class Fitter:
         done = min(100.0, 100.0 * res.iterations / limit) if limit and res.stopped else 100.0
         panels.progress(done, running=False)
         if not self.app.state.same_state(st):  # an Apply, upload or stroke meanwhile: this fit is of the old one
+            panels.show_history(self.history)  # its entries until then, the last perhaps not yet shown
             panels.fit_status(f"{req.method}: stopped at iteration {res.iterations}: the scene changed "
                               "(an Apply, an upload or a stroke) while it ran")  # fmt: skip
             return
