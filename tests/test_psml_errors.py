@@ -214,3 +214,17 @@ def test_a_grammar_copied_away_from_its_properties_file_says_where_to_put_it(tmp
     assert e.message == f"properties file 'house.properties' not found (looked in {tmp_path})"
     assert e.hint == ("copy house.properties into that folder (the shipped grammars' files are in grammars/); "
                       "--properties adds a layer over it, it does not replace it")
+
+
+def test_a_quote_cut_to_a_width_keeps_the_caret_under_its_character():
+    """The page's panel quotes ~40 characters: a wrapped line put the caret under another word."""
+    line = "            column::split(\"y\", {flt(1), @window.heigth, flt(1)}){wall, window, wall};"
+    col = line.index("@") + 1
+    e = PSMLError("missing property 'window.heigth'", file="f.psml", line=2, column=col, source=f"x\n{line}\n")
+    whole = e.format().splitlines()  # 86 characters: quoted whole, as the terminal shows it
+    assert whole[1] == "    " + line and whole[2].index("^") == whole[1].index("@")
+    cut = e.format(width=36).splitlines()
+    assert cut[1] == '    …lit("y", {flt(1), @window.heigth, fl…'  # 36 around the caret, its indentation gone
+    assert cut[2] == " " * cut[1].index("@") + "^"
+    short = PSMLError("m", file="f.psml", line=1, column=3, source="    ab cd\n").format(width=36).splitlines()
+    assert short[1:] == ["        ab cd", "      ^"]  # within the width: as it is

@@ -1,6 +1,7 @@
 """The pieces behind the workbench's daily tools, against hand-worked cases: photo-plane picking,
 scribbles (from several threads), the stroke classifier, fix toggles, uploads of θ, Export."""
 
+import html
 import json
 import threading
 import time
@@ -259,6 +260,22 @@ def test_the_grammar_editor_saves_inside_the_root_and_marks_a_failed_apply_stale
     assert f"(in the editor's text: {name} on disk is unchanged until Save grammar)" in wb.panels._grammar_msg.content
     assert wb.panels._tree.content.startswith("**Derivation — stale**")
     assert "background:rgba(230,60,60" in wb.panels._listing.content  # the error's line, highlighted
+    # a long line is quoted around its caret, narrow enough not to wrap in the panel (the caret was
+    # then under another word); the listing shows the whole of the error's line
+    from workbench.viewer.page import PANEL_QUOTE
+
+    line = "        double x = 1 + 2 + 3 + 4 + 5 + 6 + 7 + 8 + 9 + 10 + 11 + 12 + 13 + 14 ) + 15;"
+    long = f"grammar Draft {{\n    method Draft() {{\n{line}\n    }}\n}}\n"
+    wb.panels._source.value = long
+    wb.apply_grammar(long)
+    assert wb.apply_idle.wait(30)
+    lines = wb.panels._grammar_msg.content.splitlines()
+    assert f"{name}:3:{line.index(')') + 1}: unexpected ')'" in lines[2], lines
+    quote, caret = lines[3], lines[4]
+    assert quote == "    …+ 9 + 10 + 11 + 12 + 13 + 14 ) + 15;" and len(quote) <= 4 + PANEL_QUOTE + 2, lines
+    assert caret == " " * quote.index(")") + "^", lines
+    marked = wb.panels._listing.content.split("rgba(230,60,60")[1].split("</span></span>")[0]
+    assert "white-space:pre-wrap" in marked and html.escape(line.strip()) in marked
     wb.panels._revert()
     assert wb.panels._source.value == wb.source == wb.scene.grammar.source
 
@@ -291,6 +308,27 @@ def test_a_fit_says_why_it_ended():
     assert ended(gd, res(3)) == "converged after 3 iterations"
     assert ended(gd, res(2, stopped=True)) == "stopped at iteration 2"
     assert ended(FitRequest("robust", {"seed": 0}), res(40)) == "finished (40 iterations)"
+
+
+def test_a_step_that_raised_the_energy_says_so_in_the_status(wb):
+    """A new user's find: gd Steps on the facade went 148,150 → 156,231 → 251,773 and the status
+    said only "step 3 (gd)"."""
+    from workbench.viewer.fitting import Entry, FitRequest, rose_note
+
+    def hist(*energies):
+        return tuple(Entry(np.zeros(1), e, (), "step") for e in energies)
+
+    assert rose_note(hist(148_150.0, 156_231.0), "gd") == ": E rose by 8,081.0 (a smaller γ, or Run robust)"
+    assert rose_note(hist(5.0, 7.5), "cmaes") == ": E rose by 2.5"
+    assert rose_note(hist(156_231.0, 148_150.0), "gd") == rose_note(hist(3.0), "gd") == ""
+    wb.open_scene("three_blocks")  # γ = 0.5: plain gd climbs here at once (E 0.78 → 1.65 per pixel), then falls
+    req = FitRequest("gd", {"gamma": 0.5, "eps": 1e-7, "gradient": "exact", "max_iter": 8})
+    wb.fitter.step(req)
+    (a, b), status = [e.energy for e in wb.history], wb.panels._status.content  # the start and the Step
+    assert b > a and status == f"step 1 (gd): E rose by {b - a:,.1f} (a smaller γ, or Run robust)", status
+    wb.fitter.step(req)
+    assert wb.history[2].energy < b and wb.panels._status.content == "step 2 (gd)"
+    wb.fitter.reset()
 
 
 def test_a_fit_that_ended_above_its_lowest_energy_says_where_that_was():
@@ -397,6 +435,7 @@ def test_a_change_of_scene_state_stops_a_run_and_a_step_waits_for_no_run(wb):
     assert not wb.panels.buttons["Step"].disabled
     assert not wb.fit_thread.is_alive() and wb.last_fit is None
     assert len(wb.history) <= n + 1  # at most the iteration in flight when the upload landed
+    assert wb.panels._progress.value == 0.0  # robust has no known end: a bar left full read as done
     assert "the scene changed" in wb.panels._status.content
     assert not wb.set_image(wb.scene.image.copy(), wb.state.serial - 1)  # an upload for an older scene
     wb.open_scene("three_blocks")

@@ -36,17 +36,23 @@ class PSMLError(Exception):
             return self.file
         return f"{self.file}:{self.line}:{self.column or 1}"
 
-    def format(self) -> str:
+    def format(self, width: int = QUOTE_CHARS) -> str:
+        """The message; the source line quoted under it is cut to ``width`` characters around the
+        caret when longer (a megabyte on one line; the page's narrow panel, where a wrapped line
+        put the caret under another word), its indentation first."""
         text = f"{self.where}: {self.message}"
         if self.source is not None and self.line is not None:
             lines = self.source.splitlines()
             if 1 <= self.line <= len(lines):
                 src = lines[self.line - 1].expandtabs(1)
                 col = max(1, self.column or 1)
-                if len(src) > QUOTE_CHARS:  # a megabyte on one line: quote the part around the caret
-                    start = min(max(0, col - 1 - QUOTE_CHARS // 2), len(src) - QUOTE_CHARS)
-                    more = start + QUOTE_CHARS < len(src)
-                    src = ("…" if start else "") + src[start : start + QUOTE_CHARS] + ("…" if more else "")
+                if len(src) > width:
+                    lead = min(len(src) - len(src.lstrip(" ")), col - 1)
+                    src, col = src[lead:], col - lead
+                if len(src) > width:
+                    start = min(max(0, col - 1 - width // 2), len(src) - width)
+                    more = start + width < len(src)
+                    src = ("…" if start else "") + src[start : start + width] + ("…" if more else "")
                     col -= start - (1 if start else 0)
                 text += f"\n    {src}\n    {' ' * (col - 1)}^"
         if self.hint:

@@ -44,6 +44,7 @@ from .files import Files
 from .fitting import FitRequest, Fitter
 from .guard import Access, check_bindable, guarded_server
 from .inputs import InputError, encodable_messages, inside, limit_uploads, shown
+from .page import PANEL_QUOTE
 from .panels import Panels
 from .worker import Newest
 
@@ -327,7 +328,7 @@ class Workbench:
                 self.panels.apply_done("cancelled; the last good model is kept", ok=False)
             return
         except PSMLError as e:
-            msg = str(e)
+            msg = e.format(width=PANEL_QUOTE)
             if e.file == st.scene.grammar.file:  # the file's name, but the editor's text and lines
                 msg += f"\n(in the editor's text: {Path(e.file).name} on disk is unchanged until Save grammar)"
             self.panels.apply_done(msg, ok=False)

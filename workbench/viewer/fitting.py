@@ -66,6 +66,15 @@ def ended(req: FitRequest, res: FitResult) -> str:
     return f"converged after {n} iterations" if req.method in ITERATION_LIMITED else f"finished ({n} iterations)"
 
 
+def rose_note(history: tuple[Entry, ...], method: str) -> str:
+    """What the status adds when a Step raised E (plain gd climbs where γ is too large: a new user
+    saw E go 148,150 → 156,231 → 251,773 on the facade with nothing said)."""
+    if len(history) < 2 or history[-1].energy <= history[-2].energy:
+        return ""
+    rise = history[-1].energy - history[-2].energy
+    return f": E rose by {rise:,.1f}" + (" (a smaller γ, or Run robust)" if method == "gd" else "")
+
+
 def lowest_note(res: FitResult, npix: int, positions: dict[int, int] | None = None) -> str:
     """Where a fit ended above the lowest E it passed (plain gd can climb: its step is fixed),
     which iteration that was and, from ``positions`` (iteration → its history entry; the history
@@ -149,7 +158,7 @@ class Fitter:
         self._publish(step.theta, obj)
         if obj.view is not None:  # the stepped view becomes the scene's camera (the next Step starts there)
             self.app.set_camera(cameras_at(obj, step.theta), st.serial)
-        self.app.panels.fit_status(f"step {len(self.history) - 1} ({req.method})")
+        self.app.panels.fit_status(f"step {len(self.history) - 1} ({req.method})" + rose_note(self.history, req.method))
         return step.energy * obj.npix
 
     def run(self, req: FitRequest) -> None:
@@ -204,7 +213,9 @@ class Fitter:
             panels.fit_status(f"fit failed:\n{fenced(str(e))}")
             panels.progress(0.0, running=False)
             return
-        done = min(100.0, 100.0 * res.iterations / limit) if limit and res.stopped else 100.0
+        done = 100.0
+        if res.stopped:  # how far towards its limit; a Stop of a search with no known end: empty, not "done"
+            done = min(100.0, 100.0 * res.iterations / limit) if limit else 0.0
         panels.progress(done, running=False)
         if not self.app.state.same_state(st):  # an Apply, upload or stroke meanwhile: this fit is of the old one
             panels.show_history(self.history)  # its entries until then, the last perhaps not yet shown

@@ -31,6 +31,8 @@ pre, pre code { white-space: pre-wrap !important; word-break: break-word; }
 onerror="if(!window.__wbKeys){window.__wbKeys=1;document.body.addEventListener('keydown',function(e){
 if(e.target&&e.target.closest&&e.target.closest('[role=slider]'))e.stopPropagation();});}">"""
 
+PANEL_QUOTE = 36  # characters of a source line an error quotes in the panel without wrapping (~46 fit)
+
 SHARED_NOTE = ("<div style='font-size:0.8em;opacity:0.75'>Every browser tab on this server shows and edits "
                "<b>one shared state</b>: a change in one tab appears in all.</div>")  # fmt: skip
 
@@ -69,11 +71,11 @@ def numbered_listing(source: str, mark: int | None = None) -> str:
     """The grammar with line numbers as HTML (``mark``: the line to highlight, an error's)."""
     rows = []
     for i, line in enumerate(source.splitlines() or [""], start=1):
-        style = "background:rgba(230,60,60,0.25);" if i == mark else ""
+        style = "background:rgba(230,60,60,0.25);white-space:pre-wrap;" if i == mark else ""  # all of it
         rows.append(f'<span style="{style}display:block"><span style="opacity:0.5;user-select:none">'
                     f"{i:4d} </span>{html.escape(line) or ' '}</span>")  # fmt: skip
     return ('<pre style="font-size:11px;line-height:1.3;max-height:30em;overflow:auto;white-space:pre !important;'
             'margin:0">' + "".join(rows) + "</pre>")  # fmt: skip
 
 
-__all__ = ["PAGE_HEAD", "SHARED_NOTE", "colour_scale", "error_position", "legend", "numbered_listing"]
+__all__ = ["PAGE_HEAD", "PANEL_QUOTE", "SHARED_NOTE", "colour_scale", "error_position", "legend", "numbered_listing"]

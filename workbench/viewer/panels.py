@@ -89,10 +89,10 @@ class Panels:
             self._progress = gui.add_progress_bar(0.0, animated=False)
             self._plot = gui.add_uplot(
                 (np.zeros(1), np.zeros(1)),
-                (uplot.Series(label="iteration"), uplot.Series(label="energy", stroke="#1f77b4", width=2)),
+                (uplot.Series(label="entry"), uplot.Series(label="energy", stroke="#1f77b4", width=2)),
                 scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(distr=3, auto=True)},
-                axes=(uplot.Axis(label="iteration"), uplot.Axis(size=72, label="E (log)")),
-                title="energy per iteration", aspect=1.6, padding=(18, 16, 0, 0))  # fmt: skip  # top: the top tick's label
+                axes=(uplot.Axis(label="history entry"), uplot.Axis(size=72, label="E (log)")),
+                title="energy per history entry", aspect=1.6, padding=(18, 16, 0, 0))  # fmt: skip  # top: the top tick's label
             self._history = gui.add_slider("history", min=0, max=1, step=1, initial_value=0,
                                            disabled=True)  # fmt: skip
             self._history._marks = marks(((0, "none"),))
