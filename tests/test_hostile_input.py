@@ -171,6 +171,9 @@ def test_a_decompression_bomb_is_refused_before_it_is_decoded(tmp_path, side, me
     ("width = 640.5", "[camera] width must be a whole number of pixels in 1..8192, got 640.5"),
     ("height = 1e13", "[camera] height must be a whole number of pixels in 1..8192, got 1e+13"),
     ("height = 9000", "[camera] height must be a whole number of pixels in 1..8192, got 9000"),
+    # a 400-digit integer is valid TOML: it overflowed math.isfinite, a traceback
+    (f"width = {10**400}", "[camera] width must be a whole number of pixels in 1..8192, got 100000… (401 digits)"),
+    (f"eye = [{10**400}, 10.0, 24.0]", "[camera] eye must be three finite numbers, got [100000… (401 digits), 10"),
 ])  # fmt: skip
 def test_camera_values_must_be_finite(tmp_path, entry, message):
     d = scene_copy(tmp_path)

@@ -228,3 +228,12 @@ def test_a_quote_cut_to_a_width_keeps_the_caret_under_its_character():
     assert cut[2] == " " * cut[1].index("@") + "^"
     short = PSMLError("m", file="f.psml", line=1, column=3, source="    ab cd\n").format(width=36).splitlines()
     assert short[1:] == ["        ab cd", "      ^"]  # within the width: as it is
+
+
+def test_a_quote_counts_wide_characters_as_two_cells_and_a_column_past_the_end_stays_by_the_line():
+    from workbench.psml.errors import quote
+
+    line = '    label = "' + "窓" * 30 + '" )'  # 30 CJK characters: 60 cells
+    cut, caret = quote(line, len(line), 36)  # the caret under the last ")"
+    assert cut == "…" + "窓" * 16 + '" )' and caret == 1 + 32 + 2  # 36 cells: 1 + 32 + 3
+    assert quote("ab", 10, 36) == ("ab", 2)  # column 10 of a 2-character line: just after it

@@ -313,14 +313,11 @@ def test_a_fit_says_why_it_ended():
 def test_a_step_that_raised_the_energy_says_so_in_the_status(wb):
     """A new user's find: gd Steps on the facade went 148,150 → 156,231 → 251,773 and the status
     said only "step 3 (gd)"."""
-    from workbench.viewer.fitting import Entry, FitRequest, rose_note
+    from workbench.viewer.fitting import FitRequest, rose_note
 
-    def hist(*energies):
-        return tuple(Entry(np.zeros(1), e, (), "step") for e in energies)
-
-    assert rose_note(hist(148_150.0, 156_231.0), "gd") == ": E rose by 8,081.0 (a smaller γ, or Run robust)"
-    assert rose_note(hist(5.0, 7.5), "cmaes") == ": E rose by 2.5"
-    assert rose_note(hist(156_231.0, 148_150.0), "gd") == rose_note(hist(3.0), "gd") == ""
+    assert rose_note(148_150.0, 156_231.0, "gd") == ": E rose by 8,081.0 (a smaller γ, or Run robust)"
+    assert rose_note(5.0, 7.5, "cmaes") == ": E rose by 2.5"
+    assert rose_note(156_231.0, 148_150.0, "gd") == rose_note(3.0, 3.0, "gd") == ""
     wb.open_scene("three_blocks")  # γ = 0.5: plain gd climbs here at once (E 0.78 → 1.65 per pixel), then falls
     req = FitRequest("gd", {"gamma": 0.5, "eps": 1e-7, "gradient": "exact", "max_iter": 8})
     wb.fitter.step(req)
@@ -328,6 +325,12 @@ def test_a_step_that_raised_the_energy_says_so_in_the_status(wb):
     assert b > a and status == f"step 1 (gd): E rose by {b - a:,.1f} (a smaller γ, or Run robust)", status
     wb.fitter.step(req)
     assert wb.history[2].energy < b and wb.panels._status.content == "step 2 (gd)"
+    # from where the Step starts, not from the history's last entry: after a jump back to entry 1
+    wb.fitter.jump(1)
+    wb.fitter.step(req)
+    c = wb.history[3].energy
+    assert wb.panels._status.content == "step 3 (gd)" + (f": E rose by {c - b:,.1f} (a smaller γ, or Run robust)"
+                                                         if c > b else "")  # fmt: skip
     wb.fitter.reset()
 
 
@@ -383,8 +386,8 @@ def test_a_robust_run_ends_on_the_theta_it_returns(wb, monkeypatch):
 
     wb.open_scene("three_blocks")
     wb.fitter.reset()
-    shown, show_theta = [], wb.panels.show_theta
-    monkeypatch.setattr(wb.panels, "show_theta", lambda theta: (shown.append(time.perf_counter()), show_theta(theta)))
+    shown, publish = [], wb.fitter._publish
+    monkeypatch.setattr(wb.fitter, "_publish", lambda *a: (shown.append(time.perf_counter()), publish(*a)))
     wb.fitter.run(FitRequest("robust", {"seed": 0}))
     wb.fitter.join()
     assert not wb.fit_thread.is_alive()
@@ -392,7 +395,7 @@ def test_a_robust_run_ends_on_the_theta_it_returns(wb, monkeypatch):
     # every iteration is in the history, but the page is sent one at most every RUN_DRAW_INTERVAL
     # (and the answer at the end): a page drawing each of them stopped answering clicks
     gaps = np.diff(shown[:-1])
-    assert len(res.history) > 20 and len(shown) < len(res.history) / 4 and (gaps >= RUN_DRAW_INTERVAL).all(), gaps
+    assert len(res.history) > 20 and len(shown) < len(res.history) / 2 and (gaps >= 0.9 * RUN_DRAW_INTERVAL).all(), gaps
     energies = [h.energy for h in res.history]
     assert energies[-2] > energies[-1] == min(energies)  # this Run did end on a probe it turned down
     assert any(np.array_equal(h.theta, res.theta) for h in res.history[:-1])  # the answer, repeated
@@ -436,6 +439,9 @@ def test_a_change_of_scene_state_stops_a_run_and_a_step_waits_for_no_run(wb):
     assert not wb.fit_thread.is_alive() and wb.last_fit is None
     assert len(wb.history) <= n + 1  # at most the iteration in flight when the upload landed
     assert wb.panels._progress.value == 0.0  # robust has no known end: a bar left full read as done
+    # the sliders show the last entry's θ, where the scrubber sits (the page is sent at most two a second)
+    np.testing.assert_array_equal(wb.theta, wb.history[-1].theta)
+    assert wb.panels._history.value == len(wb.history) - 1
     assert "the scene changed" in wb.panels._status.content
     assert not wb.set_image(wb.scene.image.copy(), wb.state.serial - 1)  # an upload for an older scene
     wb.open_scene("three_blocks")

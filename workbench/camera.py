@@ -107,6 +107,28 @@ def look_at_pose(eye, target, up) -> np.ndarray:
     return pose
 
 
+def within(v, limit: float) -> bool:
+    """Whether a TOML value is a number (not a bool) of magnitude ≤ ``limit``: a 400-digit integer
+    overflows ``math.isfinite``, so integers are compared as they are."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    return abs(v) <= limit if isinstance(v, int) else math.isfinite(v) and abs(v) <= limit
+
+
+def shown_value(v) -> str:
+    """A TOML value as an error quotes it: a number short (``1e+13``, a 400-digit integer by its
+    length), a list by its items, anything else by ``repr`` cut to 60 characters."""
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(shown_value(c) for c in v[:4]) + (", …]" if len(v) > 4 else "]")
+    if isinstance(v, int) and not isinstance(v, bool):
+        digits = str(abs(v))
+        return str(v) if len(digits) <= 15 else f"{'-' if v < 0 else ''}{digits[:6]}… ({len(digits)} digits)"
+    if isinstance(v, float):
+        return f"{v:g}"
+    text = repr(v)
+    return text if len(text) <= 60 else text[:59] + "…"
+
+
 def camera_from_dict(d: Mapping, file: str = "<camera>") -> Camera:
     """Build a camera from a scene's ``[camera]`` table (see DESIGN.md); errors name the file."""
 
@@ -116,28 +138,25 @@ def camera_from_dict(d: Mapping, file: str = "<camera>") -> Camera:
                 raise PSMLError(f"[camera] needs {key!r}", file=file)
             return default
         v = d[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > MAX_VALUE:
-            raise PSMLError(f"[camera] {key} must be a finite number within ±{MAX_VALUE:.0e}, got {v!r}", file=file)
+        if not within(v, MAX_VALUE):
+            raise PSMLError(f"[camera] {key} must be a finite number within ±{MAX_VALUE:.0e}, got {shown_value(v)}",
+                            file=file)  # fmt: skip
         return float(v)
 
     def vec(key, default=None):
         v = d.get(key, default)
         if v is None:
             raise PSMLError(f"[camera] needs {key!r} = [x, y, z]", file=file)
-        if not (isinstance(v, (list, tuple)) and len(v) == 3 and
-                all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c)
-                    and abs(c) <= MAX_VALUE for c in v)):  # fmt: skip
-            raise PSMLError(f"[camera] {key} must be three finite numbers, got {v!r}", file=file)
+        if not (isinstance(v, (list, tuple)) and len(v) == 3 and all(within(c, MAX_VALUE) for c in v)):
+            raise PSMLError(f"[camera] {key} must be three finite numbers, got {shown_value(v)}", file=file)
         return v
 
     def pixels(key):
         if key not in d:
             raise PSMLError(f"[camera] needs {key!r}", file=file)
         v = d[key]
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v == int(v)
-                                                                          and 1 <= v <= MAX_PIXELS):  # fmt: skip
-            got = f"{v:g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else repr(v)
-            raise PSMLError(f"[camera] {key} must be a whole number of pixels in 1..{MAX_PIXELS}, got {got}",
+        if not (within(v, MAX_PIXELS) and v == int(v) and v >= 1):
+            raise PSMLError(f"[camera] {key} must be a whole number of pixels in 1..{MAX_PIXELS}, got {shown_value(v)}",
                             file=file)  # fmt: skip
         return int(v)
 

@@ -2,7 +2,32 @@
 
 from __future__ import annotations
 
+import unicodedata
+
 QUOTE_CHARS = 160  # of a source line, quoted under an error
+
+
+def quote(line: str, column: int, width: int) -> tuple[str, int]:
+    """``line`` cut to at most ``width`` screen cells around 1-based ``column`` (``…`` marks a
+    cut), and the caret's offset in cells (a wide character, CJK or emoji, takes two)."""
+    cells = [2 if unicodedata.east_asian_width(c) in "WF" else 1 for c in line]
+    at = min(column - 1, len(line))  # a column past the end: just after it
+    if sum(cells) > width:  # the indentation goes first
+        lead = min(len(line) - len(line.lstrip(" ")), at)
+        line, cells, at = line[lead:], cells[lead:], at - lead
+    if sum(cells) <= width:
+        return line, sum(cells[:at])
+    start, used = at, 0  # up to half the width before the caret, then on to the width
+    while start > 0 and used + cells[start - 1] <= width // 2:
+        start, used = start - 1, used + cells[start - 1]
+    end = start
+    used = 0
+    while end < len(line) and used + cells[end] <= width:
+        end, used = end + 1, used + cells[end]
+    while start > 0 and used + cells[start - 1] <= width:  # the line's end came first: more before
+        start, used = start - 1, used + cells[start - 1]
+    cut = ("…" if start else "") + line[start:end] + ("…" if end < len(line) else "")
+    return cut, (1 if start else 0) + sum(cells[start:at])
 
 
 class PSMLError(Exception):
@@ -37,24 +62,15 @@ class PSMLError(Exception):
         return f"{self.file}:{self.line}:{self.column or 1}"
 
     def format(self, width: int = QUOTE_CHARS) -> str:
-        """The message; the source line quoted under it is cut to ``width`` characters around the
-        caret when longer (a megabyte on one line; the page's narrow panel, where a wrapped line
-        put the caret under another word), its indentation first."""
+        """The message; the source line quoted under it is cut to ``width`` screen cells around
+        the caret when wider (a megabyte on one line; the page's narrow panel, where a wrapped
+        line put the caret under another word), its indentation first."""
         text = f"{self.where}: {self.message}"
         if self.source is not None and self.line is not None:
             lines = self.source.splitlines()
             if 1 <= self.line <= len(lines):
-                src = lines[self.line - 1].expandtabs(1)
-                col = max(1, self.column or 1)
-                if len(src) > width:
-                    lead = min(len(src) - len(src.lstrip(" ")), col - 1)
-                    src, col = src[lead:], col - lead
-                if len(src) > width:
-                    start = min(max(0, col - 1 - width // 2), len(src) - width)
-                    more = start + width < len(src)
-                    src = ("…" if start else "") + src[start : start + width] + ("…" if more else "")
-                    col -= start - (1 if start else 0)
-                text += f"\n    {src}\n    {' ' * (col - 1)}^"
+                src, caret = quote(lines[self.line - 1].expandtabs(1), max(1, self.column or 1), width)
+                text += f"\n    {src}\n    {' ' * caret}^"
         if self.hint:
             text += f"\n  hint: {self.hint}"
         return text

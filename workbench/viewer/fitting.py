@@ -14,7 +14,9 @@ import numpy as np
 from ..camera import Camera
 from ..fit import VIEW_ROUNDS, FitResult, fit, objective_for
 from ..optimize import Iteration, make_optimizer
+from ..psml import PSMLError
 from .inputs import InputError, fenced
+from .page import PANEL_QUOTE
 
 ITERATION_LIMITED = ("gd", "lbfgs")  # the methods whose iteration limit bounds the progress bar
 # A Run shows its newest iteration at most this often (every one still enters the history): each
@@ -66,13 +68,17 @@ def ended(req: FitRequest, res: FitResult) -> str:
     return f"converged after {n} iterations" if req.method in ITERATION_LIMITED else f"finished ({n} iterations)"
 
 
-def rose_note(history: tuple[Entry, ...], method: str) -> str:
-    """What the status adds when a Step raised E (plain gd climbs where γ is too large: a new user
-    saw E go 148,150 → 156,231 → 251,773 on the facade with nothing said)."""
-    if len(history) < 2 or history[-1].energy <= history[-2].energy:
+def rose_note(before: float, after: float, method: str) -> str:
+    """What the status adds when a Step raised E from where it started (plain gd climbs where γ
+    is too large: a new user saw E go 148,150 → 156,231 → 251,773 on the facade, nothing said)."""
+    if after <= before:
         return ""
-    rise = history[-1].energy - history[-2].energy
-    return f": E rose by {rise:,.1f}" + (" (a smaller γ, or Run robust)" if method == "gd" else "")
+    return f": E rose by {after - before:,.1f}" + (" (a smaller γ, or Run robust)" if method == "gd" else "")
+
+
+def said(e: Exception) -> str:
+    """An error's text for the panel: a PSML error's quote cut to fit it."""
+    return e.format(width=PANEL_QUOTE) if isinstance(e, PSMLError) else str(e)
 
 
 def lowest_note(res: FitResult, npix: int, positions: dict[int, int] | None = None) -> str:
@@ -105,7 +111,8 @@ class Fitter:
         self._step_lock = threading.Lock()  # Step clicks arrive on several threads: one at a time
 
     def forget_stepper(self) -> None:
-        self._stepper = None
+        with self.app.lock:
+            self._stepper = None
 
     def session_changed(self) -> None:
         """The scene, grammar or likelihoods changed: a Run on the old objective stops (and
@@ -142,10 +149,10 @@ class Fitter:
             start = np.concatenate([theta, obj.params.values[obj.n_model :]])
             it = make_optimizer(req.method, **req.settings).iterate(obj, start)
             first = next(it)  # outside the lock: a CMA-ES generation renders a whole population
-            stepper = self._stepper = (req, st, obj, it)
+            stepper = self._stepper = (req, st, obj, it, first.energy * obj.npix)
             if not self.history:
                 self._append(st, obj, first.theta, first.energy * obj.npix, "start")
-        _, _, obj, it = stepper
+        _, _, obj, it, before = stepper  # E where this Step starts (not the history's last after a jump)
         try:
             step = next(it)
         except StopIteration:
@@ -153,12 +160,16 @@ class Fitter:
             self.app.panels.fit_status(f"{req.method}: nothing left to do (converged)")
             return float(self.app.last_energy or 0.0)
         self.seconds += time.perf_counter() - t0
+        with self.app.lock:  # unless a slider move or a jump forgot it meanwhile: the next Step starts there
+            if self._stepper is stepper:
+                self._stepper = stepper = (*stepper[:4], step.energy * obj.npix)
         if self._append(st, obj, step.theta, step.energy * obj.npix, f"step ({req.method})") is None:
             return float(self.app.last_energy or 0.0)  # the scene changed while it ran
         self._publish(step.theta, obj)
         if obj.view is not None:  # the stepped view becomes the scene's camera (the next Step starts there)
             self.app.set_camera(cameras_at(obj, step.theta), st.serial)
-        self.app.panels.fit_status(f"step {len(self.history) - 1} ({req.method})" + rose_note(self.history, req.method))
+        self.app.panels.fit_status(f"step {len(self.history) - 1} ({req.method})"
+                                   + rose_note(before, step.energy * obj.npix, req.method))  # fmt: skip
         return step.energy * obj.npix
 
     def run(self, req: FitRequest) -> None:
@@ -183,7 +194,7 @@ class Fitter:
         try:
             obj = self.objective(st, req)  # its own counters and cache
         except Exception as e:
-            panels.fit_status(f"fit failed:\n{fenced(str(e))}")
+            panels.fit_status(f"fit failed:\n{fenced(said(e))}")
             return
         limit = req.settings.get("max_iter") if req.method in ITERATION_LIMITED and not req.fit_view else None
         panels.progress(0.0 if limit else 100.0, running=True)  # no known end: an animated full bar
@@ -209,8 +220,8 @@ class Fitter:
             res = fit(st.scene, req.method, theta0=theta, objective=obj, on_iteration=on_iteration,
                       should_stop=self._stop.is_set, **req.settings)  # fmt: skip
         except Exception as e:
-            panels.show_history(self.history)  # the iterations before it, some perhaps not yet shown
-            panels.fit_status(f"fit failed:\n{fenced(str(e))}")
+            self._show_last()  # the iterations before it, the last perhaps not yet shown
+            panels.fit_status(f"fit failed:\n{fenced(said(e))}")
             panels.progress(0.0, running=False)
             return
         done = 100.0
@@ -218,7 +229,7 @@ class Fitter:
             done = min(100.0, 100.0 * res.iterations / limit) if limit else 0.0
         panels.progress(done, running=False)
         if not self.app.state.same_state(st):  # an Apply, upload or stroke meanwhile: this fit is of the old one
-            panels.show_history(self.history)  # its entries until then, the last perhaps not yet shown
+            self._show_last()  # its entries until then, the last perhaps not yet shown
             panels.fit_status(f"{req.method}: stopped at iteration {res.iterations}: the scene changed "
                               "(an Apply, an upload or a stroke) while it ran")  # fmt: skip
             return
@@ -264,6 +275,14 @@ class Fitter:
         self.app.panels.show_theta(entry.theta)
         self.app.panels.fit_status(f"history entry {index} ({entry.what}): E {entry.energy:.1f}")
         return entry
+
+    def _show_last(self) -> None:
+        """The history, with the θ of its last entry on the sliders, where the scrubber then sits."""
+        history = self.history
+        if history:
+            self._publish(history[-1].theta)
+        else:
+            self.app.panels.show_history(history)
 
     def _publish(self, theta: np.ndarray, obj=None) -> None:
         n = obj.n_model if obj is not None else len(theta)

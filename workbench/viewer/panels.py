@@ -20,7 +20,7 @@ from ..optimize.gd import GRADIENTS
 from .brush import ERASE
 from .drawing import instance_labels
 from .inputs import InputError, choice, fenced, number, read_upload, shown, upload_image, vector
-from .page import PAGE_HEAD, SHARED_NOTE, colour_scale, error_position, legend, numbered_listing
+from .page import PAGE_HEAD, PANEL_QUOTE, SHARED_NOTE, colour_scale, error_position, legend, numbered_listing
 
 NONE_STORED = "(none under the root)"
 
@@ -87,12 +87,12 @@ class Panels:
             b_stop.disabled = True  # until a Run goes (``running``)
             self._status = gui.add_markdown("*ready*")
             self._progress = gui.add_progress_bar(0.0, animated=False)
-            self._plot = gui.add_uplot(
+            self._plot = gui.add_uplot(  # padding: room for the top tick's label
                 (np.zeros(1), np.zeros(1)),
                 (uplot.Series(label="entry"), uplot.Series(label="energy", stroke="#1f77b4", width=2)),
                 scales={"x": uplot.Scale(time=False, auto=True), "y": uplot.Scale(distr=3, auto=True)},
                 axes=(uplot.Axis(label="history entry"), uplot.Axis(size=72, label="E (log)")),
-                title="energy per history entry", aspect=1.6, padding=(18, 16, 0, 0))  # fmt: skip  # top: the top tick's label
+                title="energy per history entry", aspect=1.6, padding=(18, 16, 0, 0))  # fmt: skip
             self._history = gui.add_slider("history", min=0, max=1, step=1, initial_value=0,
                                            disabled=True)  # fmt: skip
             self._history._marks = marks(((0, "none"),))
@@ -202,7 +202,7 @@ class Panels:
             except InputError as e:
                 report(f"**Refused**: {e}")
             except PSMLError as e:
-                report(fenced(str(e)))
+                report(fenced(e.format(width=PANEL_QUOTE)))
             except OSError as e:  # a folder that cannot be made or written
                 report(f"**Could not write**: {shown(e.strerror or type(e).__name__)} "
                        f"(`{shown(e.filename or '')}`)")  # fmt: skip
@@ -411,7 +411,7 @@ class Panels:
         self._files_msg.content = msg
 
     def show_history(self, history) -> None:
-        """The energy plot (x: iteration number, y: E on a log scale) and the scrubber's range."""
+        """The energy plot (x: history entry, y: E on a log scale) and the scrubber's range."""
         n = len(history)
         with self.server.atomic():
             if not n:
