@@ -383,7 +383,7 @@ def register(sub) -> None:
         "exact gradient); lbfgs: L-BFGS-B on the exact gradient (local)",
     )
     c.add_argument("--set", action="append", metavar="K=V", type=_set_pair, help="override θ0")
-    c.add_argument("--seed", type=SEED, default=0)
+    c.add_argument("--seed", type=SEED, default=0, help="robust / cmaes random seed (default 0)")
     c.add_argument("--gamma", type=POSITIVE, help="gd step factor γ")
     c.add_argument("--eps", type=NONNEGATIVE, help="gd stop when |ΔE| per pixel < ε")
     c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT,
@@ -412,7 +412,8 @@ def register(sub) -> None:
                    "file's stem, or by a name key in the file)")  # fmt: skip
     c.add_argument("--init", metavar="P", help="θ0 (default: the truth moved randomly)")
     c.add_argument("--blur", type=NONNEGATIVE, default=3.0, help="blur_sigma written to the scene")
-    c.add_argument("--seed", type=SEED, default=0)
+    c.add_argument("--seed", type=SEED, default=0,
+                   help="seed of the photo's shading, the labelling noise and θ0 (default 0)")
     c.add_argument("--shift", type=NONNEGATIVE, default=3.0, help="labelling noise: max shift (px)")
     c.add_argument("--morph", type=COUNT, default=3, help="labelling noise: erode/dilate radius")
     c.add_argument("--blobs", type=BLOBS, default=4,
@@ -425,7 +426,8 @@ def register(sub) -> None:
     c.add_argument("scenes", nargs="+", metavar="SCENE", help="scene files or folders")
     c.add_argument("--out", required=True, metavar="DIR", help="results in DIR/<scene-name>/, DIR/summary.json")
     c.add_argument("--method", default=DEFAULT_METHOD, choices=METHODS)
-    c.add_argument("--seed", type=SEED, default=0)
+    c.add_argument("--seed", type=SEED, default=0, help="robust / cmaes random seed, the same for every scene "
+                   "(default 0)")  # fmt: skip
     c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd / lbfgs iteration limit")
     c.add_argument("--scheduler", metavar="tcp://HOST:8786", help="a running Dask scheduler (default: a local "
                    "cluster of --workers processes, started and closed here)")  # fmt: skip
