@@ -142,7 +142,7 @@ class Workbench:
                           "or choose --port")  # fmt: skip
         self.server.scene.set_up_direction("+y")
         # No shadow maps: a label model has nothing to gain from them, and without a GPU the page
-        # draws each frame about a quarter faster (the same picture, measured in Chromium).
+        # idles on ~20 % less CPU (the same picture; measured in Chromium, README "Fit" tab).
         self.server.scene.configure_default_lights(True, cast_shadow=False)
         limit_uploads(self.server)
         encodable_messages(self.server)

@@ -20,8 +20,8 @@ from .page import PANEL_QUOTE
 
 ITERATION_LIMITED = ("gd", "lbfgs")  # the methods whose iteration limit bounds the progress bar
 # A Run shows its newest iteration at most this often (every one still enters the history): each
-# shown θ sends meshes, images and the plot to every page, and a page that draws several a
-# second stops answering clicks (Stop) and takes the CPU the fit needs.
+# shown θ sends meshes, two images and the plot to every page, and more than a page draws (a slow
+# link, a browser without a GPU) would only queue up behind the Run.
 RUN_DRAW_INTERVAL = 0.5
 
 

@@ -31,7 +31,7 @@ pre, pre code { white-space: pre-wrap !important; word-break: break-word; }
 onerror="if(!window.__wbKeys){window.__wbKeys=1;document.body.addEventListener('keydown',function(e){
 if(e.target&&e.target.closest&&e.target.closest('[role=slider]'))e.stopPropagation();});}">"""
 
-PANEL_QUOTE = 36  # characters of a source line an error quotes in the panel without wrapping (~46 fit)
+PANEL_QUOTE = 36  # screen cells of a source line an error quotes in the panel without wrapping (~46 fit)
 
 SHARED_NOTE = ("<div style='font-size:0.8em;opacity:0.75'>Every browser tab on this server shows and edits "
                "<b>one shared state</b>: a change in one tab appears in all.</div>")  # fmt: skip
