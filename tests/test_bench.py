@@ -59,6 +59,7 @@ def test_bench_suite_cli_writes_the_documented_json(tmp_path, capsys):
     assert doc["baseline"]["gd-fd"]["silo"]["trials"] == 2  # gd on the paper's one-sided differences
     sp = doc["speed"]["silo"]
     assert sp["gradient_speedup"] == pytest.approx(sp["ms_per_fd_gradient"] / sp["ms_per_gradient"])
+    assert sp["ms_per_gradient_supersample4"] > 0
     assert sp["terminals"] == len(load_scene(DATASETS / "silo").grammar.derive().visible)
     assert sp["evals_per_s"] == pytest.approx(1e3 / sp["ms_per_eval"])
     assert doc["machine"]["cores"] == os.cpu_count()

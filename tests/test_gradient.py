@@ -5,9 +5,9 @@ scores each sub-pixel with its pixel's cost (the area-weighted energy), then dif
 ±h. θ is drawn uniformly inside the middle 80 % of every range, 20 per scene at full resolution.
 
 The direction must hold everywhere (cosine ≥ 0.99). Per component (those above 5 % of the norm)
-the error is ≤ 10 % at every θ of every scene but the facade, whose worst θ reach 15–22 %: its
-slanted silhouettes are staircases of storeys sliding along them at different rates (README,
-"Exact gradient").
+the error is ≤ 10 % at every θ of every scene but the facade, whose worst θ reach 20 % against an
+8×8 reference (README, "Exact gradient"). There the gradient of the area-weighted energy from a
+render at 4×4 the resolution (``supersample=4``) is within 10 % at every θ.
 """
 
 from __future__ import annotations
@@ -20,26 +20,34 @@ from workbench.objective import Objective
 from workbench.scene import load_scene
 from workbench.view import OrbitView
 
-SCENES = ("three_blocks", "facade", "house", "mug", "silo")
-SS = 4
+SCENES = ("three_blocks", "house", "mug", "silo")  # the facade: its own test below
 
 
-def _supersampled(obj: Objective):
-    cam = obj.camera.scaled(SS)
-    cost = obj.likelihood.cost
-    rows, cols = np.indices((cam.height, cam.width))
-    rows, cols = rows // SS, cols // SS
+def _supersampled(obj: Objective, ss: int = 4):
+    L, H, W = obj.likelihood.cost.shape
+    by_pixel = obj.likelihood.cost.reshape(L, H * W).T.ravel()  # pixel k's label l at k·L + l
+    first = (np.arange(H * W) * L).reshape(H, 1, W, 1)
 
     def energy(theta):
-        lm = obj.renderer.render(obj.model(theta), obj.camera_at(theta).scaled(SS), obj.label_ids)
-        return cost[lm.astype(np.intp), rows, cols].sum(dtype=np.float64) / (SS * SS) / obj.npix
+        lm = obj.renderer.render(obj.model(theta), obj.camera_at(theta).scaled(ss), obj.label_ids)
+        sub = first + lm.reshape(H, ss, W, ss)  # each pixel's ss × ss sub-pixels
+        return by_pixel[sub].sum(dtype=np.float64) / (ss * ss) / obj.npix
 
     return energy
 
 
-def _reference(obj: Objective, theta: np.ndarray, h: float = 0.004) -> np.ndarray | None:
+def _area_weighted(obj: Objective, theta: np.ndarray, ss: int) -> float:
+    """E as each label's share of each pixel times its cost: slower than :func:`_supersampled`."""
+    cost = obj.likelihood.cost.astype(np.float64)
+    L, H, W = cost.shape
+    lm = obj.renderer.render(obj.model(theta), obj.camera_at(theta).scaled(ss), obj.label_ids)
+    share = np.stack([(lm.reshape(H, ss, W, ss) == k).sum(axis=(1, 3)) for k in range(L)]) / ss**2
+    return float((share * cost).sum()) / obj.npix
+
+
+def _reference(obj: Objective, theta: np.ndarray, h: float = 0.004, ss: int = 4) -> np.ndarray | None:
     """Central differences in θ (h of each range); None where a step changes the terminals."""
-    energy = _supersampled(obj)
+    energy = _supersampled(obj, ss)
     span = obj.params.upper - obj.params.lower
     n = len(obj.model(theta).terminals)
     out = np.zeros(len(theta))
@@ -53,34 +61,80 @@ def _reference(obj: Objective, theta: np.ndarray, h: float = 0.004) -> np.ndarra
     return out
 
 
-def _compare(obj: Objective, thetas) -> tuple[list[float], list[float], int]:
+def _errors(g: np.ndarray, ref: np.ndarray, span: np.ndarray) -> tuple[float, float]:
+    """Cosine, and the worst relative error of the components above 5 % of the norm."""
+    g, ref = g * span, ref * span  # per unit of each range: components comparable
+    big = np.abs(ref) > 0.05 * np.linalg.norm(ref)
+    return (float(g @ ref / (np.linalg.norm(g) * np.linalg.norm(ref))),
+            float(np.max(np.abs(g - ref)[big] / np.abs(ref[big]))))  # fmt: skip
+
+
+def _compare(obj: Objective, thetas, ss: int = 4, supersample=(1,)) -> tuple[dict, dict, int]:
+    """Per supersample factor of the gradient: the cosines and worst errors over ``thetas``."""
     span = obj.params.upper - obj.params.lower
-    cosines, worst, skipped = [], [], 0
+    cosines, worst, skipped = {s: [] for s in supersample}, {s: [] for s in supersample}, 0
     for theta in thetas:
-        ref = _reference(obj, theta)
+        ref = _reference(obj, theta, ss=ss)
         if ref is None:
             skipped += 1
             continue
-        _, g = obj.energy_and_gradient(theta)
-        g, ref = g * span, ref * span  # per unit of each range: components comparable
-        cosines.append(float(g @ ref / (np.linalg.norm(g) * np.linalg.norm(ref))))
-        big = np.abs(ref) > 0.05 * np.linalg.norm(ref)
-        worst.append(float(np.max(np.abs(g - ref)[big] / np.abs(ref[big]))))
+        for s in supersample:
+            c, w = _errors(obj.energy_and_gradient(theta, s)[1], ref, span)
+            cosines[s].append(c)
+            worst[s].append(w)
     return cosines, worst, skipped
+
+
+def _thetas(obj: Objective) -> list[np.ndarray]:
+    rng = np.random.default_rng(12)
+    return [obj.params.from_unit(rng.uniform(0.1, 0.9, len(obj.params))) for _ in range(20)]
 
 
 @pytest.mark.parametrize("name", SCENES)
 def test_exact_gradient_matches_supersampled_differences(name):
     sc = load_scene(DATASETS / name)
     obj = Objective(sc.grammar, sc.camera, sc.likelihood, sc.parameters)
-    rng = np.random.default_rng(12)
-    thetas = [obj.params.from_unit(rng.uniform(0.1, 0.9, len(obj.params))) for _ in range(20)]
-    cosines, worst, skipped = _compare(obj, thetas)
+    cosines, worst, skipped = _compare(obj, _thetas(obj))
+    cosines, worst = cosines[1], worst[1]
     assert skipped <= 4, f"{skipped} of 20 θ sit on a discrete jump"
     assert min(cosines) >= 0.99, (np.round(cosines, 4), name)
     assert np.median(worst) <= 0.10, (np.round(worst, 3), name)
-    # the issue's goal, ≤ 10 % at every θ, holds but on the facade (22 % at its worst θ: README)
-    assert max(worst) <= (0.25 if name == "facade" else 0.10), (np.round(worst, 3), name)
+    assert max(worst) <= 0.10, (np.round(worst, 3), name)  # the issue's goal
+
+
+def test_the_facades_gradient_meets_the_goal_supersampled():
+    """The facade against an 8×8 reference (a 4×4 one is itself a few per cent off on its small
+    windows): from one render 20 % off at its worst θ; the area-weighted energy's gradient from a
+    render at 4×4 the resolution is within 10 % at every θ."""
+    sc = load_scene(DATASETS / "facade")
+    obj = Objective(sc.grammar, sc.camera, sc.likelihood, sc.parameters)
+    thetas = _thetas(obj)
+    cosines, worst, skipped = _compare(obj, thetas, ss=8, supersample=(1, 4))
+    assert skipped <= 4, f"{skipped} of 20 θ sit on a discrete jump"
+    assert min(cosines[1]) >= 0.99 and min(cosines[4]) >= 0.99, cosines
+    assert np.median(worst[1]) <= 0.10 and max(worst[1]) <= 0.25, np.round(worst[1], 3)
+    assert max(worst[4]) <= 0.10, np.round(worst[4], 3)  # the issue's goal
+    # what supersample=4 differentiates: the test's own area-weighted energy, rendered apart
+    e4 = obj.energy_and_gradient(thetas[0], 4)[0]
+    assert e4 == pytest.approx(_area_weighted(obj, thetas[0], 4), rel=1e-12)
+    assert obj.supersampled_energy(thetas[0], 4) == e4 and obj.supersampled_energy(thetas[0], 1) == obj.energy(thetas[0])
+
+
+def test_supersample_refuses_what_it_cannot_render():
+    sc = load_scene(DATASETS / "three_blocks")
+    obj = Objective(sc.grammar, sc.camera, sc.likelihood, sc.parameters)
+    theta = obj.params.values
+    for bad in (0, 9, 2.5, True, "2"):
+        with pytest.raises(ValueError, match=r"supersample must be a whole number in 1\.\.8, got"):
+            obj.energy_and_gradient(theta, bad)
+    big = obj.scaled(3.2)  # 2048 × 1536: 5 × 2048 > 8192
+    with pytest.raises(ValueError, match="supersample 5 makes a render 10240 pixels a side, more than 8192: use 4 or less"):
+        big.energy_and_gradient(theta, 5)
+    from workbench.render import default_renderer
+
+    plain = Objective(sc.grammar, sc.camera, sc.likelihood, sc.parameters, default_renderer("pyrender"))
+    with pytest.raises(ValueError, match="supersample needs terminal ids: the 'gl' renderer"):
+        plain.energy_and_gradient(theta, 2)
 
 
 def test_twins_need_the_same_view_too():
@@ -115,9 +169,10 @@ def test_gradient_of_the_view():
         u[: obj.n_model] = rng.uniform(0.3, 0.7, obj.n_model)
         u[obj.n_model :] += rng.uniform(-0.05, 0.05, len(u) - obj.n_model)
         thetas.append(obj.params.from_unit(np.clip(u, 0, 1)))
-    cosines, worst, _ = _compare(obj, thetas)
-    assert min(cosines) >= 0.99, np.round(cosines, 4)
-    assert max(worst) <= 0.10, np.round(worst, 3)
+    cosines, worst, _ = _compare(obj, thetas, supersample=(1, 2))
+    for s in (1, 2):
+        assert min(cosines[s]) >= 0.99, (s, np.round(cosines[s], 4))
+        assert max(worst[s]) <= 0.10, (s, np.round(worst[s], 3))
 
 
 def test_one_render_per_gradient():

@@ -193,6 +193,11 @@ def test_synth_writes_camera_strings_as_toml_and_refuses_a_name_that_is_not_one(
     (["bench", "artdeco", "--quikc"], 2, "workbench bench artdeco: error: unrecognized arguments: --quikc (did you "
                                          "mean --quick?)"),  # a sub-command's own sub-command
     (["--bogus", "fit", "SCENE", "--out", "O"], 2, "workbench: error: unrecognized arguments: --bogus\n"),  # before it
+    (["fit", "SCENE", "--method", "gd", "--supersample", "9", "--out", "O"], 2,
+     "argument --supersample: '9': must be a whole number ≥ 1 and ≤ 8"),
+    (["fit", "SCENE", "--supersample", "2", "--out", "O"], 1, "--supersample applies to --method gd or lbfgs only"),
+    (["fit", "SCENE", "--method", "gd", "--gradient", "fd", "--supersample", "2", "--out", "O"], 1,
+     "--supersample applies to the exact gradient, not to --gradient fd"),
 ])  # fmt: skip
 def test_command_line_numbers_past_what_the_machine_can_do_are_refused(tmp_path, capsys, argv, code, message):
     subs = {"SCENE": DATASETS / "three_blocks", "O": tmp_path / "o", "HOUSE": GRAMMARS / "house.psml",

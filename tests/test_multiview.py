@@ -110,21 +110,24 @@ def test_the_joint_energy_is_the_sum_of_each_view_scored_on_its_own(tmp_path, mu
     assert [r.total for r in joint.reports(theta)] == pytest.approx(totals, rel=1e-9)
 
 
-def test_the_joint_gradient_is_the_pixel_weighted_sum_of_the_views_gradients(tmp_path, mug):
+@pytest.mark.parametrize("supersample", [1, 2])
+def test_the_joint_gradient_is_the_pixel_weighted_sum_of_the_views_gradients(tmp_path, mug, supersample):
     theta = mug.parameters.values + 0.01  # off θ0's round numbers
     joint = objective_for(mug, fit_view=True)
     th = np.concatenate([theta, joint.params.values[joint.n_model :]])
-    e, g = joint.energy_and_gradient(th)
-    m, npix, want = joint.n_model, joint.npix, np.zeros_like(g)
+    e, g = joint.energy_and_gradient(th, supersample)
+    m, npix, want, e_want = joint.n_model, joint.npix, np.zeros_like(g), 0.0
     for i, v in enumerate(mug.views):  # each view alone, as a one-view problem with its orbit
         o = Objective(mug.grammar, v.camera, v.likelihood, view=joint.parts[i].view)
-        _, gi = o.energy_and_gradient(joint.part_theta(th, i))
+        ei, gi = o.energy_and_gradient(joint.part_theta(th, i), supersample)
         want[:m] += gi[:m] * o.npix / npix
         want[joint._slices[i]] = gi[m:] * o.npix / npix
+        e_want += ei * o.npix / npix
     np.testing.assert_allclose(g, want, rtol=1e-9, atol=1e-12)
+    assert e == pytest.approx(e_want, rel=1e-12)
     # and it points where E goes down: a small step against it lowers the energy
     step = -1e-3 * (joint.params.upper - joint.params.lower) * np.sign(g) * joint.params.free
-    assert joint.energy(th + step) < e
+    assert joint.supersampled_energy(th + step, supersample) < e
 
 
 def test_fit_view_keeps_the_first_views_scale_and_frees_the_others(mug):

@@ -190,12 +190,16 @@ def test_exact_descent_takes_one_render_a_step(three_blocks):
     assert res.evaluations == len(es) and res.renders <= len(es) + 1
 
 
-def test_lbfgs_recovers_three_blocks(three_blocks):
-    res = fit(three_blocks, "lbfgs")
+@pytest.mark.parametrize("supersample", [1, 2])
+def test_lbfgs_recovers_three_blocks(three_blocks, supersample):
+    res = fit(three_blocks, "lbfgs", supersample=supersample)
     got = three_blocks.parameters.as_dict(res.theta)
     for k, v in three_blocks.truth_params.items():
         assert got[k] == pytest.approx(v, rel=0.02), k
     assert res.renders < 300
+    # what it descended: the area-weighted energy at that supersampling, rendered apart
+    want = objective_for(three_blocks).supersampled_energy(res.history[-1].theta, supersample)
+    assert res.history[-1].energy == pytest.approx(want, rel=1e-12)
 
 
 def test_closing_lbfgs_stops_its_thread(three_blocks):

@@ -105,6 +105,8 @@ def speed(scene_path, n: int = 30) -> dict:
     out["ms_per_gradient"] = _per_call(lambda i: obj.energy_and_gradient(off(i)), m)
     out["ms_per_fd_gradient"] = _per_call(lambda i: obj.fd_gradient(off(i)), m)
     out["gradient_speedup"] = out["ms_per_fd_gradient"] / out["ms_per_gradient"]
+    # the area-weighted energy's gradient from a render at 4 × 4 the resolution (the accurate one)
+    out["ms_per_gradient_supersample4"] = _per_call(lambda i: obj.energy_and_gradient(off(i), 4), m)
     out.update(_batched(obj, off, m))
     out["speedup_vs_paper_way_k32"] = paper_ms * out["evals_per_s_k32"] / 1e3
     quarter = obj.scaled(0.25)
@@ -197,5 +199,6 @@ def scaling_tables(doc: dict) -> str:
 def table(doc: dict) -> str:
     cols = ["terminals", "ms_per_derive", "ms_per_triangles", "ms_per_render", "ms_per_energy", "ms_per_eval",
             "evals_per_s", "evals_per_s_k8", "evals_per_s_k32", "paper_way_ms_per_eval", "speedup_vs_paper_way",
-            "speedup_vs_paper_way_k32", "ms_per_gradient", "ms_per_fd_gradient", "gradient_speedup"]  # fmt: skip
+            "speedup_vs_paper_way_k32", "ms_per_gradient", "ms_per_fd_gradient", "gradient_speedup",
+            "ms_per_gradient_supersample4"]  # fmt: skip
     return _table(doc["speed"], cols, "scene")

@@ -57,6 +57,7 @@ COUNT, POSITIVE_COUNT = _number(int, 0), _number(int, 1)
 SEED = _number(int, 0, hi=2**31 - 1)  # what every random generator here takes, seed + k included
 # a process each, with its own GL context (≈ 0.3 GB): more than this is a typo, not a machine
 WORKERS = _number(int, 1, hi=256)
+SUPERSAMPLE = _number(int, 1, hi=8)  # s² times the render: 8 is already 64×
 BLOBS = _number(int, 0, hi=10_000)  # synth's noise blobs per label: each is a pass over the image
 PORT = _number(int, 0, hi=65535)
 
@@ -187,12 +188,21 @@ def cmd_fit(args) -> int:
         raise PSMLError(f"--fit-view: {e}", file="<command line>") from None
     settings = {"seed": args.seed} if args.method in ("robust", "cmaes") else {}
     for key, methods in (("gamma", ("gd",)), ("eps", ("gd",)), ("gradient", ("gd",)),
-                         ("max_iter", ("gd", "lbfgs")), ("sweeps", ("robust", "cmaes"))):  # fmt: skip
+                         ("max_iter", ("gd", "lbfgs")), ("sweeps", ("robust", "cmaes")),
+                         ("supersample", ("gd", "lbfgs"))):  # fmt: skip
         if getattr(args, key) is not None:
             if args.method not in methods:
                 raise PSMLError(f"--{key.replace('_', '-')} applies to --method {' or '.join(methods)} only",
                                 file="<command line>")  # fmt: skip
             settings[key] = getattr(args, key)
+    if settings.get("supersample", 1) > 1:
+        if args.gradient == "fd":
+            raise PSMLError("--supersample applies to the exact gradient, not to --gradient fd",
+                            file="<command line>")  # fmt: skip
+        try:
+            obj.check_supersample(settings["supersample"])
+        except ValueError as e:
+            raise PSMLError(f"--supersample: {e}", file="<command line>") from None
     bar = None
     if not args.quiet and sys.stderr.isatty():
         from tqdm import tqdm
@@ -393,6 +403,9 @@ def register(sub) -> None:
     c.add_argument("--gradient", choices=GRADIENTS,
                    help="gd's gradient: exact (default; the boundary integral, one render a step) or "
                    "fd (the paper's one-sided differences, M + 1 renders a step)")  # fmt: skip
+    c.add_argument("--supersample", type=SUPERSAMPLE, metavar="S",
+                   help="gd / lbfgs: the exact gradient of the area-weighted energy, rendered at S × S the "
+                   "resolution (default 1; ≈ S² × a render's cost, closer to the continuous gradient)")  # fmt: skip
     c.add_argument("--workers", type=WORKERS, default=1,
                    help="processes evaluating gradient perturbations / CMA-ES generations side by side")
     c.add_argument("--fit-view", dest="fit_view", nargs="?", const="yaw,pitch", metavar="NAMES",

@@ -49,6 +49,16 @@ class EnergyFunction:
     def total(self, label_map: np.ndarray) -> float:
         return float(self.gather(label_map).sum(dtype=np.float64))
 
+    def total_supersampled(self, label_map: np.ndarray, factor: int) -> float:
+        """The area-weighted E of a label map rendered at ``factor`` × ``factor`` the resolution:
+        each sub-pixel scored with its pixel's cost, divided by factor² (so 1× pixels' units)."""
+        H, W = self.likelihood.shape
+        if label_map.shape != (H * factor, W * factor):
+            raise ValueError(f"label map {label_map.shape} != {factor}× likelihood {self.likelihood.shape}")
+        # a sub-pixel's index is its pixel's base plus its label: one broadcast, no index table
+        idx = self._base.reshape(H, 1, W, 1) + label_map.reshape(H, factor, W, factor)
+        return float(np.take(self._flat, idx).sum(dtype=np.float64)) / factor**2
+
     def report(self, label_map: np.ndarray) -> EnergyReport:
         vals = self.gather(label_map)
         idx = label_map.ravel()

@@ -160,8 +160,11 @@ def _edge_normal(lab: np.ndarray, i: np.ndarray, j: np.ndarray, axis: int) -> np
 
 
 def find_boundary(label_map: np.ndarray, terminals: np.ndarray, depth: np.ndarray,
-                  cost: np.ndarray, camera: Camera) -> Boundary:  # fmt: skip
-    """Every labelled edge of one render (``terminals`` −1 where background; ``cost`` (L, H, W))."""
+                  cost: np.ndarray, camera: Camera, factor: int = 1) -> Boundary:  # fmt: skip
+    """Every labelled edge of one render (``terminals`` −1 where background; ``cost`` (L, H, W)).
+
+    ``factor`` > 1: the render is ``factor`` × ``factor`` the cost's resolution (supersampled),
+    each of its pixels scored with the cost pixel it lies in."""
     lab = label_map.astype(np.intp)
     W = lab.shape[1]
     parts = []
@@ -174,8 +177,9 @@ def find_boundary(label_map: np.ndarray, terminals: np.ndarray, depth: np.ndarra
             i, j = np.divmod(np.flatnonzero(label_map[:-1, :] != label_map[1:, :]), W)
             qi, qj = i + 1, j
         a, b = lab[i, j], lab[qi, qj]
+        ci, cj, cqi, cqj = (i, j, qi, qj) if factor == 1 else (i // factor, j // factor, qi // factor, qj // factor)
         # D at the edge: the mean of the two pixels' costs, for each side's label
-        weight = 0.5 * (cost[a, i, j] + cost[a, qi, qj]) - 0.5 * (cost[b, i, j] + cost[b, qi, qj])
+        weight = 0.5 * (cost[a, ci, cj] + cost[a, cqi, cqj]) - 0.5 * (cost[b, ci, cj] + cost[b, cqi, cqj])
         px = np.stack([j + 0.5, i + 0.5], axis=1).astype(np.float64)
         px[:, axis] += 0.5
         si, sj = np.concatenate([i, qi]), np.concatenate([j, qj])  # both sides, read at once

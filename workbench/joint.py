@@ -111,20 +111,18 @@ class JointObjective(Problem):
     def _totals(self, thetas, models: list[Model]) -> np.ndarray:
         return sum(p._totals([self.part_theta(t, i) for t in thetas], models) for i, p in enumerate(self.parts))
 
-    def energy_and_gradient(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
-        """E and dE/dθ from one render per view; θg's derivations are shared by every view."""
-        theta = np.asarray(theta, dtype=np.float64)
-        if not hasattr(self.renderer, "render_ids"):
-            return self.energy(theta), self.fd_gradient(theta)
-        motion = self.motion(theta)
-        self._counts.add(evaluations=1)
+    def views(self) -> list:
+        return self.parts
+
+    def _boundary_gradients(self, theta: np.ndarray, motion, supersample: int) -> tuple[float, np.ndarray]:
+        """One render per view; θg's derivations (``motion``) are shared by every view."""
         total, grad, m = 0.0, np.zeros(len(theta)), self.n_model
         for i, p in enumerate(self.parts):
-            t, g = p.boundary_gradient(self.part_theta(theta, i), motion)
+            t, g = p.boundary_gradient(self.part_theta(theta, i), motion, supersample)
             total += t
             grad[:m] += g[:m]
             grad[self._slices[i]] += g[m:]
-        return self._finish(theta, total / self.npix, grad / self.npix, motion)
+        return total, grad
 
     def reports(self, theta: np.ndarray) -> list[EnergyReport]:
         """Each view's energy report at θ."""

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import gradient
-from .camera import Camera
+from .camera import MAX_PIXELS, Camera
 from .energy import EnergyFunction, EnergyReport
 from .likelihood import Likelihood
 from .model import Model, ModelBatch, terminal_arrays
@@ -38,8 +38,10 @@ class Problem:
     """What every E(θ) shares, one view or many: parameters, derivation, counters, batches.
 
     A subclass sets ``grammar``, ``model_params``, ``params``, ``n_model``, ``npix``, ``factor``,
-    ``pool`` and ``_counts``, and defines ``_energy_of(theta, model)`` and
-    ``_totals(thetas, models)`` (the summed cost at many θ, the models derived).
+    ``pool``, ``renderer`` and ``_counts``, and defines ``_energy_of(theta, model)``,
+    ``_totals(thetas, models)`` (the summed cost at many θ, the models derived), ``views()``
+    with ``part_theta(theta, i)`` (each view's :class:`Objective` and its θ) and
+    ``_boundary_gradients(theta, motion, supersample)`` (the summed E and dE/dθ of every view).
     """
 
     @property
@@ -133,11 +135,57 @@ class Problem:
         dO, dS, dA, ok = gradient.terminal_rates(geometry, moved, steps)
         return Motion(model, geometry, inward, dO, dS, dA, ok)
 
-    def _finish(self, theta: np.ndarray, e: float, grad: np.ndarray, motion: Motion) -> tuple[float, np.ndarray]:
+    def energy_and_gradient(self, theta: np.ndarray, supersample: int = 1) -> tuple[float, np.ndarray]:
+        """E(θ) and dE/dθ (mean cost per pixel, per unit of each parameter) from one render.
+
+        The boundary integral of :mod:`workbench.gradient`: the render shows each boundary's
+        owner and depth, one derivation per parameter (no render, :meth:`motion`) shows how
+        each terminal moves.
+
+        ``supersample`` s > 1 renders at s × s the resolution and returns the area-weighted
+        energy (:meth:`supersampled_energy`) and its gradient: closer to the continuous
+        derivative (on the facade's worst θ 22 % off at s = 1, under 10 % at s = 4; README)
+        for about s² times the render's cost.
+        """
+        theta = np.asarray(theta, dtype=np.float64)
+        s = self.check_supersample(supersample)
+        if not hasattr(self.renderer, "render_ids"):  # a renderer without terminal ids
+            return self.energy(theta), self.fd_gradient(theta)
+        motion = self.motion(theta)
+        self._counts.add(evaluations=1)
+        total, grad = self._boundary_gradients(theta, motion, s)
+        return self._finish(theta, total / self.npix, grad / self.npix, motion, s)
+
+    def check_supersample(self, s: int) -> int:
+        """``s`` as an int, or ValueError saying why it cannot be used here."""
+        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or not 1 <= s <= 8:
+            raise ValueError(f"supersample must be a whole number in 1..8, got {s!r}")
+        if s > 1 and not hasattr(self.renderer, "render_ids"):
+            raise ValueError("supersample needs terminal ids: the 'gl' renderer, not 'pyrender'")
+        side = max(max(v.camera.width, v.camera.height) for v in self.views())
+        if side * s > MAX_PIXELS:
+            raise ValueError(f"supersample {s} makes a render {side * s} pixels a side, more than "
+                             f"{MAX_PIXELS}: use {MAX_PIXELS // side} or less")  # fmt: skip
+        return int(s)
+
+    def _finish(self, theta: np.ndarray, e: float, grad: np.ndarray, motion: Motion,
+                supersample: int = 1) -> tuple[float, np.ndarray]:  # fmt: skip
         for j in np.flatnonzero(~motion.ok):  # the paper's one-sided difference, inwards at a bound
             h = motion.inward[j] * 1e3
-            grad[j] = (self.energy(_moved(theta, j, h)) - e) / h
+            grad[j] = (self.supersampled_energy(_moved(theta, j, h), supersample) - e) / h
         return e, grad
+
+    def supersampled_energy(self, theta: np.ndarray, supersample: int) -> float:
+        """The area-weighted E at θ (mean per pixel): rendered at ``supersample`` × ``supersample``
+        the resolution, each sub-pixel scored with its pixel's cost. What
+        ``energy_and_gradient(θ, supersample)`` differentiates; at 1, :meth:`energy`."""
+        theta = np.asarray(theta, dtype=np.float64)
+        if supersample == 1:
+            return self.energy(theta)
+        self._counts.add(evaluations=1)
+        model = self.model(theta)
+        return sum(p.supersampled_total(self.part_theta(theta, i), supersample, model)
+                   for i, p in enumerate(self.views())) / self.npix  # fmt: skip
 
 
 def _same(model: Model, moved: Model | None) -> dict[str, np.ndarray] | None:
@@ -249,43 +297,49 @@ class Objective(Problem):
         totals = np.array([self.energy_fn.total(lm) for lm in maps])
         return totals if twin is None else totals[twin]
 
-    def energy_and_gradient(self, theta: np.ndarray) -> tuple[float, np.ndarray]:
-        """E(θ) and dE/dθ (mean cost per pixel, per unit of each parameter) from one render.
+    def views(self) -> list[Objective]:
+        return [self]
 
-        The boundary integral of :mod:`workbench.gradient`: the render shows each boundary's
-        owner and depth, one derivation per parameter (no render, :meth:`motion`) shows how
-        each terminal moves.
-        """
-        theta = np.asarray(theta, dtype=np.float64)
-        if not hasattr(self.renderer, "render_ids"):  # a renderer without terminal ids
-            return self.energy(theta), self.fd_gradient(theta)
-        motion = self.motion(theta)
-        self._counts.add(evaluations=1)
-        total, grad = self.boundary_gradient(theta, motion)
-        return self._finish(theta, total / self.npix, grad / self.npix, motion)
+    def part_theta(self, theta: np.ndarray, i: int) -> np.ndarray:
+        return theta
 
-    def boundary_gradient(self, theta: np.ndarray, motion: Motion) -> tuple[float, np.ndarray]:
-        """This view's total E and dE/dθ (θ's length, not per pixel) from one render, the
-        terminals moving as ``motion`` says."""
-        model, m = motion.model, self.n_model
-        camera = self.camera_at(theta)
-        lm, terms, depth = self.renderer.render_ids(model, camera, self.label_ids)
+    def supersampled_total(self, theta: np.ndarray, supersample: int, model: Model | None = None) -> float:
+        """This view's area-weighted E at θ (a sum, 1× pixels' units), not counted as an evaluation."""
+        s = self.check_supersample(supersample)
+        lm = self.renderer.render(model or self.model(theta), self.camera_at(theta).scaled(s), self.label_ids)
         self._counts.add(renders=1)
-        with self._lock:  # label_map(θ) of the same θ need not render again
-            lm.flags.writeable = False
-            self._last = (self._key(model, camera), lm)
-        total = self.energy_fn.total(lm)
-        bd = gradient.find_boundary(lm, terms, depth, self.likelihood.cost, camera)
+        return self.energy_fn.total_supersampled(lm, s)
+
+    def _boundary_gradients(self, theta: np.ndarray, motion: Motion, supersample: int) -> tuple[float, np.ndarray]:
+        return self.boundary_gradient(theta, motion, supersample)
+
+    def boundary_gradient(self, theta: np.ndarray, motion: Motion, supersample: int = 1) -> tuple[float, np.ndarray]:
+        """This view's total E and dE/dθ (θ's length, not per pixel) from one render, the
+        terminals moving as ``motion`` says; at ``supersample`` > 1 the area-weighted E's."""
+        model, m, s = motion.model, self.n_model, supersample
+        camera = self.camera_at(theta)
+        cam = camera if s == 1 else camera.scaled(s)
+        lm, terms, depth = self.renderer.render_ids(model, cam, self.label_ids)
+        self._counts.add(renders=1)
+        if s == 1:
+            with self._lock:  # label_map(θ) of the same θ need not render again
+                lm.flags.writeable = False
+                self._last = (self._key(model, camera), lm)
+            total = self.energy_fn.total(lm)
+        else:
+            total = self.energy_fn.total_supersampled(lm, s)
+        bd = gradient.find_boundary(lm, terms, depth, self.likelihood.cost, cam, factor=s)
         grad = np.zeros(len(theta))
         if not len(bd):
             return total, grad
-        grad[:m] = gradient.boundary_sum(bd, gradient.boundary_velocity(camera, motion.geometry, bd, motion.dO,
-                                                                        motion.dS, motion.dA))  # fmt: skip
+        # edges and velocities in sub-pixels: a sub-pixel's cost is 1/s² of its pixel's
+        grad[:m] = gradient.boundary_sum(bd, gradient.boundary_velocity(cam, motion.geometry, bd, motion.dO,
+                                                                        motion.dS, motion.dA)) / s**2  # fmt: skip
         steps = self._steps(theta)
         for j in range(m, len(theta)):  # θv: the image of a fixed point moves
-            a = self.camera_at(_moved(theta, j, steps[j])).project(bd.owner_point)[0]
-            b = self.camera_at(_moved(theta, j, -steps[j])).project(bd.owner_point)[0]
-            grad[j] = gradient.boundary_sum(bd, ((a - b) / (2 * steps[j]))[:, None])[0]
+            a = self.camera_at(_moved(theta, j, steps[j])).scaled(s).project(bd.owner_point)[0]
+            b = self.camera_at(_moved(theta, j, -steps[j])).scaled(s).project(bd.owner_point)[0]
+            grad[j] = gradient.boundary_sum(bd, ((a - b) / (2 * steps[j]))[:, None])[0] / s**2
         return total, grad
 
     def report(self, theta: np.ndarray) -> EnergyReport:

@@ -26,12 +26,15 @@ class GradientDescent:
     max_iter: int | None = None  # 200 for "fd", 300 for "exact"
     h: float = 0.005  # finite-difference step, fraction of each parameter's range
     gradient: str = "exact"  # or "fd", the paper's one-sided differences
+    supersample: int = 1  # the exact gradient of the area-weighted energy at S × S sub-pixels
     name: str = "gd"
 
     def __post_init__(self) -> None:
         if self.gradient not in GRADIENTS:
             raise ValueError(f"unknown gradient {self.gradient!r}: choose from {', '.join(GRADIENTS)}")
         exact = self.gradient == "exact"
+        if self.supersample != 1 and not exact:
+            raise ValueError("supersample applies to the exact gradient, not to gradient='fd'")
         if self.eps is None:
             self.eps = 1e-7 if exact else 1e-6
         if self.max_iter is None:
@@ -69,11 +72,11 @@ class GradientDescent:
         ps = objective.params
         span = np.where(ps.free, ps.upper - ps.lower, 0.0)  # dθ/du; fixed ones never move
         u = ps.to_unit(np.asarray(theta0, float))
-        e, g = objective.energy_and_gradient(ps.from_unit(u))
+        e, g = objective.energy_and_gradient(ps.from_unit(u), self.supersample)
         yield Iteration(0, ps.from_unit(u), e, objective.evaluations, objective.renders)
         for it in range(1, self.max_iter + 1):
             u = np.clip(u - self.gamma * g * span, 0.0, 1.0)
-            e_new, g = objective.energy_and_gradient(ps.from_unit(u))
+            e_new, g = objective.energy_and_gradient(ps.from_unit(u), self.supersample)
             yield Iteration(it, ps.from_unit(u), e_new, objective.evaluations, objective.renders)
             converged = abs(e_new - e) < self.eps
             e = e_new

@@ -28,6 +28,7 @@ class LBFGS:
     max_iter: int = 200
     ftol: float = 1e-9  # relative decrease of E below which SciPy stops
     gtol: float = 1e-7
+    supersample: int = 1  # the exact gradient of the area-weighted energy at S × S sub-pixels
     name: str = "lbfgs"
 
     def iterate(self, objective: Objective, theta0: np.ndarray) -> Iterator[Iteration]:
@@ -49,7 +50,7 @@ class LBFGS:
         def fun(x):
             if stop.is_set():
                 raise _Stopped
-            e, g = objective.energy_and_gradient(theta(x))
+            e, g = objective.energy_and_gradient(theta(x), self.supersample)
             cache.clear()
             cache[x.tobytes()] = (e, g)
             return e, g[free] * span
@@ -67,7 +68,7 @@ class LBFGS:
             if stop.is_set():
                 raise _Stopped
             x = intermediate_result.x
-            e = cache[x.tobytes()][0] if x.tobytes() in cache else objective.energy(theta(x))
+            e = cache[x.tobytes()][0] if x.tobytes() in cache else objective.supersampled_energy(theta(x), self.supersample)
             hand_over(("it", theta(x), e))
 
         def run():
