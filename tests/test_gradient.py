@@ -184,6 +184,10 @@ def test_one_render_per_gradient():
     assert obj.renders == 1 and obj.evaluations == 1
     assert e == pytest.approx(Objective(sc.grammar, sc.camera, sc.likelihood, sc.parameters).energy(theta))
     assert g.shape == (len(obj.params),) and np.isfinite(g).all()
+    kept = obj.label_map(theta)  # the gradient's render, kept: no render
+    assert obj.renders == 1
+    obj.energy_and_gradient(theta, 2)  # one render at 2 × 2, not kept as θ's label map
+    assert obj.renders == 2 and obj.label_map(theta) is kept and obj.renders == 2
 
 
 def test_a_jump_falls_back_to_a_difference_of_e():
@@ -197,11 +201,14 @@ def test_a_jump_falls_back_to_a_difference_of_e():
     jumps = [names.index("facade.height"), names.index("floor.height")]
     assert obj.renders == 1 + len(jumps)
     plain = Objective(sc.grammar, sc.camera, sc.likelihood, sc.parameters)
+    e2, g2 = obj.energy_and_gradient(theta, 2)  # supersampled, the difference is of E_2
     for j in jumps:
         h = 1e-3 * (obj.params.upper[j] - obj.params.lower[j])
         step = theta.copy()
         step[j] += h
         assert g[j] == pytest.approx((plain.energy(step) - plain.energy(theta)) / h, rel=1e-9)
+        want = (plain.supersampled_energy(step, 2) - plain.supersampled_energy(theta, 2)) / h
+        assert g2[j] == pytest.approx(want, rel=1e-9) and e2 == plain.supersampled_energy(theta, 2)
 
 
 def test_the_papers_gradient_steps_inwards_and_skips_fixed_parameters():

@@ -216,10 +216,26 @@ def test_command_line_numbers_past_what_the_machine_can_do_are_refused(tmp_path,
 def test_a_usage_error_is_said_on_the_first_line_then_the_usage(tmp_path, capsys):
     """A new user's find: argparse put the six-line usage of ``fit`` before its one-line error."""
     with pytest.raises(SystemExit) as e:
-        main(["fit", str(DATASETS / "three_blocks"), "--max-iter", "x", "--out", str(tmp_path / "o")])
+        main(["fit", str(DATASETS / "three_blocks"), "--method", "gd", "--max-iter", "x", "--out", str(tmp_path / "o")])
     lines = capsys.readouterr().err.splitlines()
     assert e.value.code == 2 and lines[0] == "workbench fit: error: argument --max-iter: 'x' is not a whole number"
     assert lines[1].startswith("usage: workbench fit [-h]") and lines[-1] == "(`workbench fit --help` explains every option)"
+
+
+@pytest.mark.parametrize("command", ["fit", "fit-many"])
+def test_an_option_that_does_not_apply_is_said_before_its_value_is_read(tmp_path, capsys, command):
+    """A new user's find: `--max-iter x` with the default method said 'x is not a whole number';
+    the user fixed it only to learn that --max-iter does not apply to robust."""
+    out = str(tmp_path / "o")
+    assert main([command, str(DATASETS / "three_blocks"), "--max-iter", "x", "--out", out]) == 1
+    assert capsys.readouterr().err.strip() == "error: <command line>: --max-iter applies to --method gd or lbfgs only"
+    more = ["--supersample", "2"] if command == "fit" else []  # fit-many has no --supersample
+    assert main([command, str(DATASETS / "three_blocks"), "--method", "lbfgs", "--max-iter", "2", "--out", out,
+                 "--quiet", *more]) == 0  # fmt: skip
+    if command == "fit":  # the option reached the search
+        assert json.loads((tmp_path / "o" / "result.json").read_text())["supersample"] == 2
+    else:
+        assert (tmp_path / "o" / "summary.json").is_file()
 
 
 def test_a_misspelt_properties_key_is_a_warning_at_its_line(tmp_path, capsys):

@@ -197,9 +197,26 @@ def test_lbfgs_recovers_three_blocks(three_blocks, supersample):
     for k, v in three_blocks.truth_params.items():
         assert got[k] == pytest.approx(v, rel=0.02), k
     assert res.renders < 300
-    # what it descended: the area-weighted energy at that supersampling, rendered apart
-    want = objective_for(three_blocks).supersampled_energy(res.history[-1].theta, supersample)
-    assert res.history[-1].energy == pytest.approx(want, rel=1e-12)
+    # what it descended, from its first entry to its last: the area-weighted energy at that
+    # supersampling, rendered apart
+    plain = objective_for(three_blocks)
+    for h in (res.history[0], res.history[-1]):
+        assert h.energy == pytest.approx(plain.supersampled_energy(h.theta, supersample), rel=1e-12)
+
+
+def test_gd_descends_the_supersampled_energy_when_asked(three_blocks):
+    res = fit(three_blocks, "gd", max_iter=3, supersample=2)
+    plain = objective_for(three_blocks)
+    assert res.supersample == 2 and res.history[-1].renders == len(res.history)  # one (2 × 2) render a step
+    for h in res.history:
+        assert h.energy == pytest.approx(plain.supersampled_energy(h.theta, 2), rel=1e-12)
+        assert h.energy != pytest.approx(plain.energy(h.theta), rel=1e-9)  # not the plain E
+    from workbench.optimize import make_optimizer
+
+    for bad in (0, 9, 1.5):
+        for method in ("lbfgs", "gd"):  # refused when made, not from the search's thread
+            with pytest.raises(ValueError, match=r"supersample must be a whole number in 1\.\.8"):
+                make_optimizer(method, supersample=bad)
 
 
 def test_closing_lbfgs_stops_its_thread(three_blocks):

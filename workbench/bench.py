@@ -106,7 +106,12 @@ def speed(scene_path, n: int = 30) -> dict:
     out["ms_per_fd_gradient"] = _per_call(lambda i: obj.fd_gradient(off(i)), m)
     out["gradient_speedup"] = out["ms_per_fd_gradient"] / out["ms_per_gradient"]
     # the area-weighted energy's gradient from a render at 4 × 4 the resolution (the accurate one)
-    out["ms_per_gradient_supersample4"] = _per_call(lambda i: obj.energy_and_gradient(off(i), 4), m)
+    # (None where a render 4 × the image's longer side would pass the renderer's limit)
+    try:
+        obj.check_supersample(4)
+        out["ms_per_gradient_supersample4"] = _per_call(lambda i: obj.energy_and_gradient(off(i), 4), m)
+    except ValueError:
+        out["ms_per_gradient_supersample4"] = None
     out.update(_batched(obj, off, m))
     out["speedup_vs_paper_way_k32"] = paper_ms * out["evals_per_s_k32"] / 1e3
     quarter = obj.scaled(0.25)

@@ -52,6 +52,38 @@ def _number(kind: type, lo: float | None = None, *, above: bool = False, hi: flo
     return parse
 
 
+class _Later:
+    """An argparse ``type`` that keeps the text, read by :func:`_method_settings` only once the
+    option is known to apply to the ``--method`` given: a value read first (`--max-iter x` with
+    the default method) made a user fix it only to learn that the option does not apply."""
+
+    def __init__(self, kind) -> None:
+        self.kind = kind
+
+    def __call__(self, text: str) -> tuple:
+        return (self, text)
+
+
+def _method_settings(args, options) -> dict:
+    """The searcher's settings: each option of ``options`` ((name, methods it applies to)) given,
+    refused where it does not apply to ``args.method``, then read (argparse's usage error)."""
+    settings = {"seed": args.seed} if args.method in ("robust", "cmaes") else {}
+    for key, methods in options:
+        value = getattr(args, key)
+        if value is None:
+            continue
+        if args.method not in methods:
+            raise PSMLError(f"--{key.replace('_', '-')} applies to --method {' or '.join(methods)} only",
+                            file="<command line>")  # fmt: skip
+        if isinstance(value, tuple) and value and isinstance(value[0], _Later):
+            try:
+                value = value[0].kind(value[1])
+            except argparse.ArgumentTypeError as e:
+                args.parser.error(f"argument --{key.replace('_', '-')}: {e}")
+        settings[key] = value
+    return settings
+
+
 POSITIVE, NONNEGATIVE, FINITE = _number(float, 0, above=True), _number(float, 0), _number(float)
 COUNT, POSITIVE_COUNT = _number(int, 0), _number(int, 1)
 SEED = _number(int, 0, hi=2**31 - 1)  # what every random generator here takes, seed + k included
@@ -186,15 +218,9 @@ def cmd_fit(args) -> int:
         obj = objective_for(scene, fit_view=args.fit_view and args.fit_view.split(","))
     except ValueError as e:
         raise PSMLError(f"--fit-view: {e}", file="<command line>") from None
-    settings = {"seed": args.seed} if args.method in ("robust", "cmaes") else {}
-    for key, methods in (("gamma", ("gd",)), ("eps", ("gd",)), ("gradient", ("gd",)),
-                         ("max_iter", ("gd", "lbfgs")), ("sweeps", ("robust", "cmaes")),
-                         ("supersample", ("gd", "lbfgs"))):  # fmt: skip
-        if getattr(args, key) is not None:
-            if args.method not in methods:
-                raise PSMLError(f"--{key.replace('_', '-')} applies to --method {' or '.join(methods)} only",
-                                file="<command line>")  # fmt: skip
-            settings[key] = getattr(args, key)
+    settings = _method_settings(args, (("gamma", ("gd",)), ("eps", ("gd",)), ("gradient", ("gd",)),
+                                       ("max_iter", ("gd", "lbfgs")), ("sweeps", ("robust", "cmaes")),
+                                       ("supersample", ("gd", "lbfgs"))))  # fmt: skip
     if settings.get("supersample", 1) > 1:
         if args.gradient == "fd":
             raise PSMLError("--supersample applies to the exact gradient, not to --gradient fd",
@@ -257,11 +283,7 @@ def cmd_fit_many(args) -> int:
         if not p.is_file():
             raise ValueError(f"{text}: no such scene (give a scene.toml or its folder)")
         paths.append(p.resolve())
-    if args.max_iter is not None and args.method not in ("gd", "lbfgs"):
-        raise PSMLError("--max-iter applies to --method gd or lbfgs only", file="<command line>")
-    settings = {"seed": args.seed} if args.method in ("robust", "cmaes") else {}
-    if args.max_iter is not None:
-        settings["max_iter"] = args.max_iter
+    settings = _method_settings(args, (("max_iter", ("gd", "lbfgs")),))
     bar = None
     if not args.quiet:
         from tqdm import tqdm
@@ -394,16 +416,16 @@ def register(sub) -> None:
     )
     c.add_argument("--set", action="append", metavar="K=V", type=_set_pair, help="override θ0")
     c.add_argument("--seed", type=SEED, default=0, help="robust / cmaes random seed (default 0)")
-    c.add_argument("--gamma", type=POSITIVE, help="gd step factor γ")
-    c.add_argument("--eps", type=NONNEGATIVE, help="gd stop when |ΔE| per pixel < ε")
-    c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT,
+    c.add_argument("--gamma", type=_Later(POSITIVE), help="gd step factor γ")
+    c.add_argument("--eps", type=_Later(NONNEGATIVE), help="gd stop when |ΔE| per pixel < ε")
+    c.add_argument("--max-iter", dest="max_iter", type=_Later(POSITIVE_COUNT),
                    help="gd / lbfgs iteration limit (with --fit-view: per phase, of 4)")
-    c.add_argument("--sweeps", type=COUNT, help="robust / cmaes: coordinate sweeps over every parameter's "
+    c.add_argument("--sweeps", type=_Later(COUNT), help="robust / cmaes: coordinate sweeps over every parameter's "
                    "whole range before CMA-ES (jumps repeat counts into their basin; default 0)")  # fmt: skip
     c.add_argument("--gradient", choices=GRADIENTS,
                    help="gd's gradient: exact (default; the boundary integral, one render a step) or "
                    "fd (the paper's one-sided differences, M + 1 renders a step)")  # fmt: skip
-    c.add_argument("--supersample", type=SUPERSAMPLE, metavar="S",
+    c.add_argument("--supersample", type=_Later(SUPERSAMPLE), metavar="S",
                    help="gd / lbfgs: the exact gradient of the area-weighted energy, rendered at S × S the "
                    "resolution (default 1; ≈ S² × a render's cost, closer to the continuous gradient)")  # fmt: skip
     c.add_argument("--workers", type=WORKERS, default=1,
@@ -415,7 +437,7 @@ def register(sub) -> None:
                    "writes DIR/camera.toml (per view: DIR/NAME/camera.toml)")  # fmt: skip
     c.add_argument("--quiet", action="store_true", help="no progress bar or summary")
     c.add_argument("--out", required=True, metavar="DIR")
-    c.set_defaults(func=cmd_fit)
+    c.set_defaults(func=cmd_fit, parser=c)
 
     c = sub.add_parser("synth", help="make a synthetic scene from a truth θg and a camera")
     c.add_argument("grammar")
@@ -441,13 +463,13 @@ def register(sub) -> None:
     c.add_argument("--method", default=DEFAULT_METHOD, choices=METHODS)
     c.add_argument("--seed", type=SEED, default=0, help="robust / cmaes random seed, the same for every scene "
                    "(default 0)")  # fmt: skip
-    c.add_argument("--max-iter", dest="max_iter", type=POSITIVE_COUNT, help="gd / lbfgs iteration limit")
+    c.add_argument("--max-iter", dest="max_iter", type=_Later(POSITIVE_COUNT), help="gd / lbfgs iteration limit")
     c.add_argument("--scheduler", metavar="tcp://HOST:8786", help="a running Dask scheduler (default: a local "
                    "cluster of --workers processes, started and closed here)")  # fmt: skip
     c.add_argument("--workers", type=WORKERS, help="local worker processes (default: one per core)")
     c.add_argument("--force", action="store_true", help="fit again scenes that already have a result.json")
     c.add_argument("--quiet", action="store_true", help="no progress bar or table")
-    c.set_defaults(func=cmd_fit_many)
+    c.set_defaults(func=cmd_fit_many, parser=c)
 
     learning_cli.register(sub)
     register_serve(sub)

@@ -33,6 +33,7 @@ class FitResult:
     renders: int = 0
     seconds: float = 0.0
     stopped: bool = False
+    supersample: int = 1  # > 1: the history's energies are the area-weighted E the search descended
 
     @property
     def iterations(self) -> int:
@@ -118,7 +119,7 @@ def fit(scene: Scene, method: str = DEFAULT_METHOD, *, theta0: np.ndarray | None
     theta = best.theta if method != "gd" else history[-1].theta  # gd reports where it stopped
     return FitResult(method, theta0, theta, obj.report(theta).total, obj.report(theta0).total,
                      history, obj.evaluations - ev0, obj.renders - r0,
-                     time.perf_counter() - t0, stopped)  # fmt: skip
+                     time.perf_counter() - t0, stopped, settings.get("supersample", 1))  # fmt: skip
 
 
 # With a view to estimate: θg alone at the current view, globally and with more restarts (at
@@ -307,6 +308,7 @@ def _fit_files(scene: Scene, obj: Objective, result: FitResult, out: Path, comma
         "renders": result.renders,
         "seconds": result.seconds,
         "stopped": result.stopped,
+        "supersample": result.supersample,
         "history": [
             {"iteration": h.index, "energy": h.energy * npix, "params": ps.as_dict(h.theta)}
             for h in result.history

@@ -144,7 +144,7 @@ class Problem:
 
         ``supersample`` s > 1 renders at s × s the resolution and returns the area-weighted
         energy (:meth:`supersampled_energy`) and its gradient: closer to the continuous
-        derivative (on the facade's worst θ 22 % off at s = 1, under 10 % at s = 4; README)
+        derivative (on the facade's worst θ 20 % off at s = 1, under 10 % at s = 4; README)
         for about s² times the render's cost.
         """
         theta = np.asarray(theta, dtype=np.float64)
@@ -158,15 +158,14 @@ class Problem:
 
     def check_supersample(self, s: int) -> int:
         """``s`` as an int, or ValueError saying why it cannot be used here."""
-        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or not 1 <= s <= 8:
-            raise ValueError(f"supersample must be a whole number in 1..8, got {s!r}")
+        s = supersample_factor(s)
         if s > 1 and not hasattr(self.renderer, "render_ids"):
             raise ValueError("supersample needs terminal ids: the 'gl' renderer, not 'pyrender'")
         side = max(max(v.camera.width, v.camera.height) for v in self.views())
         if side * s > MAX_PIXELS:
             raise ValueError(f"supersample {s} makes a render {side * s} pixels a side, more than "
                              f"{MAX_PIXELS}: use {MAX_PIXELS // side} or less")  # fmt: skip
-        return int(s)
+        return s
 
     def _finish(self, theta: np.ndarray, e: float, grad: np.ndarray, motion: Motion,
                 supersample: int = 1) -> tuple[float, np.ndarray]:  # fmt: skip
@@ -180,12 +179,19 @@ class Problem:
         the resolution, each sub-pixel scored with its pixel's cost. What
         ``energy_and_gradient(θ, supersample)`` differentiates; at 1, :meth:`energy`."""
         theta = np.asarray(theta, dtype=np.float64)
-        if supersample == 1:
+        if self.check_supersample(supersample) == 1:
             return self.energy(theta)
         self._counts.add(evaluations=1)
         model = self.model(theta)
         return sum(p.supersampled_total(self.part_theta(theta, i), supersample, model)
                    for i, p in enumerate(self.views())) / self.npix  # fmt: skip
+
+
+def supersample_factor(s) -> int:
+    """``s`` as an int if it is a whole number in 1..8 (8 is already 64 × a render), else ValueError."""
+    if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or not 1 <= s <= 8:
+        raise ValueError(f"supersample must be a whole number in 1..8, got {s!r}")
+    return int(s)
 
 
 def _same(model: Model, moved: Model | None) -> dict[str, np.ndarray] | None:

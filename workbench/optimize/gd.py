@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..objective import Objective
+from ..objective import Objective, supersample_factor
 from .base import Iteration
 
 
@@ -33,6 +33,7 @@ class GradientDescent:
         if self.gradient not in GRADIENTS:
             raise ValueError(f"unknown gradient {self.gradient!r}: choose from {', '.join(GRADIENTS)}")
         exact = self.gradient == "exact"
+        supersample_factor(self.supersample)
         if self.supersample != 1 and not exact:
             raise ValueError("supersample applies to the exact gradient, not to gradient='fd'")
         if self.eps is None:

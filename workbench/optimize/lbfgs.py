@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..objective import Objective
+from ..objective import Objective, supersample_factor
 from .base import Iteration
 
 
@@ -30,6 +30,9 @@ class LBFGS:
     gtol: float = 1e-7
     supersample: int = 1  # the exact gradient of the area-weighted energy at S × S sub-pixels
     name: str = "lbfgs"
+
+    def __post_init__(self) -> None:
+        supersample_factor(self.supersample)
 
     def iterate(self, objective: Objective, theta0: np.ndarray) -> Iterator[Iteration]:
         from scipy.optimize import minimize
@@ -85,7 +88,7 @@ class LBFGS:
                 except _Stopped:
                     pass
 
-        e0 = objective.energy(theta(u0[free]))
+        e0 = objective.supersampled_energy(theta(u0[free]), self.supersample)  # what it descends
         yield Iteration(0, theta(u0[free]), e0, objective.evaluations, objective.renders)
         if not len(free):  # everything held: nothing to search (SciPy refuses an empty problem)
             return
