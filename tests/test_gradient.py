@@ -23,31 +23,31 @@ from workbench.view import OrbitView
 SCENES = ("three_blocks", "house", "mug", "silo")  # the facade: its own test below
 
 
-def _supersampled(obj: Objective, ss: int = 4):
-    L, H, W = obj.likelihood.cost.shape
-    by_pixel = obj.likelihood.cost.reshape(L, H * W).T.ravel()  # pixel k's label l at k·L + l
-    first = (np.arange(H * W) * L).reshape(H, 1, W, 1)
-
-    def energy(theta):
-        lm = obj.renderer.render(obj.model(theta), obj.camera_at(theta).scaled(ss), obj.label_ids)
-        sub = first + lm.reshape(H, ss, W, ss)  # each pixel's ss × ss sub-pixels
-        return by_pixel[sub].sum(dtype=np.float64) / (ss * ss) / obj.npix
-
-    return energy
+def _render(obj: Objective, theta: np.ndarray, ss: int) -> np.ndarray:
+    return obj.renderer.render(obj.model(theta), obj.camera_at(theta).scaled(ss), obj.label_ids)
 
 
 def _area_weighted(obj: Objective, theta: np.ndarray, ss: int) -> float:
-    """E as each label's share of each pixel times its cost: slower than :func:`_supersampled`."""
+    """E as each label's share of each pixel times its cost (the energy the reference differences)."""
     cost = obj.likelihood.cost.astype(np.float64)
     L, H, W = cost.shape
-    lm = obj.renderer.render(obj.model(theta), obj.camera_at(theta).scaled(ss), obj.label_ids)
+    lm = _render(obj, theta, ss)
     share = np.stack([(lm.reshape(H, ss, W, ss) == k).sum(axis=(1, 3)) for k in range(L)]) / ss**2
     return float((share * cost).sum()) / obj.npix
 
 
+def _energy_change(obj: Objective, a: np.ndarray, b: np.ndarray, ss: int) -> float:
+    """E(a) − E(b) of the area-weighted energy, from the sub-pixels whose label differs (the rest
+    cancel): the same number as two :func:`_area_weighted` calls, far fewer gathers."""
+    la, lb = _render(obj, a, ss), _render(obj, b, ss)
+    i, j = np.nonzero(la != lb)
+    cost = obj.likelihood.cost
+    change = cost[la[i, j], i // ss, j // ss].astype(np.float64) - cost[lb[i, j], i // ss, j // ss]
+    return float(change.sum()) / ss**2 / obj.npix
+
+
 def _reference(obj: Objective, theta: np.ndarray, h: float = 0.004, ss: int = 4) -> np.ndarray | None:
     """Central differences in θ (h of each range); None where a step changes the terminals."""
-    energy = _supersampled(obj, ss)
     span = obj.params.upper - obj.params.lower
     n = len(obj.model(theta).terminals)
     out = np.zeros(len(theta))
@@ -57,7 +57,7 @@ def _reference(obj: Objective, theta: np.ndarray, h: float = 0.004, ss: int = 4)
         b[j] -= h * span[j]
         if j < obj.n_model and not len(obj.model(a).terminals) == len(obj.model(b).terminals) == n:
             return None  # a repeat count or a condition jumps inside the stencil
-        out[j] = (energy(a) - energy(b)) / (2 * h * span[j])
+        out[j] = _energy_change(obj, a, b, ss) / (2 * h * span[j])
     return out
 
 
@@ -117,6 +117,10 @@ def test_the_facades_gradient_meets_the_goal_supersampled():
     # what supersample=4 differentiates: the test's own area-weighted energy, rendered apart
     e4 = obj.energy_and_gradient(thetas[0], 4)[0]
     assert e4 == pytest.approx(_area_weighted(obj, thetas[0], 4), rel=1e-12)
+    # and the reference's shortcut is that energy's change
+    moved = thetas[0] + 0.01 * (obj.params.upper - obj.params.lower)
+    whole = _area_weighted(obj, moved, 4) - _area_weighted(obj, thetas[0], 4)
+    assert _energy_change(obj, moved, thetas[0], 4) == pytest.approx(whole, rel=1e-9)
     assert obj.supersampled_energy(thetas[0], 4) == e4 and obj.supersampled_energy(thetas[0], 1) == obj.energy(thetas[0])
 
 

@@ -410,8 +410,11 @@ def test_fit_command_recovers_three_blocks(tmp_path):
     assert max(doc["truth"]["error_pct"].values()) < 2.0
     assert doc["energy"] < doc["initial_energy"] and doc["truth"]["pixel_accuracy"] > 0.98
     for key in ("method", "params", "initial_params", "iterations", "evaluations", "renders",
-                "seconds", "history"):  # fmt: skip
+                "seconds", "history", "supersample"):  # fmt: skip
         assert key in doc
+    # the renders the search made: energy.csv's last row says the same (it said 2 fewer)
+    last = (out / "energy.csv").read_text().splitlines()[-1].split(",")
+    assert int(last[3]) == doc["renders"] and int(last[2]) == doc["evaluations"] and doc["supersample"] == 1
 
 
 def test_render_command_writes_masks_and_energy(tmp_path):

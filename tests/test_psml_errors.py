@@ -105,6 +105,10 @@ def test_properties_syntax_and_round_trip():
     assert again == params
     assert params.params[0].min == 1 and params.params[0].fixed
     assert (params.params[1].min, params.params[1].max) == (-1.5, 0.5)
+    # the default step is a thousandth of the range, written as one: (4.5 − 2.4) / 1000 in floats
+    # is 0.0021000000000000003, which the file said
+    noisy = make_parameter("floor.height", 3.5, parse_properties("floor.height.min = 2.4\nfloor.height.max = 4.5"))
+    assert "floor.height.step = 0.0021\n" in format_properties(ParameterSet((noisy,)))
 
 
 def test_bad_property_value_is_positioned(tmp_path):

@@ -117,9 +117,11 @@ def fit(scene: Scene, method: str = DEFAULT_METHOD, *, theta0: np.ndarray | None
         if on_iteration:
             on_iteration(history[-1])
     theta = best.theta if method != "gd" else history[-1].theta  # gd reports where it stopped
+    # the search's counts and time, read before the two reports below render: the same numbers
+    # as the history's last entry (energy.csv's last row said 3,594 renders, result.json 3,596)
+    evaluations, renders, seconds = obj.evaluations - ev0, obj.renders - r0, time.perf_counter() - t0
     return FitResult(method, theta0, theta, obj.report(theta).total, obj.report(theta0).total,
-                     history, obj.evaluations - ev0, obj.renders - r0,
-                     time.perf_counter() - t0, stopped, settings.get("supersample", 1))  # fmt: skip
+                     history, evaluations, renders, seconds, stopped, settings.get("supersample", 1))  # fmt: skip
 
 
 # With a view to estimate: θg alone at the current view, globally and with more restarts (at

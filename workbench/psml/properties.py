@@ -227,7 +227,9 @@ def make_parameter(name: str, value: float, *layers: Properties, anchor: float |
         hint = f"move the value inside, or widen {name}.min / {name}.max"
         src = next((p for p in layers if name in p), None)
         raise src.error(name, msg, hint) if src else PSMLError(msg, file="<properties>", hint=hint)
-    step = (hi - lo) / 1000 if not (m := meta(".step")) else m[0].number(m[1])
+    # the default step to 12 digits: (2.6 − 0.5) / 1000 is 0.0021000000000000003, which a
+    # written properties file kept as is
+    step = float(f"{(hi - lo) / 1000:.12g}") if not (m := meta(".step")) else m[0].number(m[1])
     if m and step <= 0:
         raise m[0].error(m[1], f"{m[1]} must be > 0, got {format_number(step)}")
     step = step or 1e-3
