@@ -232,8 +232,9 @@ def test_an_option_that_does_not_apply_is_said_before_its_value_is_read(tmp_path
     more = ["--supersample", "2"] if command == "fit" else []  # fit-many has no --supersample
     assert main([command, str(DATASETS / "three_blocks"), "--method", "lbfgs", "--max-iter", "2", "--out", out,
                  "--quiet", *more]) == 0  # fmt: skip
-    if command == "fit":  # the option reached the search
+    if command == "fit":  # the option reached the search, and the files say what it descended
         assert json.loads((tmp_path / "o" / "result.json").read_text())["supersample"] == 2
+        assert (tmp_path / "o" / "energy.csv").read_text().startswith("iteration,energy_supersample2,evaluations,")
     else:
         assert (tmp_path / "o" / "summary.json").is_file()
 

@@ -258,6 +258,10 @@ def cmd_fit(args) -> int:
             f"{args.method}: Energy {doc['initial_energy']:.1f} → {doc['energy']:.1f} in "
             f"{doc['iterations']} iterations, {doc['renders']} renders, {doc['seconds']:.1f} s"
         )
+        if doc["supersample"] > 1:  # what it descended, as energy.csv and the history hold it
+            s, hist = doc["supersample"], doc["history"]
+            print(f"descended the area-weighted E at {s} × {s}: {hist[0]['energy']:.1f} → {hist[-1]['energy']:.1f} "
+                  f"(energy.csv, result.json's history)")  # fmt: skip
         if "views" in doc:
             print("per view: " + ", ".join(f"{k} E {v['energy']:.1f}" for k, v in doc["views"].items()))
         truth = doc.get("truth") or {}
@@ -427,7 +431,8 @@ def register(sub) -> None:
                    "fd (the paper's one-sided differences, M + 1 renders a step)")  # fmt: skip
     c.add_argument("--supersample", type=_Later(SUPERSAMPLE), metavar="S",
                    help="gd / lbfgs: the exact gradient of the area-weighted energy, rendered at S × S the "
-                   "resolution (default 1; ≈ S² × a render's cost, closer to the continuous gradient)")  # fmt: skip
+                   "resolution (S in 1..8, default 1; ≈ S² × a render's cost, closer to the continuous "
+                   "gradient)")  # fmt: skip
     c.add_argument("--workers", type=WORKERS, default=1,
                    help="processes evaluating gradient perturbations / CMA-ES generations side by side")
     c.add_argument("--fit-view", dest="fit_view", nargs="?", const="yaw,pitch", metavar="NAMES",

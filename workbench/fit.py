@@ -289,13 +289,15 @@ def _fit_files(scene: Scene, obj: Objective, result: FitResult, out: Path, comma
     write_properties(out / "params.properties", obj.model_params.with_values(result.theta[:n]),
                      header=f"fitted by {command}\nscene: {scene.path}")  # fmt: skip
     names = ps.names
-    rows = ["iteration,energy,evaluations,renders," + ",".join(names)]
+    # at S > 1 the history holds the area-weighted E_S the search descended: the column says so
+    column = "energy" if result.supersample == 1 else f"energy_supersample{result.supersample}"
+    rows = [f"iteration,{column},evaluations,renders," + ",".join(names)]
     npix = obj.npix
     for h in result.history:
         rows.append(f"{h.index},{h.energy * npix:.6f},{h.evaluations},{h.renders},"
                     + ",".join(f"{v:.9g}" for v in h.theta))  # fmt: skip
     write_text_atomic(out / "energy.csv", "\n".join(rows) + "\n")
-    energy_plot(scene, obj, result.history, out / "energy.png")
+    energy_plot(scene, obj, result.history, out / "energy.png", supersample=result.supersample)
     export(obj.model(result.theta), out / "model.glb")
     doc = {
         "method": result.method,

@@ -10,7 +10,7 @@ from .io import printable, write_bytes_atomic
 from .overlay import overlay
 
 
-def energy_plot(scene, objective, history, path: Path, snapshots: int = 4) -> None:
+def energy_plot(scene, objective, history, path: Path, snapshots: int = 4, supersample: int = 1) -> None:
     import io
 
     import matplotlib
@@ -37,7 +37,8 @@ def energy_plot(scene, objective, history, path: Path, snapshots: int = 4) -> No
     if es.size and es.min() > 0 and es.max() > 4 * es.min():  # a fall over decades reads on a log scale
         ax.set_yscale("log")
     ax.set_xlabel("iteration")
-    ax.set_ylabel("energy  E(θg) = Σ −log p")
+    ax.set_ylabel("energy  E(θg) = Σ −log p" if supersample == 1 else
+                  f"area-weighted E at {supersample} × {supersample} (what the search descended)")  # fmt: skip
     ax.grid(alpha=0.3)
     fig.suptitle(f"{printable(Path(scene.path).parent.name)}: {int(its.max()) if its.size else 0} iterations")
     for n, k in enumerate(picks, 1):
