@@ -9,6 +9,7 @@ import math
 import signal
 import sys
 import threading
+from dataclasses import dataclass
 from pathlib import Path
 
 from . import learning_cli
@@ -52,6 +53,14 @@ def _number(kind: type, lo: float | None = None, *, above: bool = False, hi: flo
     return parse
 
 
+@dataclass(frozen=True)
+class _Given:
+    """An option's text, not yet read (:class:`_Later`)."""
+
+    kind: object  # the argparse ``type`` that reads it
+    text: str
+
+
 class _Later:
     """An argparse ``type`` that keeps the text, read by :func:`_method_settings` only once the
     option is known to apply to the ``--method`` given: a value read first (`--max-iter x` with
@@ -60,8 +69,8 @@ class _Later:
     def __init__(self, kind) -> None:
         self.kind = kind
 
-    def __call__(self, text: str) -> tuple:
-        return (self, text)
+    def __call__(self, text: str) -> _Given:
+        return _Given(self.kind, text)
 
 
 def _method_settings(args, options) -> dict:
@@ -75,9 +84,9 @@ def _method_settings(args, options) -> dict:
         if args.method not in methods:
             raise PSMLError(f"--{key.replace('_', '-')} applies to --method {' or '.join(methods)} only",
                             file="<command line>")  # fmt: skip
-        if isinstance(value, tuple) and value and isinstance(value[0], _Later):
+        if isinstance(value, _Given):
             try:
-                value = value[0].kind(value[1])
+                value = value.kind(value.text)
             except argparse.ArgumentTypeError as e:
                 args.parser.error(f"argument --{key.replace('_', '-')}: {e}")
         settings[key] = value
