@@ -25,7 +25,8 @@ def _bits(model):
 
 def _grammars():
     out = [(n, load_scene(DATASETS / n).grammar) for n in ("three_blocks", "facade", "house", "mug", "silo")]
-    return out + [(n, load_grammar(GRAMMARS / f"{n}.psml")) for n in ("artdeco", "artdeco_groups", "building_mass")]
+    return out + [(n, load_grammar(GRAMMARS / f"{n}.psml")) for n in ("artdeco", "artdeco_groups", "artdeco_lattice",
+                                                                   "building_mass")]
 
 
 @pytest.mark.parametrize("name,grammar", _grammars(), ids=lambda x: x if isinstance(x, str) else "")

@@ -1,4 +1,5 @@
-"""The facade grammars (artdeco.psml, artdeco_groups.psml) and fitting any facade grammar in the benchmark."""
+"""The facade grammars (artdeco.psml, artdeco_groups.psml, artdeco_lattice.psml) and fitting any facade
+grammar in the benchmark."""
 
 import numpy as np
 import pytest
@@ -9,6 +10,7 @@ from workbench.cli import main
 
 FIXTURES = ROOT / "tests" / "fixtures" / "artdeco"
 GROUPS = ROOT / "grammars" / "artdeco_groups.psml"
+LATTICE = ROOT / "grammars" / "artdeco_lattice.psml"
 
 
 def _boxes(model, label=None) -> np.ndarray:
@@ -62,6 +64,77 @@ def test_groups_grammar_places_the_side_bays_by_hand():
     centre = [(0.3 + 2 * s + j * c + 0.3 * c, 0.3 + 2 * s + j * c + 0.7 * c) for j in range(2)]
     right = [(x0 + 2 * s + 2 * c, x1 + 2 * s + 2 * c) for x0, x1 in left]
     np.testing.assert_allclose(got, left + centre + right, atol=1e-12)
+
+
+def test_lattice_grammar_at_zero_offsets_is_the_groups_grammar_box_for_box():
+    groups, lattice = A.grammar_for(309, 641, GROUPS), A.grammar_for(309, 641, LATTICE)
+    ps = groups.parameters
+    assert set(ps.names) < set(lattice.parameters.names)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        values = ps.as_dict(ps.lower + rng.random(len(ps.names)) * (ps.upper - ps.lower))
+        a, b = _boxes(groups.derive(values)), _boxes(lattice.derive(values))  # the offsets at 0
+        assert a.shape == b.shape
+        np.testing.assert_array_equal(a, b)
+
+
+def test_lattice_offsets_move_their_own_storey_and_column_by_hand():
+    # three bays of (W − 0.6) / 3 between 0.3 margins, windows 0.4 of a bay; five storeys of 1.1
+    # over a 1.6 ground floor, windows 0.6 high on a 0.3 sill, the fifth the attic (its windows 0.6
+    # too); no continuous balconies, no side bays
+    g = A.grammar_for(309, 641, LATTICE)
+    W = 10 * 309 / 641
+    bw = (W - 0.6) / 3
+    values = {"bays": 3, "window.fill": 0.4, "margin.left": 0.3, "margin.right": 0.3, "band.lower": 0,
+              "band.upper": 0, "side.bays": 0, "attic.window.height": 0.6}  # fmt: skip
+    moved = {**values, "row2.dy": 0.1, "row2.dh": 0.05, "row5.dy": -0.1, "col2.dx": 0.5, "col3.dx": -1.0}
+    windows = _boxes(g.derive(moved), "window")
+    got = sorted((round(b[2], 9), round(b[1], 9), round(b[1] + b[4], 9), round(b[2] + b[5], 9)) for b in windows
+                 if b[2] < 7.1)  # (y0, x0, x1, y1) of every storey's windows, the dormers left out
+    want = []
+    for storey in range(5):
+        dy, dh = {1: (0.1, 0.05), 4: (-0.1, 0.0)}.get(storey, (0.0, 0.0))
+        y0 = 1.6 + 1.1 * storey + 0.3 + dy
+        for col, dx in enumerate((0.0, 0.5, -1.0)):  # the wall beside a window shares 0.6 of the bay
+            x0 = 0.3 + col * bw + 0.6 * bw * (1 + dx) / 2
+            want.append((y0, x0, x0 + 0.4 * bw, y0 + 0.6 + dh))
+    np.testing.assert_allclose(got, sorted(want), atol=1e-9)
+    # the balconies (0.65 of a bay) hang from the moved sill, moved as their windows are: by the
+    # same fraction of the wall beside them
+    balconies = _boxes(g.derive(moved), "balcony")
+    second = balconies[np.isclose(balconies[:, 2] + balconies[:, 5], 1.6 + 1.1 + 0.3 + 0.1)]
+    x0 = [0.3 + col * bw + 0.35 * bw * (1 + dx) / 2 for col, dx in enumerate((0.0, 0.5, -1.0))]
+    np.testing.assert_allclose(np.sort(second[:, 1]), x0, atol=1e-9)
+    np.testing.assert_allclose(second[:, 4], 0.65 * bw, atol=1e-9)
+
+
+def test_the_lattice_fit_searches_only_the_offsets_the_layout_has():
+    from workbench.parse import LATTICE as NAMES
+    from workbench.parse import _moving
+
+    g = A.grammar_for(309, 641, LATTICE)
+    ps = g.parameters
+    offsets = [n for n in ps.names if NAMES.fullmatch(n)]
+    assert len(offsets) == 8 * 4 + 12
+    # (floors, bays, side bays, the storey with a continuous balcony, from the bottom; 0 none)
+    for floors, bays, sides, band in ((5, 3, 0, 0), (7, 4, 1, 2), (2, 10, 1, 0)):
+        theta = ps.with_values({"floors": floors, "bays": bays, "side.bays": sides, "side.bay": 0.4,
+                                "band.lower": band, "band.upper": 0}).values  # fmt: skip
+        rows = range(1, floors + 1)
+        want = ([f"row{k}.{d}" for k in rows for d in ("dy", "dh")]
+                + [f"row{k}.{d}" for k in rows if k != band for d in ("db", "bf")]  # a band: no balconies of its own
+                + [f"col{k}.dx" for k in range(1, min(12, bays + 2 * sides) + 1)])  # fmt: skip
+        assert sorted(_moving(g, theta, offsets)) == sorted(want), (floors, bays, sides, band)
+
+
+def test_a_set_holds_the_parameters_it_is_told_and_names_one_it_lacks():
+    ps = A.grammar_for(309, 641, LATTICE).parameters
+    held = ps.holding(["row1.dy", "col3.dx"])
+    assert [p.name for p in held.params if p.fixed] == [p.name for p in ps.params if p.fixed or p.name in
+                                                        ("row1.dy", "col3.dx")]  # fmt: skip
+    assert not ps["row1.dy"].fixed  # a copy: the grammar's own set is unchanged
+    with pytest.raises(KeyError, match=r"unknown parameter\(s\) to fix: row9\.dy"):
+        ps.holding(["row1.dy", "row9.dy"])
 
 
 def test_bench_fits_the_grammar_it_is_given(tmp_path, capsys):

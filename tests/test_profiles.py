@@ -185,3 +185,53 @@ def test_profiles_read_the_continuous_balconies():
     plain, _ = _scene({**truth, "band.lower": 0, "band.upper": 0})
     guess = profile_starts(plain.parameters, plain.likelihood, A.facade_size(W_PX, H_PX))[0]
     assert (guess["band.lower"], guess["band.upper"]) == (0, 0)
+
+
+def test_the_lattice_fit_first_takes_the_groups_grammars_path():
+    # the lattice grammar with its offsets held at 0 is the groups grammar box for box, and its
+    # parameters come in the same order: its first stage is the groups grammar's fit, step for step
+    truth = {**TRUTH, "bays": 4, "side.bays": 1, "side.bay": 1.3, "side.window.fill": 0.6, "window.fill": 0.4}
+    groups, _ = _scene(truth, GROUPS)
+    full_g, res_g = fit_facade(groups, QUICK_FIT)  # no offsets: one stage
+    lattice = replace(groups, grammar=A.grammar_for(W_PX, H_PX, A.LATTICE))
+    full_l, res_l = fit_facade(lattice, QUICK_FIT)
+    first = res_l.history[: len(res_g.history)]
+    for a, b in zip(res_g.history, first):
+        got = full_l.params.as_dict(b.theta)
+        assert {k: got[k] for k in full_g.params.names} == full_g.params.as_dict(a.theta)
+        assert all(v == 0 for k, v in got.items() if k not in full_g.params.names)
+        assert (a.index, a.energy, a.evaluations) == (b.index, b.energy, b.evaluations)
+    assert res_l.history[len(res_g.history)].energy <= res_g.energy  # the second stage goes on from there
+    # without FIT's "lattice" settings every parameter is searched at once, from the same start
+    _, once = fit_facade(lattice, {k: v for k, v in QUICK_FIT.items() if k != "lattice"})
+    np.testing.assert_array_equal(once.history[0].theta, res_l.history[0].theta)
+
+
+def test_the_lattice_stage_moves_storeys_and_columns_where_the_render_has_them():
+    from workbench.parse import FIT, LATTICE, fit_offsets
+
+    # four bays of 1.3 and five storeys of 1.3; the second storey's windows 0.25 higher, the
+    # third's 0.25 shorter, the fourth without balconies (0.2 high elsewhere), the second column's
+    # windows 0.6 and the fourth's −0.6 of their wall to the side (0.23 units; 40 pixels a unit)
+    regular = {**TRUTH, "bays": 4, "floors": 5, "floor.height": 1.3, "attic.height": 1.3, "window.height": 0.7,
+               "window.fill": 0.4, "balcony.height": 0.2, "band.lower": 0, "band.upper": 0}  # fmt: skip
+    offsets = {"row2.dy": 0.25, "row3.dh": -0.25, "row4.db": -0.2, "col2.dx": 0.6, "col4.dx": -0.6}
+    scene, rendered = _scene({**regular, **offsets}, A.LATTICE)
+    full = objective_for(scene)
+    ps = full.params
+    start = ps.with_values(regular).values  # the regular layout, every offset 0
+    names = [n for n in ps.names if LATTICE.fullmatch(n)]
+    res = fit_offsets(scene, full.scaled(FIT["scale"]), start, names, FIT)
+    got = ps.as_dict(res.theta)
+    for k in ("row2.dy", "row3.dh"):  # the compass search's last step is 5·10⁻³ of a range (0.004)
+        assert abs(got[k] - offsets[k]) <= 0.02, (k, got[k])
+    assert max(0.0, 0.2 + got["row4.db"]) <= 0.02, got["row4.db"]  # any db ≤ −0.2 leaves none
+    for k in ("col2.dx", "col4.dx"):  # 0.1 of dx is 0.04 units: a pixel and a half, ¾ of one as searched
+        assert abs(got[k] - offsets[k]) <= 0.12, (k, got[k])
+    # nothing else moved: every other parameter held, no other offset by more than that
+    held = ps.as_dict(start)
+    assert all(np.isclose(got[k], held[k], rtol=0, atol=1e-9) for k in ps.names if k not in names)
+    others = {k: got[k] for k in names if k not in offsets and abs(got[k]) > 0.03}
+    assert not others, others
+    was, now = (full.label_map(start) == rendered).mean(), (full.label_map(res.theta) == rendered).mean()
+    assert now > 0.99 and now > was + 0.05, (was, now)

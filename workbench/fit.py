@@ -17,7 +17,7 @@ from .metrics import segmentation_scores
 from .objective import Objective
 from .optimize import DEFAULT_METHOD, Iteration, make_optimizer
 from .overlay import label_image, overlay
-from .psml import ParameterSet, write_properties
+from .psml import write_properties
 from .scene import Scene
 
 
@@ -50,12 +50,7 @@ def objective_for(scene: Scene, renderer=None, *, fit_view: bool | Sequence[str]
 
     A multi-view scene gives a :class:`~workbench.joint.JointObjective` (Σ over views) with one
     θv per view; the first view's distance and yfov stay fixed, as they set the world's scale."""
-    params = scene.parameters
-    if fixed:
-        unknown = set(fixed) - set(params.names)
-        if unknown:
-            raise KeyError(f"unknown parameter(s) to fix: {', '.join(sorted(unknown))}")
-        params = ParameterSet(tuple(replace(p, fixed=p.fixed or p.name in fixed) for p in params.params))
+    params = scene.parameters.holding(fixed) if fixed else scene.parameters
     orbits = [None] * len(scene.views)
     if fit_view:
         from .view import DEFAULT_FREE, OrbitView

@@ -6,8 +6,8 @@ This is the only place the boxes meet; each stays unaware of the others.
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Collection, Sequence
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -358,9 +358,16 @@ class Objective(Problem):
 
     def with_view_free(self, free: tuple[str, ...]) -> Objective:
         """The same problem with only the view parameters ``free`` free (θ keeps its length)."""
-        from dataclasses import replace
-
         return self._sibling(self.camera, self.likelihood, replace(self.view, free=tuple(free)), 1.0)
+
+    def holding(self, names: Collection[str]) -> Objective:
+        """The same problem with the θg parameters ``names`` held where θ puts them, as
+        ``KEY.fixed = true`` holds one (θ keeps its length; the counters and renderer are shared,
+        so a search in stages counts as one)."""
+        held = self.model_params.holding(names)
+        out = Objective(self.grammar, self.camera, self.likelihood, held, self.renderer, self._counts, self.view)
+        out.factor, out.pool = self.factor, self.pool
+        return out
 
     def _sibling(self, camera: Camera, likelihood: Likelihood, view, factor: float) -> Objective:
         # shares the renderer, the counters and the worker pool: the pool's workers only need

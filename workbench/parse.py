@@ -8,6 +8,7 @@ the frontal camera of :mod:`workbench.artdeco`: the grammar's frame (``facade.wi
 
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,6 +24,14 @@ if TYPE_CHECKING:
     from .objective import Objective
     from .scene import Scene
 
+# a lattice grammar's offsets (artdeco_lattice.psml): each storey's window row moved and resized
+# (rowK.dy, rowK.dh) and its balconies resized (rowK.db, rowK.bf), each column's windows moved
+# (colK.dx); fitted after the regular layout by two sweeps and the compass search, at the fit's
+# resolution (the oracle on 1–49 88.27 → 90.17 %, fits on 40–49 82.29 → 82.24 %; README)
+LATTICE = re.compile(r"(row\d+\.(dy|dh|db|bf)|col\d+\.dx)")
+LATTICE_FIT = {"sweeps": 2, "restarts": 0, "coarse_scale": 1.0, "coarse_evals": 0, "mid_evals": 0,
+               "fine_rounds": 0, "pattern_pick": "combine", "pattern_min": 4e-3}  # fmt: skip
+
 # the searcher for these problems: from the layout the likelihoods' profiles propose (profiles.py;
 # chosen on 40–49: grammar 77.2 → 80.1 %, and 1–49: oracle 83.5 → 85.4 %), coordinate sweeps find
 # bands and counts, CMA-ES and a compass search refine; at half the photo's resolution (scored at
@@ -33,13 +42,15 @@ if TYPE_CHECKING:
 # evaluations a fit)
 FIT = {"method": "robust", "scale": 0.5, "start": "profiles",
        "settings": {"sweeps": 2, "restarts": 0, "coarse_scale": 0.4, "coarse_evals": 0, "mid_evals": 300,
-                    "fine_rounds": 0, "pattern_pick": "combine", "pattern_min": 4e-3}}  # fmt: skip
+                    "fine_rounds": 0, "pattern_pick": "combine", "pattern_min": 4e-3},
+       "lattice": LATTICE_FIT}  # fmt: skip
 # ``--quick``: a third of the evaluations at a quarter of the pixels (facade 60: 778 against 2,089;
 # the fit 2.1 against 4.4 s), for smoke runs and tests, never for reported numbers
 QUICK_FIT = {"method": "robust", "scale": 0.25, "start": "profiles",
              "settings": {"sweeps": 1, "sweep_points": 9, "restarts": 0, "coarse_scale": 0.5, "coarse_evals": 0,
                           "mid_evals": 60, "fine_rounds": 0, "pattern_pick": "combine", "pattern_step": 0.02,
-                          "pattern_min": 0.02}}  # fmt: skip
+                          "pattern_min": 0.02},
+             "lattice": {**LATTICE_FIT, "sweeps": 1, "sweep_points": 9, "pattern_min": 0.02}}  # fmt: skip
 
 CLASSIFIER_SUFFIX = ".joblib"
 # 2: the auto-context chain of three stages with edge and colour features and box-mean context;
@@ -346,18 +357,59 @@ def fit_facade(scene: Scene, settings: dict = FIT, frontal: bool = True) -> tupl
     With ``settings["start"] == "profiles"`` and a frontal photo the search starts where the
     likelihoods' profiles put bays and storeys (:mod:`workbench.profiles`), else at the defaults;
     the result's seconds, evaluations and renders count that start too. The facade's size is the
-    camera's (the frontal camera spans it, as :func:`~workbench.artdeco.grammar_for` frames it)."""
+    camera's (the frontal camera spans it, as :func:`~workbench.artdeco.grammar_for` frames it).
+
+    A grammar with lattice offsets (:data:`LATTICE`, ``artdeco_lattice.psml``) is fitted in two
+    stages: first with every offset held at its value (the regular facade, as the other grammars
+    are fitted), then the offsets alone with ``settings["lattice"]`` (each storey's and column's
+    offset moves only its own windows, so they are searched apart from the layout that places them)."""
     from dataclasses import replace
 
     from .fit import fit, objective_for
     from .profiles import best_start
 
+    names = scene.grammar.parameters.names
+    offsets = [n for n in names if LATTICE.fullmatch(n)] if settings.get("lattice") else []
     full = objective_for(scene)
-    obj = full.scaled(settings["scale"])
+    scaled = full.scaled(settings["scale"])
+    obj = scaled.holding(offsets)
     t0, ev0, r0 = time.perf_counter(), obj.evaluations, obj.renders
     theta0 = None
     if frontal and settings.get("start") == "profiles":
         theta0 = best_start(obj, scene.likelihood, A.facade_size(scene.camera.width, scene.camera.height))
     res = fit(scene, settings["method"], objective=obj, theta0=theta0, **settings["settings"])
+    more = fit_offsets(scene, scaled, res.theta, offsets, settings) if offsets else None
+    if more is not None:  # the counters are shared: the second stage's history goes on from the first's
+        last = res.history[-1].index if res.history else 0
+        res = replace(more, theta0=res.theta0, initial_energy=res.initial_energy,
+                      history=res.history + [replace(h, index=h.index + last) for h in more.history])  # fmt: skip
     return full, replace(res, seconds=time.perf_counter() - t0, evaluations=obj.evaluations - ev0,
                          renders=obj.renders - r0)  # fmt: skip
+
+
+def fit_offsets(scene: Scene, objective: Objective, theta: np.ndarray, offsets: list[str],
+                settings: dict = FIT) -> FitResult | None:  # fmt: skip
+    """The lattice stage of :func:`fit_facade`: from θ, the ``offsets`` alone searched on
+    ``objective`` (every other parameter held), those of them that move a terminal at θ; with
+    ``settings["method"]`` and ``settings["lattice"]``. None when none moves anything."""
+    from .fit import fit
+
+    names = scene.grammar.parameters.names
+    moving = _moving(scene.grammar, np.asarray(theta)[: len(names)], offsets)
+    if not moving:
+        return None
+    held = objective.holding([n for n in names if n not in moving])
+    return fit(scene, settings["method"], objective=held, theta0=theta, **settings["lattice"])
+
+
+def _moving(grammar, theta: np.ndarray, offsets: list[str]) -> list[str]:
+    """The ``offsets`` that move a terminal at θ: a storey or column the layout does not have
+    (row7 on a facade of five storeys) changes nothing, and searching it would cost evaluations."""
+    ps = grammar.parameters
+    at = [ps.names.index(n) for n in offsets]
+    values = np.repeat(np.asarray(theta, float)[None], len(at) + 1, axis=0)
+    for k, j in enumerate(at, 1):  # a quarter of the range up, or down where that is out of bounds
+        up = values[k, j] + 0.25 * (ps.upper[j] - ps.lower[j])
+        values[k, j] = up if up <= ps.upper[j] else values[k, j] - 0.25 * (ps.upper[j] - ps.lower[j])
+    _, twin = grammar.derive_models([ps.as_dict(v) for v in values]).distinct()
+    return [n for k, n in enumerate(offsets, 1) if twin[k] != twin[0]]

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import os
 import re
-from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from collections.abc import Collection, Iterable, Mapping
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -280,6 +280,13 @@ class ParameterSet:
     def as_dict(self, values: np.ndarray | None = None) -> dict[str, float]:
         vals = self.values if values is None else np.asarray(values, dtype=np.float64)
         return {p.name: float(v) for p, v in zip(self.params, vals)}
+
+    def holding(self, names: Collection[str]) -> ParameterSet:
+        """A copy with the parameters ``names`` fixed too (as ``KEY.fixed = true`` fixes one)."""
+        unknown = set(names) - set(self.names)
+        if unknown:
+            raise KeyError(f"unknown parameter(s) to fix: {', '.join(sorted(unknown))}")
+        return ParameterSet(tuple(replace(p, fixed=p.fixed or p.name in names) for p in self.params))
 
     def with_values(self, values: np.ndarray | Mapping[str, float]) -> ParameterSet:
         """A copy with new values (a vector in order, or a name → value mapping)."""
