@@ -118,8 +118,9 @@ def test_the_lattice_fit_searches_only_the_offsets_the_layout_has():
     assert len(offsets) == 8 * 4 + 12
     # (floors, bays, side bays, the storey with a continuous balcony, from the bottom; 0 none)
     for floors, bays, sides, band in ((5, 3, 0, 0), (7, 4, 1, 2), (2, 10, 1, 0)):
+        # balconies of the whole bay: a wider one is clamped there, so only a narrower one shows rowK.bf
         theta = ps.with_values({"floors": floors, "bays": bays, "side.bays": sides, "side.bay": 0.4,
-                                "band.lower": band, "band.upper": 0}).values  # fmt: skip
+                                "band.lower": band, "band.upper": 0, "balcony.fill": 1.0}).values  # fmt: skip
         rows = range(1, floors + 1)
         want = ([f"row{k}.{d}" for k in rows for d in ("dy", "dh")]
                 + [f"row{k}.{d}" for k in rows if k != band for d in ("db", "bf")]  # a band: no balconies of its own
@@ -135,6 +136,15 @@ def test_a_set_holds_the_parameters_it_is_told_and_names_one_it_lacks():
     assert not ps["row1.dy"].fixed  # a copy: the grammar's own set is unchanged
     with pytest.raises(KeyError, match=r"unknown parameter\(s\) to fix: row9\.dy"):
         ps.holding(["row1.dy", "row9.dy"])
+
+
+def test_a_stored_search_without_the_lattice_stage_is_the_same_search_for_a_grammar_without_offsets():
+    from workbench.parse import FIT, fit_search
+
+    before = {k: v for k, v in FIT.items() if k != "lattice"}  # FIT as a file of 2026-12-21 stored it
+    groups, lattice = (A.grammar_for(309, 641, g).parameters.names for g in (GROUPS, LATTICE))
+    assert fit_search(before, groups) == fit_search(FIT, groups)
+    assert fit_search(before, lattice) != fit_search(FIT, lattice)
 
 
 def test_bench_fits_the_grammar_it_is_given(tmp_path, capsys):

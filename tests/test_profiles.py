@@ -4,6 +4,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from workbench import artdeco as A
 from workbench.fit import objective_for
@@ -187,7 +188,7 @@ def test_profiles_read_the_continuous_balconies():
     assert (guess["band.lower"], guess["band.upper"]) == (0, 0)
 
 
-def test_the_lattice_fit_first_takes_the_groups_grammars_path():
+def test_the_lattice_fit_first_takes_the_groups_grammars_path(monkeypatch):
     # the lattice grammar with its offsets held at 0 is the groups grammar box for box, and its
     # parameters come in the same order: its first stage is the groups grammar's fit, step for step
     truth = {**TRUTH, "bays": 4, "side.bays": 1, "side.bay": 1.3, "side.window.fill": 0.6, "window.fill": 0.4}
@@ -201,10 +202,17 @@ def test_the_lattice_fit_first_takes_the_groups_grammars_path():
         assert {k: got[k] for k in full_g.params.names} == full_g.params.as_dict(a.theta)
         assert all(v == 0 for k, v in got.items() if k not in full_g.params.names)
         assert (a.index, a.energy, a.evaluations) == (b.index, b.energy, b.evaluations)
-    assert res_l.history[len(res_g.history)].energy <= res_g.energy  # the second stage goes on from there
-    # without FIT's "lattice" settings every parameter is searched at once, from the same start
+    # the second stage goes on from there, its iterations numbered after the first's, never higher
+    second = res_l.history[len(res_g.history):]
+    assert second and [h.index for h in second] == list(range(res_g.iterations + 1, res_g.iterations + 1 + len(second)))
+    assert res_l.energy <= res_g.energy and min(h.energy for h in second) <= res_g.history[-1].energy
+    # without FIT's "lattice" settings there is no second stage: every parameter is searched at once
+    import workbench.parse as P
+
+    monkeypatch.setattr(P, "fit_offsets", lambda *a, **k: pytest.fail("a second stage without its settings"))
     _, once = fit_facade(lattice, {k: v for k, v in QUICK_FIT.items() if k != "lattice"})
     np.testing.assert_array_equal(once.history[0].theta, res_l.history[0].theta)
+    assert once.evaluations != res_g.evaluations  # the offsets were searched too
 
 
 def test_the_lattice_stage_moves_storeys_and_columns_where_the_render_has_them():

@@ -39,7 +39,7 @@ from . import artdeco as A
 from .cluster import engine, n_workers
 from .likelihood import EPS
 from .metrics import confusion, scores_from_confusion
-from .parse import FIT, QUICK_FIT, fit_facade
+from .parse import FIT, QUICK_FIT, fit_facade, fit_search
 
 VARIANTS = ("classifier", "grammar", "instances", "guided", "oracle", "oracle_instances", "perspective")
 OPTIONAL = ("oracle", "perspective")  # what ``skip`` may leave out (each a fit per facade)
@@ -370,11 +370,13 @@ def run(data: Path, split: str = "test", *, workers: int = 2, out: Path | None =
         stored = stored_classifier(classifier, indices if split == "test" else ())
         clf, about, guided = stored.classifier, stored.about, stored.guided
         train, classifier = list(about["facades"]), about.get("classifier", CLASSIFIER)  # cv5 trains this kind
-        if guided is not None and not guided.applies_to(A.grammar_for(100, 100, grammar).source):
+        g = A.grammar_for(100, 100, grammar)
+        if guided is not None and not guided.applies_to(g.source):
             log(f"{classifier_file}: its guided stage learned from fits of {guided.grammar}, not of {grammar}: "
                 "the guided row is the fusion")  # fmt: skip
             guided = None
-        if guided is not None and guided.fit_settings != settings:
+        names = g.parameters.names
+        if guided is not None and fit_search(guided.fit_settings, names) != fit_search(settings, names):
             log(f"{classifier_file}: its guided stage learned from fits of other search settings than this run's "
                 "(settings.classifier.guided_fit says which)")  # fmt: skip
     else:

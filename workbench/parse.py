@@ -26,8 +26,10 @@ if TYPE_CHECKING:
 
 # a lattice grammar's offsets (artdeco_lattice.psml): each storey's window row moved and resized
 # (rowK.dy, rowK.dh) and its balconies resized (rowK.db, rowK.bf), each column's windows moved
-# (colK.dx); fitted after the regular layout by two sweeps and the compass search, at the fit's
-# resolution (the oracle on 1–49 88.27 → 90.17 %, fits on 40–49 82.29 → 82.24 %; README)
+# (colK.dx); fitted after the regular layout by two sweeps and the compass search at the fit's
+# resolution, between them one CMA-ES generation at half of it (``mid_evals=0``: the ``cma``
+# package stops only after its first generation) (the oracle on 1–49 88.27 → 90.17 %, fits on
+# 40–49 82.29 → 82.24 %; README)
 LATTICE = re.compile(r"(row\d+\.(dy|dh|db|bf)|col\d+\.dx)")
 LATTICE_FIT = {"sweeps": 2, "restarts": 0, "coarse_scale": 1.0, "coarse_evals": 0, "mid_evals": 0,
                "fine_rounds": 0, "pattern_pick": "combine", "pattern_min": 4e-3}  # fmt: skip
@@ -51,6 +53,17 @@ QUICK_FIT = {"method": "robust", "scale": 0.25, "start": "profiles",
                           "mid_evals": 60, "fine_rounds": 0, "pattern_pick": "combine", "pattern_step": 0.02,
                           "pattern_min": 0.02},
              "lattice": {**LATTICE_FIT, "sweeps": 1, "sweep_points": 9, "pattern_min": 0.02}}  # fmt: skip
+
+
+
+def fit_search(settings: dict, names) -> dict:
+    """The part of ``settings`` that decides a fit of a grammar with these parameter ``names``:
+    ``"lattice"`` only where there are offsets (a file stored before the key existed still
+    records the same search for a grammar without them)."""
+    if any(LATTICE.fullmatch(n) for n in names):
+        return settings
+    return {k: v for k, v in settings.items() if k != "lattice"}
+
 
 CLASSIFIER_SUFFIX = ".joblib"
 # 2: the auto-context chain of three stages with edge and colour features and box-mean context;
@@ -372,7 +385,7 @@ def fit_facade(scene: Scene, settings: dict = FIT, frontal: bool = True) -> tupl
     offsets = [n for n in names if LATTICE.fullmatch(n)] if settings.get("lattice") else []
     full = objective_for(scene)
     scaled = full.scaled(settings["scale"])
-    obj = scaled.holding(offsets)
+    obj = scaled.holding(offsets) if offsets else scaled
     t0, ev0, r0 = time.perf_counter(), obj.evaluations, obj.renders
     theta0 = None
     if frontal and settings.get("start") == "profiles":
@@ -380,9 +393,9 @@ def fit_facade(scene: Scene, settings: dict = FIT, frontal: bool = True) -> tupl
     res = fit(scene, settings["method"], objective=obj, theta0=theta0, **settings["settings"])
     more = fit_offsets(scene, scaled, res.theta, offsets, settings) if offsets else None
     if more is not None:  # the counters are shared: the second stage's history goes on from the first's
-        last = res.history[-1].index if res.history else 0
+        last = res.iterations  # (its first entry is the first stage's answer, already there)
         res = replace(more, theta0=res.theta0, initial_energy=res.initial_energy,
-                      history=res.history + [replace(h, index=h.index + last) for h in more.history])  # fmt: skip
+                      history=res.history + [replace(h, index=h.index + last) for h in more.history[1:]])  # fmt: skip
     return full, replace(res, seconds=time.perf_counter() - t0, evaluations=obj.evaluations - ev0,
                          renders=obj.renders - r0)  # fmt: skip
 
@@ -407,9 +420,10 @@ def _moving(grammar, theta: np.ndarray, offsets: list[str]) -> list[str]:
     (row7 on a facade of five storeys) changes nothing, and searching it would cost evaluations."""
     ps = grammar.parameters
     at = [ps.names.index(n) for n in offsets]
-    values = np.repeat(np.asarray(theta, float)[None], len(at) + 1, axis=0)
-    for k, j in enumerate(at, 1):  # a quarter of the range up, or down where that is out of bounds
-        up = values[k, j] + 0.25 * (ps.upper[j] - ps.lower[j])
-        values[k, j] = up if up <= ps.upper[j] else values[k, j] - 0.25 * (ps.upper[j] - ps.lower[j])
+    values = np.repeat(np.asarray(theta, float)[None], 2 * len(at) + 1, axis=0)
+    for k, j in enumerate(at):  # a quarter of the range up and down (a clamp can hide one side)
+        quarter = 0.25 * (ps.upper[j] - ps.lower[j])
+        values[1 + 2 * k, j] = min(values[0, j] + quarter, ps.upper[j])
+        values[2 + 2 * k, j] = max(values[0, j] - quarter, ps.lower[j])
     _, twin = grammar.derive_models([ps.as_dict(v) for v in values]).distinct()
-    return [n for k, n in enumerate(offsets, 1) if twin[k] != twin[0]]
+    return [n for k, n in enumerate(offsets) if twin[1 + 2 * k] != twin[0] or twin[2 + 2 * k] != twin[0]]
