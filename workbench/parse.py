@@ -55,7 +55,6 @@ QUICK_FIT = {"method": "robust", "scale": 0.25, "start": "profiles",
              "lattice": {**LATTICE_FIT, "sweeps": 1, "sweep_points": 9, "pattern_min": 0.02}}  # fmt: skip
 
 
-
 def fit_search(settings: dict, names) -> dict:
     """The part of ``settings`` that decides a fit of a grammar with these parameter ``names``:
     ``"lattice"`` only where there are offsets (a file stored before the key existed still
