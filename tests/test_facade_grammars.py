@@ -109,7 +109,7 @@ def test_lattice_offsets_move_their_own_storey_and_column_by_hand():
 
 
 def test_the_lattice_fit_searches_only_the_offsets_the_layout_has():
-    from workbench.parse import LATTICE as NAMES
+    from workbench.parse import LATTICE_OFFSETS as NAMES
     from workbench.parse import _moving
 
     g = A.grammar_for(309, 641, LATTICE)

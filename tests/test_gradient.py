@@ -6,7 +6,7 @@ scores each sub-pixel with its pixel's cost (the area-weighted energy), then dif
 
 The direction must hold everywhere (cosine ≥ 0.99). Per component (those above 5 % of the norm)
 the error is ≤ 10 % at every θ of every scene but the facade, whose worst θ reach 20 % against an
-8×8 reference (README, "Exact gradient"). There the gradient of the area-weighted energy from a
+8×8 reference (docs/results.md, "Exact gradient"). There the gradient of the area-weighted energy from a
 render at 4×4 the resolution (``supersample=4``) is within 10 % at every θ.
 """
 

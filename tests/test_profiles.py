@@ -216,7 +216,7 @@ def test_the_lattice_fit_first_takes_the_groups_grammars_path(monkeypatch):
 
 
 def test_the_lattice_stage_moves_storeys_and_columns_where_the_render_has_them():
-    from workbench.parse import FIT, LATTICE, fit_offsets
+    from workbench.parse import FIT, LATTICE_OFFSETS, fit_offsets
 
     # four bays of 1.3 and five storeys of 1.3; the second storey's windows 0.25 higher, the
     # third's 0.25 shorter, the fourth without balconies (0.2 high elsewhere), the second column's
@@ -228,7 +228,7 @@ def test_the_lattice_stage_moves_storeys_and_columns_where_the_render_has_them()
     full = objective_for(scene)
     ps = full.params
     start = ps.with_values(regular).values  # the regular layout, every offset 0
-    names = [n for n in ps.names if LATTICE.fullmatch(n)]
+    names = [n for n in ps.names if LATTICE_OFFSETS.fullmatch(n)]
     res = fit_offsets(scene, full.scaled(FIT["scale"]), start, names, FIT)
     got = ps.as_dict(res.theta)
     for k in ("row2.dy", "row3.dh"):  # the compass search's last step is 5·10⁻³ of a range (0.004)

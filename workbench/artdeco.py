@@ -26,7 +26,7 @@ TRAIN, TEST = tuple(range(1, 50)), tuple(range(50, 80))
 PLAIN = Path(__file__).resolve().parent.parent / "grammars" / "artdeco.psml"  # even bays
 GROUPS = PLAIN.parent / "artdeco_groups.psml"  # PLAIN and side groups of wider bays
 LATTICE = PLAIN.parent / "artdeco_lattice.psml"  # GROUPS with each storey and column moved on its own
-# the default: GROUPS, chosen on 1–49 and 40–49 only (oracle 86.9 → 88.1 %, fits 80.5 → 82.2 %; README)
+# the default: GROUPS, chosen on 1–49 and 40–49 only (oracle 86.9 → 88.1 %, fits 80.5 → 82.2 %; docs/results.md)
 GRAMMAR = GROUPS
 FRAME = ("facade.width", "facade.height")  # the parameters a photo's size sets
 UNITS = 10.0  # the photograph's height in grammar units

@@ -1,4 +1,4 @@
-"""``workbench bench``: speed of each box on the shipped scenes (numbers for the README)."""
+"""``workbench bench``: speed of each box on the shipped scenes (numbers for docs/results.md)."""
 
 from __future__ import annotations
 

@@ -62,7 +62,7 @@ def engine(scheduler: str | None = None, workers: int | None = None) -> Iterator
     n = workers or os.cpu_count() or 1
     # no statistical profiler in the workers (a thread sampling every task's stack each 10 ms,
     # for a dashboard this cluster does not have): an Art-deco fit took 28-31 s in a worker with
-    # it, 24-27 s without in two runs of three (README, Speed)
+    # it, 24-27 s without in two runs of three (docs/history.md, Speed)
     with dask.config.set({"distributed.worker.profile.enabled": False}):
         with _sigint_ignored():  # the worker processes start now and keep it (a spawn inherits it)
             cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",

@@ -19,8 +19,8 @@ rate of change of every terminal's origin, size and axes, and with them the velo
 on it; the camera's Jacobian takes that to the image. A view parameter θv moves the image of a
 fixed point instead.
 
-Where this is not exact (the caller falls back or accepts it, see the README): a step in θ_j that
-changes the derivation's discrete choices (a repeat count, a condition: the energy jumps, there is
+Where this is not exact (the caller falls back or accepts it; docs/results.md, "Exact gradient"):
+a step in θ_j that changes the derivation's discrete choices (a repeat count, a condition: the energy jumps, there is
 no derivative); a terminal appearing or vanishing; clip planes of curved primitives cut by splits
 (their cut moves, the material field does not show it); the near and far clipping planes.
 """

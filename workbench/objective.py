@@ -144,7 +144,7 @@ class Problem:
 
         ``supersample`` s > 1 renders at s × s the resolution and returns the area-weighted
         energy (:meth:`supersampled_energy`) and its gradient: closer to the continuous
-        derivative (on the facade's worst θ 20 % off at s = 1, under 10 % at s = 4; README)
+        derivative (on the facade's worst θ 20 % off at s = 1, under 10 % at s = 4; docs/results.md)
         for about s² times the render's cost.
         """
         theta = np.asarray(theta, dtype=np.float64)

@@ -29,8 +29,8 @@ if TYPE_CHECKING:
 # (colK.dx); fitted after the regular layout by two sweeps and the compass search at the fit's
 # resolution, between them one CMA-ES generation at half of it (``mid_evals=0``: the ``cma``
 # package stops only after its first generation) (the oracle on 1–49 88.27 → 90.17 %, fits on
-# 40–49 82.29 → 82.24 %; README)
-LATTICE = re.compile(r"(row\d+\.(dy|dh|db|bf)|col\d+\.dx)")
+# 40–49 82.29 → 82.24 %; docs/results.md)
+LATTICE_OFFSETS = re.compile(r"(row\d+\.(dy|dh|db|bf)|col\d+\.dx)")
 LATTICE_FIT = {"sweeps": 2, "restarts": 0, "coarse_scale": 1.0, "coarse_evals": 0, "mid_evals": 0,
                "fine_rounds": 0, "pattern_pick": "combine", "pattern_min": 4e-3}  # fmt: skip
 
@@ -38,7 +38,7 @@ LATTICE_FIT = {"sweeps": 2, "restarts": 0, "coarse_scale": 1.0, "coarse_evals": 
 # chosen on 40–49: grammar 77.2 → 80.1 %, and 1–49: oracle 83.5 → 85.4 %), coordinate sweeps find
 # bands and counts, CMA-ES and a compass search refine; at half the photo's resolution (scored at
 # full resolution). No wide CMA-ES after the sweeps, one compass search and no narrow CMA-ES rounds
-# after it (chosen on 40–49: grammar 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 9.4 s a fit; README).
+# after it (chosen on 40–49: grammar 76.9 → 77.0 %, oracle 83.9 → 83.4 %, 20.4 → 9.4 s a fit; docs/results.md).
 # The compass search combines its axis moves and stops below 4·10⁻³, its last step 5·10⁻³
 # (2026-12-20; oracle on 1–49 88.11 → 88.12 %, fits on 40–49 81.90 → 82.01 %, 3,637 → 2,408
 # evaluations a fit)
@@ -59,7 +59,7 @@ def fit_search(settings: dict, names) -> dict:
     """The part of ``settings`` that decides a fit of a grammar with these parameter ``names``:
     ``"lattice"`` only where there are offsets (a file stored before the key existed still
     records the same search for a grammar without them)."""
-    if any(LATTICE.fullmatch(n) for n in names):
+    if any(LATTICE_OFFSETS.fullmatch(n) for n in names):
         return settings
     return {k: v for k, v in settings.items() if k != "lattice"}
 
@@ -371,7 +371,7 @@ def fit_facade(scene: Scene, settings: dict = FIT, frontal: bool = True) -> tupl
     the result's seconds, evaluations and renders count that start too. The facade's size is the
     camera's (the frontal camera spans it, as :func:`~workbench.artdeco.grammar_for` frames it).
 
-    A grammar with lattice offsets (:data:`LATTICE`, ``artdeco_lattice.psml``) is fitted in two
+    A grammar with lattice offsets (:data:`LATTICE_OFFSETS`, ``artdeco_lattice.psml``) is fitted in two
     stages: first with every offset held at its value (the regular facade, as the other grammars
     are fitted), then the offsets alone with ``settings["lattice"]`` (each storey's and column's
     offset moves only its own windows, so they are searched apart from the layout that places them)."""
@@ -381,7 +381,7 @@ def fit_facade(scene: Scene, settings: dict = FIT, frontal: bool = True) -> tupl
     from .profiles import best_start
 
     names = scene.grammar.parameters.names
-    offsets = [n for n in names if LATTICE.fullmatch(n)] if settings.get("lattice") else []
+    offsets = [n for n in names if LATTICE_OFFSETS.fullmatch(n)] if settings.get("lattice") else []
     full = objective_for(scene)
     scaled = full.scaled(settings["scale"])
     obj = scaled.holding(offsets) if offsets else scaled

@@ -11,7 +11,7 @@
 4. while it helps (``fine_rounds``), a narrow CMA-ES at full resolution and the compass search
    again: CMA-ES follows coupled, weakly observed valleys where the compass search stalls.
 ``restarts`` repeats stage 1 from fresh random starts and keeps the best; ``polish="lbfgs"``
-runs L-BFGS-B on the exact gradient before each compass search (README: measured, not the default).
+runs L-BFGS-B on the exact gradient before each compass search (docs/results.md: measured, not the default).
 """
 
 from __future__ import annotations
