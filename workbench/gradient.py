@@ -20,9 +20,10 @@ on it; the camera's Jacobian takes that to the image. A view parameter θv moves
 fixed point instead.
 
 Where this is not exact (the caller falls back or accepts it; docs/results.md, "Exact gradient"):
-a step in θ_j that changes the derivation's discrete choices (a repeat count, a condition: the energy jumps, there is
-no derivative); a terminal appearing or vanishing; clip planes of curved primitives cut by splits
-(their cut moves, the material field does not show it); the near and far clipping planes.
+a step in θ_j that changes the derivation's discrete choices (a repeat count, a condition: the
+energy jumps, there is no derivative); a terminal appearing or vanishing; clip planes of curved
+primitives cut by splits (their cut moves, the material field does not show it); the near and
+far clipping planes.
 """
 
 from __future__ import annotations
