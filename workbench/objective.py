@@ -364,15 +364,13 @@ class Objective(Problem):
         """The same problem with the θg parameters ``names`` held where θ puts them, as
         ``KEY.fixed = true`` holds one (θ keeps its length; the counters and renderer are shared,
         so a search in stages counts as one)."""
-        held = self.model_params.holding(names)
-        out = Objective(self.grammar, self.camera, self.likelihood, held, self.renderer, self._counts, self.view)
-        out.factor, out.pool = self.factor, self.pool
-        return out
+        return self._sibling(self.camera, self.likelihood, self.view, 1.0, self.model_params.holding(names))
 
-    def _sibling(self, camera: Camera, likelihood: Likelihood, view, factor: float) -> Objective:
+    def _sibling(self, camera: Camera, likelihood: Likelihood, view, factor: float,
+                 params: ParameterSet | None = None) -> Objective:  # fmt: skip
         # shares the renderer, the counters and the worker pool: the pool's workers only need
         # θ, its length unchanged, and the resolution factor
-        out = Objective(self.grammar, camera, likelihood, self.model_params, self.renderer,
+        out = Objective(self.grammar, camera, likelihood, self.model_params if params is None else params, self.renderer,
                         self._counts, view)  # fmt: skip
         out.factor, out.pool = self.factor * factor, self.pool
         return out
